@@ -1,0 +1,19 @@
+"""granjax: a differentiable JAX implementation of the Tkachenko-Putkaradze mesoscopic model of
+granular flows (Couette shear cells and inclined planes).
+
+Importing granjax enables float64 in JAX (see ``granjax._config``).
+"""
+
+from . import _config  # noqa: F401  (enables x64 first)
+from ._errors import DataError, FitError, GranjaxError, NoSolutionError, ParameterError
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DataError",
+    "FitError",
+    "GranjaxError",
+    "NoSolutionError",
+    "ParameterError",
+    "__version__",
+]

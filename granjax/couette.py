@@ -1,0 +1,420 @@
+r"""Couette / shear-cell layer model: the paper's "Partially-fluidized case" (physics.md §1).
+
+Layers are discrete: ``n = 0`` is the layer carried by the moving wall (velocity ``v_0``), the
+bulk far away is a coherent solid (``v -> 0``). With the free-volume fraction of the wall layer
+``a = delta_* phi_0 / d`` and ``s = sigma a = exp(-1/lam_star)`` the layer coupling is
+
+.. math::  c_n = s\,\phi_n, \qquad \phi_n = e^{-n/\lambda}\ \text{(phisol)},
+
+and (vcouette1) reads :math:`v_n = c_n (v_{n-1} + v_{n+1})`. Three fidelities:
+
+``"one_sided"``
+    The paper's analytic result (velsol): dropping :math:`v_{n+1}`,
+    :math:`\ln v_n = \ln v_0 - n/\lambda_* - n(n+1)/(2\lambda)`, i.e.
+    :math:`v_n = V_0 \exp[-(n + 1/2 + \lambda/\lambda_*)^2/(2\lambda)]`.
+``"symmetric"``
+    The full recursion (vcouette1) with both neighbours, ``v_0`` given and ``v -> 0`` deep in a
+    semi-infinite solid (or ``v = 0`` at a stationary wall at layer ``wall_at``). Solved by the
+    backward ratio recursion :math:`r_n = v_n/v_{n-1} = c_n/(1 - c_n r_{n+1})` evaluated in log
+    space (Miller-type: the decaying solution is the minimal one, the forward recursion is
+    unstable). A positive decaying solution exists only while :math:`1 - c_n r_{n+1} > 0` for every
+    ``n``.
+``"coupled"``
+    The free-volume closure with the :math:`v_{n+2}` term of (flux) kept: :math:`J_{n,n+1} = 0`
+    gives :math:`\phi_{n+1}/\phi_n = (v_{n-1} + e^{1/\lambda} v_{n+2})/(e^{1/\lambda} v_{n-1} +
+    v_{n+2})`, solved together with (vcouette1). Boundary conventions (physics.md §1.3): layers
+    ``-1`` and ``0`` move with the wall (:math:`v_{-1} = v_0`), :math:`\phi_0 = 1`,
+    :math:`J_{n,n+1} = 0` for ``n = 0, 1, ...``, a stationary wall at layer ``N`` has
+    :math:`v_N = v_{N+1} = 0`.
+
+Numerics. Everything is computed from the log ratios :math:`x_n = \ln r_n`, so ``ln v`` far
+below the float64 range (``ln v = -1e5``) is exact. For the semi-infinite solid the grid stops
+``tail`` layers below the deepest requested layer; the true ratio at the truncation point lies
+between the "wall" closure (:math:`r_{M+1} = 0`) and the constant-coupling closure
+(:math:`r_{M+1} = r^*(c_{M+1})`, the fixed point of :math:`r = c/(1 - c r)`), because the map
+:math:`r_{n+1} \mapsto r_n` is increasing and ``c_n`` decreases with depth. Both are computed; the
+result is their midpoint and ``truncation_error`` is half their difference in ``ln v``: a bound,
+not an estimate. The coupled closure is solved by Newton's method on the tridiagonal system for
+``x_n`` (O(N) per step) and differentiated by the implicit function theorem
+(``jax.lax.custom_root``), never by unrolling the iterations.
+
+Inside ``jit``/``vmap`` no exception can be raised: the result carries ``exists`` and ``status``
+(see :class:`CouetteProfile`). Called eagerly, :func:`profile` raises
+:class:`~granjax.NoSolutionError` instead of returning a profile without a physical solution.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _config  # noqa: F401
+from ._errors import NoSolutionError, ParameterError
+
+__all__ = [
+    "CouetteProfile",
+    "FIDELITIES",
+    "STATUS",
+    "density",
+    "profile",
+]
+
+FIDELITIES = ("one_sided", "symmetric", "coupled")
+
+#: Meaning of :attr:`CouetteProfile.status`.
+STATUS = {
+    0: "ok",
+    1: "no positive decaying solution: 1 - c_n r_{n+1} <= 0 at some layer (the coupling is too "
+    "strong; physics.md §1.2)",
+    2: "the profile is not localized within the computed layers: the coupling at the deepest "
+    "layer is still >= 1/2 or the truncation error is too large (increase `tail` or `n_layers`)",
+    3: "the coupled free-volume closure has no localized positive solution: Newton's method did "
+    "not converge (physics.md §1.3)",
+}
+
+_DEFAULT_TAIL = 128
+_NEWTON_MAX_STEPS = 60
+_PAD_LOG = -1.0e4  # ln r of the layers behind a wall: exp(-1e4) == 0 in every float type
+
+
+class CouetteProfile(NamedTuple):
+    """Velocity and free-volume profile at the requested layers (a pytree).
+
+    Attributes:
+        log_v: ``ln v_n``; ``-inf`` at and behind a stationary wall (``n >= wall_at``).
+        phi: free-volume fraction normalised so that ``phi_0 = 1``.
+        exists: ``True`` when the model has a positive, decaying (localized) solution.
+        status: integer code, ``0`` when it exists; see :data:`STATUS` for the others.
+        truncation_error: bound on ``|ln v_n - ln v_n(exact)|`` from the finite grid
+            (0 for ``one_sided`` and with a wall).
+        residual: max relative residual of the discrete equations (``coupled`` only, else 0).
+        monotone: ``True`` when ``v`` decreases away from the wall at every computed layer.
+            Strong coupling over many layers (large ``lam`` with ``s`` near 1) admits positive
+            decaying solutions that first rise above ``v_0``; they exist mathematically
+            (physics.md §1.2) and are returned, flagged ``monotone = False``.
+    """
+
+    log_v: jax.Array
+    phi: jax.Array
+    exists: jax.Array
+    status: jax.Array
+    truncation_error: jax.Array
+    residual: jax.Array
+    monotone: jax.Array
+
+    @property
+    def v(self) -> jax.Array:
+        """Velocity ``v_n = exp(log_v)`` (underflows to 0 where ``log_v`` is below ~ -745)."""
+        return jnp.exp(self.log_v)
+
+
+def density(phi, *, rho_cp, a):
+    r"""Density profile from the free volume, (delta) with (delphi):
+    :math:`\rho_n = \rho_{cp}(1 - a\,\phi_n)` with :math:`a = \delta_*\phi_0/d`."""
+    return rho_cp * (1.0 - a * phi)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _log1mexp(x):
+    """ln(1 - e^x) for x < 0, accurate at both ends (Maechler 2012)."""
+    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)), jnp.log1p(-jnp.exp(x)))
+
+
+def _tail_log_ratio(log_c):
+    r"""ln r* of the fixed point r* = 2c/(1 + sqrt(1 - 4c^2)) of r = c/(1 - c r), for c < 1/2."""
+    c = jnp.exp(log_c)
+    safe = jnp.minimum(c, 0.5)
+    return log_c + jnp.log(2.0) - jnp.log1p(jnp.sqrt(jnp.maximum(1.0 - 4.0 * safe * safe, 0.0)))
+
+
+def _ratio_recursion(log_c, x_last):
+    r"""Backward recursion ln r_k = ln c_k - ln(1 - c_k r_{k+1}) for k = M..1.
+
+    ``log_c``: shape (M,), ``ln c_k`` for k = 1..M; ``x_last``: shape (B,), ``ln r_{M+1}`` for
+    B closures at once. Returns (x, ok) with x of shape (M, B) and ok (B,) whether every
+    ``1 - c_k r_{k+1}`` was positive. Where it is not, the value is clamped (kept finite) and
+    flagged.
+    """
+    tiny = jnp.finfo(log_c.dtype).eps
+
+    def step(x_next, lc):
+        y = lc + x_next
+        bad = y >= -tiny
+        x = lc - _log1mexp(jnp.minimum(y, -tiny))
+        return x, (x, bad)
+
+    _, (x, bad) = jax.lax.scan(step, x_last, log_c, reverse=True)
+    return x, ~jnp.any(bad, axis=0)
+
+
+def _log_v_from_ratios(x, log_v0):
+    """ln v_n for n = 0..M from ln r_1..ln r_M (shape (M, ...))."""
+    zero = jnp.zeros_like(x[:1])
+    return log_v0 + jnp.concatenate([zero, jnp.cumsum(x, axis=0)], axis=0)
+
+
+def _softplus(x):
+    return jnp.logaddexp(x, 0.0)
+
+
+# ----------------------------------------------------------------------------- coupled closure
+
+
+def _coupled_residual(x, lam, lam_star):
+    r"""Residuals F_n, n = 0..M-1, of J_{n,n+1} = 0 written in the log ratios x_k = ln r_k.
+
+    From (vcouette1), :math:`s\phi_k = c_k = r_k/(1 + r_k r_{k+1})`; (flux) with J = 0 gives
+    :math:`\ln\phi_{n+1} - \ln\phi_n = -1/\lambda + \ln(1 + E t_n) - \ln(1 + t_n/E)`, with
+    :math:`E = e^{1/\lambda}` and :math:`t_n = v_{n+2}/v_{n-1}` (:math:`t_0 = r_1 r_2` since
+    :math:`v_{-1} = v_0`). Row n involves x_n, x_{n+1}, x_{n+2}: the Jacobian is tridiagonal.
+    The two layers past the grid are a wall (r = 0).
+    """
+    pad = jnp.full((2,), _PAD_LOG, x.dtype)
+    xe = jnp.concatenate([x, pad])  # x_1 .. x_{M+2}
+    # ln(s phi_k) = x_k - ln(1 + r_k r_{k+1}), k = 1..M
+    log_sphi = xe[:-2] - _softplus(xe[:-2] + xe[1:-1])
+    log_phi = log_sphi + 1.0 / lam_star  # ln s = -1/lam_star
+    log_phi = jnp.concatenate([jnp.zeros((1,), x.dtype), log_phi])  # phi_0 = 1
+    # ln t_n: n = 0 -> x_1 + x_2 ; n >= 1 -> x_n + x_{n+1} + x_{n+2}
+    log_t0 = xe[0] + xe[1]
+    log_tn = xe[:-2] + xe[1:-1] + xe[2:]
+    log_t = jnp.concatenate([log_t0[None], log_tn[:-1]])
+    inv_lam = 1.0 / lam
+    g = -inv_lam + _softplus(inv_lam + log_t) - _softplus(log_t - inv_lam)
+    return (log_phi[1:] - log_phi[:-1]) - g, log_phi
+
+
+def _tridiagonal_of(linear_fn, m, dtype):
+    """Extract the three diagonals of a tridiagonal linear map by three coloured probes."""
+    idx = jnp.arange(m)
+    seeds = jnp.stack([(idx % 3 == k).astype(dtype) for k in range(3)])
+    cols = jax.vmap(linear_fn)(seeds)  # (3, m): cols[k, i] = sum_{j = k mod 3} J_ij
+    d = cols[idx % 3, idx]
+    du = jnp.where(idx < m - 1, cols[(idx + 1) % 3, idx], 0.0)
+    dl = jnp.where(idx > 0, cols[(idx - 1) % 3, idx], 0.0)
+    return dl, d, du
+
+
+def _tridiagonal_solve(linear_fn, b):
+    dl, d, du = _tridiagonal_of(linear_fn, b.shape[0], b.dtype)
+    return jax.lax.linalg.tridiagonal_solve(dl, d, du, b[:, None])[:, 0]
+
+
+def _newton(residual_fn, x0):
+    """Damped Newton with backtracking on ||F||, tridiagonal linear solves; bounded steps."""
+    dtype = x0.dtype
+    tol = 64.0 * jnp.finfo(dtype).eps
+
+    def norm(f):
+        return jnp.max(jnp.abs(f))
+
+    def cond(state):
+        _, fn, k, stalled = state
+        return (fn > tol) & (k < _NEWTON_MAX_STEPS) & ~stalled
+
+    def body(state):
+        x, fn, k, _ = state
+        f, lin = jax.linearize(residual_fn, x)
+        dx = -_tridiagonal_solve(lin, f)
+        dx = jnp.where(jnp.isfinite(dx), dx, 0.0)
+        dx = dx * jnp.minimum(1.0, 4.0 / jnp.maximum(jnp.max(jnp.abs(dx)), 1e-30))
+
+        def ls_cond(c):
+            alpha, fnew, j = c
+            return (~(fnew < fn) | ~jnp.isfinite(fnew)) & (j < 30)
+
+        def ls_body(c):
+            alpha, _, j = c
+            alpha = alpha * 0.5
+            return alpha, norm(residual_fn(x + alpha * dx)), j + 1
+
+        alpha0 = jnp.asarray(1.0, dtype)
+        alpha, fnew, j = jax.lax.while_loop(
+            ls_cond, ls_body, (alpha0, norm(residual_fn(x + dx)), 0)
+        )
+        improved = (fnew < fn) & jnp.isfinite(fnew)
+        x_new = jnp.where(improved, x + alpha * dx, x)
+        return x_new, jnp.where(improved, fnew, fn), k + 1, ~improved
+
+    f0 = norm(residual_fn(x0))
+    x, _, _, _ = jax.lax.while_loop(cond, body, (x0, f0, 0, jnp.asarray(False)))
+    return x
+
+
+def _solve_coupled(x0, lam, lam_star):
+    def f(x):
+        return _coupled_residual(x, lam, lam_star)[0]
+
+    def solve(fn, guess):
+        return _newton(fn, guess)
+
+    def tangent_solve(g, y):
+        return _tridiagonal_solve(g, y)
+
+    return jax.lax.custom_root(f, x0, solve, tangent_solve)
+
+
+# ----------------------------------------------------------------------------- core
+
+
+def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
+    """Profile on layers 1..m (static m), gathered at the integer layers ``n``."""
+    dtype = jnp.result_type(lam, lam_star, log_v0, 0.0)
+    lam, lam_star, log_v0 = (jnp.asarray(p, dtype) for p in (lam, lam_star, log_v0))
+    nf = n.astype(dtype)
+    zero = jnp.zeros((), dtype)
+    phi_exp = jnp.exp(-nf / lam)
+
+    if fidelity == "one_sided":
+        log_v = log_v0 - nf / lam_star - nf * (nf + 1.0) / (2.0 * lam)
+        return CouetteProfile(
+            log_v, phi_exp, jnp.asarray(True), jnp.asarray(0), zero, zero, jnp.asarray(True)
+        )
+
+    k = jnp.arange(1, m + 1, dtype=dtype)
+    log_c = -1.0 / lam_star - k / lam  # ln c_k = ln s - k / lam
+    log_c_next = -1.0 / lam_star - (m + 1.0) / lam
+    if wall:
+        closures = jnp.full((1,), _PAD_LOG, dtype)  # r_N = 0 at the wall (N = m + 1)
+    else:
+        closures = jnp.stack([jnp.asarray(_PAD_LOG, dtype), _tail_log_ratio(log_c_next)])
+    x_sym, ok_sym = _ratio_recursion(log_c, closures)
+    tail_ok = jnp.asarray(True) if wall else (log_c_next < jnp.log(jnp.asarray(0.5, dtype)))
+
+    if fidelity == "symmetric":
+        lv = _log_v_from_ratios(x_sym, log_v0)  # (m + 1, B)
+        lv_mid = 0.5 * (lv[:, 0] + lv[:, -1])
+        half_width = 0.5 * jnp.abs(lv[:, -1] - lv[:, 0])
+        phi = phi_exp
+        exists_core = jnp.all(ok_sym)
+        status_bad = jnp.asarray(1)
+        residual = zero
+    else:  # coupled
+        x0 = jax.lax.stop_gradient(x_sym[:, 0])
+        x = _solve_coupled(x0, lam, lam_star)
+        f, log_phi = _coupled_residual(x, lam, lam_star)
+        residual = jnp.max(jnp.abs(f))
+        tol = 1e3 * jnp.finfo(dtype).eps
+        converged = (residual < tol) & jnp.all(jnp.isfinite(x)) & jnp.all(ok_sym)
+        lv_mid = _log_v_from_ratios(x, log_v0)
+        # truncation bound: symmetric bracket at the converged coupling c_k = s phi_k
+        if wall:
+            half_width = jnp.zeros_like(lv_mid)
+        else:
+            lc = jax.lax.stop_gradient(log_phi[1:] - 1.0 / lam_star)
+            xb, _ = _ratio_recursion(lc, closures)
+            lvb = _log_v_from_ratios(xb, log_v0)
+            half_width = 0.5 * jnp.abs(lvb[:, -1] - lvb[:, 0])
+        phi_grid = jnp.exp(log_phi)
+        safe_n = jnp.clip(n, 0, m)
+        phi = jnp.where(n <= m, phi_grid[safe_n], phi_grid[-1] * jnp.exp(-(nf - m) / lam))
+        exists_core = converged
+        status_bad = jnp.asarray(3)
+
+    safe_n = jnp.clip(n, 0, m)
+    behind_wall = n > m if wall else jnp.zeros(n.shape, bool)
+    log_v = jnp.where(behind_wall, -jnp.inf, lv_mid[safe_n])
+    trunc = jnp.max(jnp.where(behind_wall, 0.0, half_width[safe_n]), initial=0.0)
+    trunc_tol = jnp.sqrt(jnp.finfo(dtype).eps)
+    localized = tail_ok & (trunc < trunc_tol) & jnp.all(jnp.isfinite(lv_mid))
+    status = jnp.where(~exists_core, status_bad, jnp.where(~localized, 2, 0))
+    exists = status == 0
+    if fidelity == "coupled":
+        status = jnp.where(~jnp.all(ok_sym) & ~converged, 1, status)
+    monotone = jnp.all(jnp.diff(lv_mid) < 0)
+    return CouetteProfile(log_v, phi, exists, status, trunc, residual, jnp.asarray(monotone))
+
+
+_core_jit = jax.jit(_core, static_argnames=("fidelity", "m", "wall"))
+
+
+def _is_concrete(*xs):
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def profile(
+    n,
+    *,
+    lam,
+    lam_star,
+    log_v0=0.0,
+    fidelity: str = "one_sided",
+    wall_at: int | None = None,
+    n_layers: int | None = None,
+    tail: int = _DEFAULT_TAIL,
+) -> CouetteProfile:
+    r"""Velocity and free-volume profile of a Couette shear cell (physics.md §1).
+
+    Args:
+        n: integer layer indices (``0`` = layer on the moving wall), any shape.
+        lam: free-volume penetration depth :math:`\lambda = 1/\ln(\sigma_-/\sigma_+)` (phisol),
+            in layers.
+        lam_star: :math:`\lambda_* = 1/\ln(d/(\delta_*\phi_0\sigma))` (velsol), in layers.
+        log_v0: :math:`\ln v_0`, the wall velocity.
+        fidelity: ``"one_sided"`` (velsol), ``"symmetric"`` (vcouette1) or ``"coupled"``
+            ((vcouette1) with the full (flux)); see the module docstring.
+        wall_at: layer index of a stationary wall (``v = 0`` there and behind it; with
+            ``coupled`` also :math:`v_{N+1} = 0`); ``None``: semi-infinite solid.
+        n_layers: static number of layers ``0..n_layers-1`` computed. Defaults to
+            ``max(n) + 1``; required when ``n`` is traced (under ``jit``/``vmap`` over ``n``).
+        tail: extra layers below the deepest one computed for a semi-infinite solid; the
+            resulting error is bounded by ``truncation_error``.
+
+    Returns:
+        :class:`CouetteProfile` with arrays shaped like ``n``.
+
+    Raises:
+        ParameterError: unknown fidelity, negative layers, non-positive ``lam``/``lam_star``.
+        NoSolutionError: (eager calls only) the model has no positive decaying solution for
+            these parameters. Under ``jit``/``vmap`` the result's ``exists``/``status`` say so.
+    """
+    if fidelity not in FIDELITIES:
+        raise ParameterError(f"unknown fidelity {fidelity!r}; choose one of {FIDELITIES}")
+    n_np = None if isinstance(n, jax.core.Tracer) else np.asarray(n)
+    if n_np is not None:
+        if not np.issubdtype(n_np.dtype, np.integer):
+            if np.any(n_np != np.round(n_np)):
+                raise ParameterError("layer indices n must be integers")
+            n_np = n_np.astype(np.int64)
+        if n_layers is None:
+            n_layers = int(np.max(n_np, initial=0)) + 1
+        if n_np.size and n_np.min() < 0:
+            raise ParameterError("layer indices n must be >= 0 (n = 0 is the moving wall layer)")
+        if n_np.size and n_np.max() >= n_layers:
+            raise ParameterError(f"layer index {int(n_np.max())} >= n_layers = {n_layers}")
+        n = jnp.asarray(n_np, dtype=jnp.int32)
+    else:
+        if n_layers is None:
+            raise ParameterError("n is traced: pass the static n_layers (number of layers computed)")
+        if not jnp.issubdtype(n.dtype, jnp.integer):
+            n = n.astype(jnp.int32)
+    n_layers = int(n_layers)
+    if wall_at is not None:
+        wall_at = int(wall_at)
+        if wall_at < 2:
+            raise ParameterError(f"wall_at = {wall_at}: the stationary wall must be at layer >= 2")
+        m = wall_at - 1
+    else:
+        if tail < 1:
+            raise ParameterError(f"tail = {tail} must be >= 1")
+        m = max(n_layers - 1, 1) + int(tail)
+    if _is_concrete(lam, lam_star):
+        for name, val in (("lam", lam), ("lam_star", lam_star)):
+            if np.any(~(np.asarray(val) > 0)):
+                raise ParameterError(f"{name} = {val} must be positive and finite")
+    out = _core_jit(n, lam, lam_star, log_v0, fidelity=fidelity, m=m, wall=wall_at is not None)
+    if _is_concrete(out.status, lam, lam_star, log_v0):
+        status = np.asarray(out.status)
+        if np.any(status != 0):
+            code = int(status[status != 0].flat[0])
+            raise NoSolutionError(
+                f"Couette {fidelity} model, lam = {np.asarray(lam)}, lam_star = "
+                f"{np.asarray(lam_star)}, s = exp(-1/lam_star) = "
+                f"{np.exp(-1.0 / np.asarray(lam_star, float))}: {STATUS[code]}"
+            )
+    return out

@@ -6,6 +6,7 @@ Importing granjax enables float64 in JAX (see ``granjax._config``).
 
 from . import _config  # noqa: F401  (enables x64 first)
 from ._errors import DataError, FitError, GranjaxError, NoSolutionError, ParameterError
+from . import couette, incline  # noqa: E402  (one module per physical scene)
 
 __version__ = "0.1.0"
 
@@ -15,5 +16,7 @@ __all__ = [
     "GranjaxError",
     "NoSolutionError",
     "ParameterError",
+    "couette",
+    "incline",
     "__version__",
 ]

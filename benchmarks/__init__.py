@@ -1,0 +1,1 @@
+"""granjax benchmarks: `python -m benchmarks.run [--quick]` writes benchmarks/RESULTS.md."""

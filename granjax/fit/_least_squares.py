@@ -1,0 +1,403 @@
+"""The fit engine's one jitted core: bounded least squares with covariance, pure jnp.
+
+``least_squares`` checks its inputs in Python (where they are concrete), then calls ``_core``, an
+``equinox.filter_jit`` function: its non-array inputs (residual function, parameter layout,
+solver options, non-array ``args``) are static, its arrays (start values, ``args``, an optional
+mask) traced. ``_core`` has bounded steps (a ``lax.while_loop`` with ``max_steps``), so ``jax.vmap`` of it over ``args`` or start values is one
+compile; under ``vmap`` members that have converged are frozen by the batched loop's select.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+
+from .._errors import FitError, ParameterError
+from ._losses import check_loss, robust_residuals
+from ._params import (
+    Layout,
+    Param,
+    as_dict,
+    as_params,
+    distance_to_bounds,
+    scales,
+    start_values,
+    to_internal,
+    to_user,
+)
+from ._result import (
+    AT_BOUND,
+    FIXED,
+    ILL_CONDITIONED,
+    NO_DOF,
+    NOT_CONVERGED,
+    SINGULAR,
+    STATUS_CONVERGED,
+    STATUS_FAILED,
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+    FitResult,
+)
+
+__all__ = ["least_squares"]
+
+METHODS = ("lm", "adam", "lbfgs")
+_DEFAULT_MAX_STEPS = {"lm": 1000, "lbfgs": 2000, "adam": 20000}
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """Static solver options (hashable: part of the jit cache key)."""
+
+    method: str = "lm"
+    loss: str = "linear"
+    f_scale: float = 1.0
+    absolute_sigma: bool = True
+    max_steps: int = 1000
+    rtol: float | None = None
+    atol: float | None = None
+    learning_rate: float = 1e-2
+
+    def tolerances(self, dtype) -> tuple[float, float]:
+        """``(rtol, atol)``; defaults follow the working precision."""
+        eps = float(jnp.finfo(dtype).eps)
+        rtol = self.rtol if self.rtol is not None else max(1e-10, 2 * eps**0.75)
+        atol = self.atol if self.atol is not None else max(1e-12, 2 * eps**0.9)
+        return rtol, atol
+
+
+def make_options(*, method, loss, f_scale, absolute_sigma, max_steps, rtol, atol,
+                 learning_rate) -> Options:
+    if method not in METHODS:
+        raise ParameterError(f"method must be one of {METHODS}, got {method!r}")
+    check_loss(loss, f_scale)
+    max_steps = _DEFAULT_MAX_STEPS[method] if max_steps is None else int(max_steps)
+    if max_steps < 1:
+        raise ParameterError(f"max_steps must be >= 1, got {max_steps}")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if tol is not None and not float(tol) >= 0:
+            raise ParameterError(f"{name} must be >= 0, got {tol}")
+    return Options(method, loss, float(f_scale), bool(absolute_sigma), max_steps,
+                   None if rtol is None else float(rtol), None if atol is None else float(atol),
+                   float(learning_rate))
+
+
+def working_dtype(params: dict[str, Param], args):
+    """float64 (under x64) unless the data or start values are in a narrower float type."""
+    leaves = [p.value for p in params.values()] + jax.tree_util.tree_leaves(args)
+    floats = [x for x in leaves if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.result_type(float, *floats)
+
+
+# --------------------------------------------------------------------------------------------
+# Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status).
+
+
+def _lm_run(fn, jac_fn, u0, identity, opts, rtol, atol):
+    """One Levenberg-Marquardt run with Nielsen's damping update.
+
+    The step solves ``min |J h + r|^2 + lam |D h|^2`` by least squares on the augmented system;
+    ``D`` is the running maximum of the column norms of ``J`` (MINPACK's scale-invariant choice)
+    or, where ``identity``, a constant (damping in the internal coordinates, scaled by the start
+    values). Converged when the scaled gradient (cosine between ``r`` and each column of ``J``)
+    is below ``atol``, when an accepted step changes ``D u`` by less than ``rtol`` relative with
+    a relative decrease of the cost below ``rtol**2``, or when a rejected step finds that not even
+    the undamped Gauss-Newton step predicts a decrease beyond rounding.
+    """
+    p = u0.shape[0]
+    eps = jnp.finfo(u0.dtype).eps
+
+    def cost(r):
+        return 0.5 * jnp.sum(jnp.square(r))
+
+    def gradient_small(r, jac):
+        norms = jnp.linalg.norm(jac, axis=0)
+        denom = jnp.maximum(norms * jnp.linalg.norm(r), jnp.finfo(r.dtype).tiny)
+        return jnp.max(jnp.where(norms > 0, jnp.abs(jac.T @ r) / denom, 0.0)) <= atol
+
+    def body(c):
+        u, r, jac, d, lam, nu, step, _ = c
+        d = jnp.where(identity, d, jnp.maximum(d, jnp.linalg.norm(jac, axis=0)))
+        aug = jnp.concatenate([jac, jnp.diag(jnp.sqrt(lam) * d)], axis=0)
+        h = jnp.linalg.lstsq(aug, -jnp.concatenate([r, jnp.zeros(p, r.dtype)]))[0]
+        u_new = u + h
+        r_new = fn(u_new)
+        f, f_new = cost(r), cost(r_new)
+        jh = jac @ h
+        predicted = -(r @ jh) - 0.5 * (jh @ jh)  # no cancellation against f
+        rho = (f - f_new) / jnp.where(predicted > 0, predicted, 1.0)
+        ok = jnp.isfinite(f_new) & (predicted > 0) & (rho > 1e-4)
+        jac_new = jax.lax.cond(ok, jac_fn, lambda _: jac, u_new)
+        small_step = jnp.linalg.norm(d * h) <= rtol * (jnp.linalg.norm(d * u) + rtol)
+        flat = (f - f_new <= rtol**2 * f) & (predicted <= rtol**2 * f)
+        h_gn = jnp.linalg.lstsq(jac, -r)[0]
+        at_floor = ~ok & (f - cost(r + jac @ h_gn) <= jnp.maximum(rtol**2, 16 * eps) * f)
+        done = (ok & (gradient_small(r_new, jac_new) | (small_step & flat) | (f_new == 0))) | at_floor
+        lam = jnp.where(ok, lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), lam * nu)
+        nu = jnp.where(ok, 2.0, 2 * nu)
+        stuck = ~ok & (lam > 1e16) & ~at_floor
+        # Stuck at rounding level with a gradient small against the largest column norms seen
+        # (as where a parameter has run into a bound, and dx/du -> 0): converged.
+        g_rel = jnp.abs(jac.T @ r) / jnp.maximum(d * jnp.linalg.norm(r), jnp.finfo(r.dtype).tiny)
+        settled = stuck & (jnp.max(g_rel) <= jnp.sqrt(atol))
+        flag = jnp.where(settled | done, 1, jnp.where(stuck, 2, 0))
+        return (jnp.where(ok, u_new, u), jnp.where(ok, r_new, r), jac_new, d, lam, nu,
+                step + 1, flag)
+
+    def cond(c):
+        return (c[-1] == 0) & (c[-2] < opts.max_steps)
+
+    r0, jac0 = fn(u0), jac_fn(u0)
+    d0 = jnp.linalg.norm(jac0, axis=0)
+    d0 = jnp.where(identity, jnp.max(d0), d0)
+    carry = (u0, r0, jac0, d0, jnp.asarray(1e-3, r0.dtype), jnp.asarray(2.0, r0.dtype),
+             jnp.asarray(0), gradient_small(r0, jac0).astype(int))
+    u, r, jac, *_, steps, flag = jax.lax.while_loop(cond, body, carry)
+    return u, cost(r), steps, flag, jac
+
+
+def _degenerate(u, jac, flag):
+    """Not converged, or stopped where some parameter has no resolvable effect (a plateau)."""
+    sensitivity = jnp.linalg.norm(jac, axis=0) * jnp.maximum(jnp.abs(u), 1.0)
+    eps = jnp.finfo(u.dtype).eps
+    return (flag != 1) | jnp.any(sensitivity <= jnp.sqrt(eps) * jnp.max(sensitivity))
+
+
+def _lm(fn, u0, opts, rtol, atol):
+    """Levenberg-Marquardt; a run that ends degenerate is retried with the other damping.
+
+    The retry is a ``while_loop`` of at most one pass, so under ``vmap`` it costs nothing unless
+    some member needs it; the better of the two runs (converged first, then lower cost) is kept.
+    """
+    jac_fn = jax.jacfwd(fn)
+    first = _lm_run(fn, jac_fn, u0, False, opts, rtol, atol)
+
+    def retry(c):
+        best, _ = c
+        again = _lm_run(fn, jac_fn, u0, True, opts, rtol, atol)
+        better = ((again[3] == 1) & (best[3] != 1)) | (
+            ((again[3] == 1) | (best[3] != 1)) & (again[1] < best[1]))
+        keep = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), again, best)
+        return keep[:2] + (best[2] + again[2],) + keep[3:], jnp.asarray(False)
+
+    (u, _, steps, flag, _), _ = jax.lax.while_loop(
+        lambda c: c[1], retry, (first, _degenerate(first[0], first[4], first[3])))
+    status = jnp.where(flag == 1, STATUS_CONVERGED,
+                       jnp.where(flag == 2, STATUS_FAILED, STATUS_MAX_STEPS))
+    return u, steps, status
+
+
+def _gradient(fn, u0, opts, rtol, atol):
+    """optax Adam or L-BFGS (zoom line search) on ``0.5 * sum(fn(u)**2)``.
+
+    Converged when ``max|grad| <= rtol * max(cost, 1) + atol``.
+    """
+
+    def cost(u):
+        return 0.5 * jnp.sum(jnp.square(fn(u)))
+
+    if opts.method == "adam":
+        opt = optax.adam(opts.learning_rate)
+        value_and_grad = lambda u, state: jax.value_and_grad(cost)(u)  # noqa: E731
+    else:
+        opt = optax.lbfgs()
+        value_and_grad = optax.value_and_grad_from_state(cost)
+
+    def small(value, grad):
+        return jnp.max(jnp.abs(grad)) <= rtol * jnp.maximum(value, 1.0) + atol
+
+    def body(carry):
+        u, state, step, _ = carry
+        value, grad = value_and_grad(u, state=state)
+        updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=cost)
+        u_new = optax.apply_updates(u, updates)
+        done = small(value, grad) | ~jnp.all(jnp.isfinite(u_new))
+        return jnp.where(done, u, u_new), state, step + 1, done
+
+    def cond(carry):
+        return (~carry[3]) & (carry[2] < opts.max_steps)
+
+    carry = (u0, opt.init(u0), jnp.asarray(0), jnp.asarray(False))
+    u, _, steps, done = jax.lax.while_loop(cond, body, carry)
+    return u, steps, jnp.where(done, STATUS_CONVERGED, STATUS_MAX_STEPS)
+
+
+# --------------------------------------------------------------------------------------------
+# Covariance with the reasons an error bar is missing or unreliable.
+
+
+def _covariance(jac, dist, converged, chi2, dof, opts):
+    """Covariance of the varying parameters from the Jacobian in user coordinates.
+
+    Columns are scaled to unit norm (scale-invariant conditioning). A parameter at (or within a
+    hundredth of its error bar of) a bound is held there: its row and column are NaN and the
+    others are conditional on it. Returns ``(cov, flags, cond)`` with ``flags`` a bitmask per
+    varying parameter and ``cond`` the condition number of the scaled ``J^T J``.
+    """
+    n, p = jac.shape
+    dtype = jac.dtype
+    eps = jnp.finfo(dtype).eps
+    norms = jnp.linalg.norm(jac, axis=0)
+    safe = jnp.where(norms > 0, norms, 1.0)
+
+    def scaled_cov(keep):
+        js = jnp.where(keep, jac / safe, 0.0)
+        aug = jnp.concatenate([js, jnp.diag((~keep).astype(dtype))], axis=0)
+        _, sv, vt = jnp.linalg.svd(aug, full_matrices=False)
+        rank_ok = sv[-1] > sv[0] * eps * max(n, p)
+        inv = jnp.where(sv > 0, 1.0 / jnp.where(sv > 0, sv, 1.0) ** 2, 0.0)
+        cov = (vt.T * inv) @ vt / jnp.outer(safe, safe)
+        return cov, rank_ok & jnp.all(norms > 0), (sv[0] / sv[-1]) ** 2
+
+    scale = 1.0
+    if not opts.absolute_sigma:
+        scale = jnp.where(dof > 0, chi2 / jnp.maximum(dof, 1), jnp.nan)
+    cov_all, _, _ = scaled_cov(jnp.ones(p, bool))
+    sigma_all = jnp.sqrt(jnp.abs(jnp.diag(cov_all) * scale))
+    at_bound = dist <= 1e-2 * jnp.nan_to_num(sigma_all, nan=0.0, posinf=0.0)
+    cov, full_rank, cond = scaled_cov(~at_bound)
+    cov = cov * scale
+    held = at_bound[:, None] | at_bound[None, :]
+    cov = jnp.where(held | ~full_rank, jnp.nan, cov)
+    ill = cond > 1e-3 / eps
+    flags = (
+        jnp.where(at_bound, AT_BOUND, 0)
+        | jnp.where(full_rank, 0, SINGULAR)
+        | jnp.where(ill & full_rank, ILL_CONDITIONED, 0)
+        | jnp.where(converged, 0, NOT_CONVERGED)
+        | jnp.where((dof <= 0) & (not opts.absolute_sigma), NO_DOF, 0)
+    )
+    return cov, flags, cond
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
+    dtype = x0_all.dtype
+    rtol, atol = opts.tolerances(dtype)
+    free = jnp.asarray(layout.free)
+    scale = scales(layout, x0_all)
+
+    def values_of(x_free):
+        return as_dict(layout.names, x0_all.at[free].set(x_free))
+
+    def raw(x_free):
+        r = jnp.asarray(residuals(values_of(x_free), *args))
+        if r.ndim != 1:
+            raise FitError(f"residuals must return a 1-D array, got shape {r.shape}")
+        r = r.astype(dtype)
+        return r if mask is None else jnp.where(mask, r, 0.0)
+
+    def effective(x_free):
+        return robust_residuals(raw(x_free), opts.loss, opts.f_scale)
+
+    def fn(u):
+        return effective(to_user(layout, u, scale))
+
+    u0 = to_internal(layout, x0_all, scale)
+    minimise = _lm if opts.method == "lm" else _gradient
+    u, n_steps, status = minimise(fn, u0, opts, rtol, atol)
+    x_free = to_user(layout, u, scale)
+    resid = raw(x_free)
+    chi2 = jnp.sum(jnp.square(resid))
+    status = jnp.where(jnp.isfinite(chi2) & jnp.all(jnp.isfinite(x_free)), status,
+                       STATUS_NONFINITE)
+    converged = status == STATUS_CONVERGED
+    n_data = resid.shape[0] if mask is None else jnp.sum(mask)
+    n_data = jnp.asarray(n_data)
+    dof = n_data - len(layout.free)
+    jac = jax.jacfwd(effective)(x_free)
+    cov, flags, cond = _covariance(jac, distance_to_bounds(layout, x_free), converged, chi2, dof,
+                                   opts)
+    x_all = x0_all.at[free].set(x_free)
+    stderr_free = jnp.sqrt(jnp.diag(cov))
+    stderr_all = jnp.full(x_all.shape, jnp.nan, dtype).at[free].set(stderr_free)
+    codes = jnp.full(x_all.shape, FIXED).at[free].set(flags)
+    return FitResult(
+        values=as_dict(layout.names, x_all),
+        stderr=as_dict(layout.names, stderr_all),
+        covariance=cov,
+        chi2=chi2,
+        dof=dof,
+        ndata=n_data,
+        converged=converged,
+        n_steps=jnp.asarray(n_steps),
+        residual=resid,
+        cond=cond,
+        status=status,
+        reason_codes=codes,
+        param_names=layout.free_names,
+        names=layout.names,
+        bounds=layout.bounds,
+        method=opts.method,
+        loss=opts.loss,
+        absolute_sigma=opts.absolute_sigma,
+    )
+
+
+def prepare(params, args, *, hold=(), **options):
+    """Checked parameters, layout, options and start values (shared by all entry points)."""
+    params = as_params(params)
+    args = tuple(args) if isinstance(args, (tuple, list)) else (args,)
+    for name in hold:
+        if name not in params:
+            raise ParameterError(f"unknown parameter {name!r}; have {list(params)}")
+    layout = Layout.of(params, hold=tuple(hold))
+    if not layout.free:
+        raise FitError("no varying parameters: every Param has vary=False")
+    opts = make_options(**options)
+    x0 = start_values(params, working_dtype(params, args))
+    return params, args, layout, opts, x0
+
+
+_DEFAULTS = dict(method="lm", loss="linear", f_scale=1.0, absolute_sigma=True, max_steps=None,
+                 rtol=None, atol=None, learning_rate=1e-2)
+
+
+def fit_options(options: dict) -> dict:
+    """``least_squares``' keyword options with defaults filled in (unknown names rejected)."""
+    unknown = set(options) - set(_DEFAULTS)
+    if unknown:
+        raise ParameterError(f"unknown fit options {sorted(unknown)}; have {sorted(_DEFAULTS)}")
+    return {**_DEFAULTS, **options}
+
+
+def least_squares(
+    residuals,
+    params,
+    *,
+    args=(),
+    method: str = "lm",
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    absolute_sigma: bool = True,
+    max_steps: int | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    learning_rate: float = 1e-2,
+) -> FitResult:
+    """Fit ``params`` so that ``residuals(values, *args)`` is least squares.
+
+    ``residuals(values: dict[str, Array], *args) -> Array`` returns a 1-D array of residuals
+    already divided by their measurement errors; ``params`` is a dict name -> ``Param`` (or a
+    number, a free unbounded parameter).
+
+    ``method``: ``"lm"`` (Levenberg-Marquardt, exact Jacobians by forward-mode autodiff),
+    ``"adam"`` or ``"lbfgs"`` (optax). ``loss``: ``"linear"``, ``"soft_l1"``, ``"huber"`` or
+    ``"cauchy"`` with scale ``f_scale`` (scipy's conventions). ``absolute_sigma=False`` scales the
+    covariance by the reduced chi-square (curve_fit's convention). ``max_steps`` bounds the
+    solver's steps (default 1000 for lm, 2000 lbfgs, 20000 adam); ``rtol``/``atol`` its
+    tolerances (defaults follow the working precision). Works under ``jax.jit`` and ``jax.vmap``
+    over ``args``.
+    """
+    _, args, layout, opts, x0 = prepare(
+        params, args, **fit_options(dict(
+            method=method, loss=loss, f_scale=f_scale, absolute_sigma=absolute_sigma,
+            max_steps=max_steps, rtol=rtol, atol=atol, learning_rate=learning_rate)))
+    return _core(residuals, layout, opts, x0, args, None)

@@ -1,0 +1,174 @@
+"""Fit parameters and the smooth transforms that map bounded parameters to free internal ones.
+
+A varying parameter ``x`` is solved for through an internal, unbounded coordinate ``u``
+(MINUIT/lmfit transforms, scaled so that ``u`` is of order one at the start):
+
+- no bounds:  ``x = s * u``
+- min only:   ``x = min + s * (sqrt(u**2 + 1) - 1)``
+- max only:   ``x = max - s * (sqrt(u**2 + 1) - 1)``
+- both:       ``x = min + (max - min) * (sin(u) + 1) / 2``
+
+The covariance is computed from the Jacobian with respect to ``x`` itself at the optimum, which is
+the delta method through the transform (``J_u = J_x dx/du``) without its loss of precision where
+``dx/du`` is small.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import ParameterError
+
+__all__ = ["Param"]
+
+_FREE, _LOWER, _UPPER, _BOTH = "free", "lower", "upper", "both"
+
+
+def _concrete_float(value) -> float | None:
+    """``float(value)`` where the value is concrete, ``None`` under a JAX trace."""
+    try:
+        return float(value)
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError, TypeError):
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """A fit parameter: start (or fixed) value, optional bounds, and whether it varies."""
+
+    value: Any
+    min: float | None = dataclasses.field(default=None, kw_only=True)
+    max: float | None = dataclasses.field(default=None, kw_only=True)
+    vary: bool = dataclasses.field(default=True, kw_only=True)
+
+    def replace(self, **changes) -> Param:
+        return dataclasses.replace(self, **changes)
+
+    def _check(self, name: str) -> None:
+        lo = -math.inf if self.min is None else float(self.min)
+        hi = math.inf if self.max is None else float(self.max)
+        if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+            raise ParameterError(f"parameter {name!r}: need min < max, got min={lo}, max={hi}")
+        value = _concrete_float(self.value)
+        if value is None:
+            return
+        if not math.isfinite(value):
+            raise ParameterError(f"parameter {name!r}: value must be finite, got {value}")
+        if self.vary and not lo <= value <= hi:
+            raise ParameterError(
+                f"parameter {name!r}: start value {value} outside its bounds [{lo}, {hi}]"
+            )
+
+
+def as_params(params) -> dict[str, Param]:
+    """Accept ``{name: Param | number}``; check every parameter (where values are concrete)."""
+    if not isinstance(params, dict) or not params:
+        raise ParameterError("params must be a non-empty dict name -> Param")
+    out = {}
+    for name, p in params.items():
+        if not isinstance(name, str):
+            raise ParameterError(f"parameter names must be strings, got {name!r}")
+        p = p if isinstance(p, Param) else Param(p)
+        p._check(name)
+        out[name] = p
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Static description of a parameter set: names, which vary, and each one's transform."""
+
+    names: tuple[str, ...]
+    free: tuple[int, ...]  # indices (into names) of the varying parameters
+    kinds: tuple[str, ...]  # transform of each varying parameter
+    lower: tuple[float, ...]  # bounds of each varying parameter (+-inf where absent)
+    upper: tuple[float, ...]
+    bounds: tuple[tuple[float | None, float | None], ...]  # (min, max) of every parameter
+
+    @property
+    def free_names(self) -> tuple[str, ...]:
+        return tuple(self.names[i] for i in self.free)
+
+    @classmethod
+    def of(cls, params: dict[str, Param], hold: tuple[str, ...] = ()) -> Layout:
+        names = tuple(params)
+        free = tuple(i for i, n in enumerate(names) if params[n].vary and n not in hold)
+        lower = tuple(-math.inf if params[names[i]].min is None else float(params[names[i]].min)
+                      for i in free)
+        upper = tuple(math.inf if params[names[i]].max is None else float(params[names[i]].max)
+                      for i in free)
+        kinds = tuple(
+            {(False, False): _FREE, (True, False): _LOWER, (False, True): _UPPER,
+             (True, True): _BOTH}[(math.isfinite(lo), math.isfinite(hi))]
+            for lo, hi in zip(lower, upper)
+        )
+        return cls(names, free, kinds, lower, upper,
+                   tuple((params[n].min, params[n].max) for n in names))
+
+
+def start_values(params: dict[str, Param], dtype) -> jax.Array:
+    """All parameter values (start or fixed) as one array."""
+    return jnp.stack([jnp.asarray(p.value, dtype) for p in params.values()])
+
+
+def scales(layout: Layout, x0: jax.Array) -> jax.Array:
+    """Per-varying-parameter scale ``s`` of the transforms (order of the start value)."""
+    out = []
+    for k, i in enumerate(layout.free):
+        lo, hi = layout.lower[k], layout.upper[k]
+        ref = {_FREE: 0.0, _LOWER: lo, _UPPER: hi, _BOTH: lo}[layout.kinds[k]]
+        dist = jnp.abs(x0[i] - ref) if layout.kinds[k] != _BOTH else jnp.asarray(hi - lo, x0.dtype)
+        fallback = max(abs(ref), 1.0) if math.isfinite(ref) else 1.0
+        out.append(jnp.where(dist > 0, dist, fallback))
+    return jnp.stack(out).astype(x0.dtype)
+
+
+# A start exactly at a bound is a stationary point of the transform: step off it slightly.
+_NUDGE = 1e-3
+
+
+def to_internal(layout: Layout, x0: jax.Array, scale: jax.Array) -> jax.Array:
+    u = []
+    for k, i in enumerate(layout.free):
+        kind, x, s = layout.kinds[k], x0[i], scale[k]
+        if kind == _FREE:
+            u.append(x / s)
+        elif kind == _BOTH:
+            z = jnp.clip(2 * (x - layout.lower[k]) / s - 1, -1.0, 1.0)
+            u.append(jnp.clip(jnp.arcsin(z), -jnp.pi / 2 + _NUDGE, jnp.pi / 2 - _NUDGE))
+        else:
+            dist = (x - layout.lower[k]) if kind == _LOWER else (layout.upper[k] - x)
+            u.append(jnp.maximum(jnp.sqrt(jnp.square(dist / s + 1) - 1), _NUDGE))
+    return jnp.stack(u)
+
+
+def to_user(layout: Layout, u: jax.Array, scale: jax.Array) -> jax.Array:
+    """The varying parameters' values from the internal coordinates."""
+    x = []
+    for k in range(len(layout.free)):
+        kind, uk, s = layout.kinds[k], u[k], scale[k]
+        if kind == _FREE:
+            x.append(s * uk)
+        elif kind == _BOTH:
+            x.append(layout.lower[k] + s * (jnp.sin(uk) + 1) / 2)
+        else:
+            bump = s * (jnp.sqrt(uk * uk + 1) - 1)
+            x.append(layout.lower[k] + bump if kind == _LOWER else layout.upper[k] - bump)
+    return jnp.stack(x)
+
+
+def distance_to_bounds(layout: Layout, x_free: jax.Array) -> jax.Array:
+    """Distance of each varying parameter to its nearest bound (inf where unbounded)."""
+    lo = np.asarray(layout.lower, dtype=float)
+    hi = np.asarray(layout.upper, dtype=float)
+    return jnp.minimum(x_free - jnp.asarray(lo, x_free.dtype), jnp.asarray(hi, x_free.dtype) - x_free)
+
+
+def as_dict(names, x: jax.Array) -> dict[str, jax.Array]:
+    return {n: x[..., i] for i, n in enumerate(names)}

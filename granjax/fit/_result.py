@@ -1,0 +1,239 @@
+"""``FitResult``: the immutable outcome of a fit (a pytree; batched under ``vmap``)."""
+
+from __future__ import annotations
+
+import html
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["FitResult"]
+
+# Solver status codes.
+STATUS_CONVERGED, STATUS_MAX_STEPS, STATUS_NONFINITE, STATUS_FAILED = 0, 1, 2, 3
+_MESSAGES = {
+    STATUS_CONVERGED: "converged",
+    STATUS_MAX_STEPS: "maximum number of steps reached before the tolerances were met",
+    STATUS_NONFINITE: "non-finite residuals or parameters",
+    STATUS_FAILED: "the solver failed (singular or divergent steps)",
+}
+
+# Bit flags: why an error bar is missing or unreliable.
+AT_BOUND, SINGULAR, ILL_CONDITIONED, NOT_CONVERGED, NO_DOF, FIXED = 1, 2, 4, 8, 16, 32
+_REASONS = {
+    AT_BOUND: "at bound",
+    SINGULAR: "singular J^T J",
+    ILL_CONDITIONED: "ill-conditioned J^T J",
+    NOT_CONVERGED: "not converged",
+    NO_DOF: "no degrees of freedom",
+    FIXED: "fixed",
+}
+
+
+def reason_text(code: int) -> str:
+    return "; ".join(text for bit, text in _REASONS.items() if int(code) & bit)
+
+
+def _elementwise(fn, array):
+    """``fn`` on each element of a concrete array: a scalar result, or a nested list."""
+    a = np.asarray(array)
+    return fn(a.item()) if a.ndim == 0 else [_elementwise(fn, x) for x in a]
+
+
+def _plain(x):
+    """JSON-ready: floats (NaN/inf -> None), ints, bools, nested lists."""
+    a = np.asarray(x)
+    if a.dtype == bool:
+        return a.tolist()
+    if np.issubdtype(a.dtype, np.integer):
+        return a.tolist()
+    return _elementwise(lambda v: float(v) if math.isfinite(v) else None, a.astype(float))
+
+
+def _fmt(v) -> str:
+    return "nan" if not np.isfinite(v) else f"{v:.8g}"
+
+
+class FitResult(eqx.Module):
+    """Best-fit values with error bars and fit statistics. Immutable; a pytree.
+
+    ``values``/``stderr`` hold every parameter (fixed ones with stderr NaN); ``covariance`` and
+    ``correlation`` are over the varying parameters in ``param_names`` order. Under ``vmap``
+    every array gains the batch axes in front.
+    """
+
+    values: dict
+    stderr: dict
+    covariance: jax.Array
+    chi2: jax.Array
+    dof: jax.Array
+    ndata: jax.Array
+    converged: jax.Array
+    n_steps: jax.Array
+    residual: jax.Array
+    cond: jax.Array
+    status: jax.Array
+    reason_codes: jax.Array
+    param_names: tuple = eqx.field(static=True)
+    names: tuple = eqx.field(static=True)
+    bounds: tuple = eqx.field(static=True, default=())  # (min, max) per name, None if absent
+    method: str = eqx.field(static=True, default="lm")
+    loss: str = eqx.field(static=True, default="linear")
+    absolute_sigma: bool = eqx.field(static=True, default=True)
+
+    # ---- statistics -------------------------------------------------------------------------
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(jnp.shape(self.chi2))
+
+    @property
+    def nfree(self) -> int:
+        return len(self.param_names)
+
+    @property
+    def redchi(self):
+        return jnp.where(self.dof > 0, self.chi2 / jnp.maximum(self.dof, 1), jnp.nan)
+
+    @property
+    def _log_chi2_per_point(self):
+        return self.ndata * jnp.log(self.chi2 / self.ndata)
+
+    @property
+    def aic(self):
+        """Akaike information criterion, lmfit's convention ``n ln(chi2/n) + 2 k``."""
+        return self._log_chi2_per_point + 2 * self.nfree
+
+    @property
+    def bic(self):
+        """Bayesian information criterion, ``n ln(chi2/n) + ln(n) k``."""
+        return self._log_chi2_per_point + jnp.log(self.ndata) * self.nfree
+
+    @property
+    def correlation(self):
+        sd = jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
+        return self.covariance / (sd[..., :, None] * sd[..., None, :])
+
+    @property
+    def message(self):
+        """Why the fit did (not) converge: a str, or nested lists of str for a batch."""
+        return _elementwise(_MESSAGES.__getitem__, self.status)
+
+    @property
+    def stderr_reason(self) -> dict:
+        """Per parameter, why its error bar is missing or unreliable ("" where it is fine)."""
+        codes = np.asarray(self.reason_codes)
+        return {n: _elementwise(reason_text, codes[..., i]) for i, n in enumerate(self.names)}
+
+    # ---- derived quantities -----------------------------------------------------------------
+    def derive(self, fn):
+        """``(value, stderr)`` of ``fn(values)`` by the delta method (``jax.grad``).
+
+        Parameters held at a bound enter as constants; for a batch both are arrays.
+        """
+        free = self.param_names
+
+        def one(values, cov):
+            def f(x):
+                return fn({**values, **dict(zip(free, x))})
+
+            x = jnp.stack([values[n] for n in free])
+            held = jnp.isnan(jnp.diagonal(cov)) & ~jnp.all(jnp.isnan(cov))
+            cov = jnp.where(held[:, None] | held[None, :], 0.0, cov)
+            value, grad = jax.value_and_grad(f)(x)
+            return value, jnp.sqrt(grad @ cov @ grad)
+
+        for _ in self.batch_shape:
+            one = jax.vmap(one)
+        return one(self.values, self.covariance)
+
+    # ---- presentation -----------------------------------------------------------------------
+    def _single(self, what: str) -> None:
+        if self.batch_shape:
+            raise ValueError(f"{what} of a batched FitResult: index one member first, "
+                             "e.g. jax.tree_util.tree_map(lambda a: a[0], result)")
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict of plain floats, lists and str (NaN -> None); batches give lists."""
+        return {
+            "method": self.method,
+            "loss": self.loss,
+            "absolute_sigma": self.absolute_sigma,
+            "param_names": list(self.param_names),
+            "values": {n: _plain(v) for n, v in self.values.items()},
+            "stderr": {n: _plain(v) for n, v in self.stderr.items()},
+            "stderr_reason": self.stderr_reason,
+            "covariance": _plain(self.covariance),
+            "correlation": _plain(self.correlation),
+            "chi2": _plain(self.chi2),
+            "dof": _plain(self.dof),
+            "ndata": _plain(self.ndata),
+            "redchi": _plain(self.redchi),
+            "aic": _plain(self.aic),
+            "bic": _plain(self.bic),
+            "converged": _plain(self.converged),
+            "message": self.message,
+            "n_steps": _plain(self.n_steps),
+            "condition_number": _plain(self.cond),
+        }
+
+    def _rows(self):
+        reasons = self.stderr_reason
+        for n in self.names:
+            v, s = float(self.values[n]), float(self.stderr[n])
+            rel = f"({100 * abs(s / v):.2f}%)" if np.isfinite(s) and v != 0 else ""
+            yield n, _fmt(v), _fmt(s), rel, reasons[n]
+
+    def _stats(self):
+        return [
+            ("fitting method", f"{self.method} (loss {self.loss})"),
+            ("converged", f"{bool(self.converged)} ({self.message})"),
+            ("steps", str(int(self.n_steps))),
+            ("data points", str(int(self.ndata))),
+            ("variables", str(self.nfree)),
+            ("chi-square", _fmt(float(self.chi2))),
+            ("reduced chi-square", _fmt(float(self.redchi))),
+            ("Akaike info crit", _fmt(float(self.aic))),
+            ("Bayesian info crit", _fmt(float(self.bic))),
+            ("error bars", "absolute sigma" if self.absolute_sigma else "scaled by reduced chi2"),
+        ]
+
+    def _correlations(self, threshold=0.1):
+        corr = np.asarray(self.correlation)
+        pairs = [(abs(corr[i, j]), self.param_names[i], self.param_names[j], corr[i, j])
+                 for i in range(self.nfree) for j in range(i + 1, self.nfree)
+                 if np.isfinite(corr[i, j]) and abs(corr[i, j]) >= threshold]
+        return [(a, b, c) for _, a, b, c in sorted(pairs, reverse=True)]
+
+    def report(self) -> str:
+        """lmfit-like plain-text report."""
+        self._single("report()")
+        lines = ["[[Fit Statistics]]"]
+        lines += [f"    {k + ':':<22}{v}" for k, v in self._stats()]
+        lines.append("[[Variables]]")
+        for n, v, s, rel, why in self._rows():
+            note = f" ({why})" if why else ""
+            lines.append(f"    {n + ':':<14}{v:>16} +/- {s:<14}{rel}{note}")
+        corr = self._correlations()
+        if corr:
+            lines.append("[[Correlations]] (unreported correlations are < 0.100)")
+            lines += [f"    C({a}, {b}){'':<4}= {c:+.4f}" for a, b, c in corr]
+        return "\n".join(lines)
+
+    def _repr_html_(self) -> str:
+        self._single("_repr_html_()")
+        esc = html.escape
+        stats = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in self._stats())
+        rows = "".join(
+            "<tr>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>" for row in self._rows()
+        )
+        head = "".join(f"<th>{h}</th>" for h in ("name", "value", "stderr", "relative", "note"))
+        return (f"<h4>Fit Statistics</h4><table>{stats}</table>"
+                f"<h4>Variables</h4><table><tr>{head}</tr>{rows}</table>")
+
+    def __repr__(self) -> str:
+        if self.batch_shape:
+            return f"FitResult(batch_shape={self.batch_shape}, params={list(self.names)})"
+        return self.report()

@@ -1,0 +1,176 @@
+"""granjax.fit on small problems: scipy agreement, bounds, transformations, results, options."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import optimize
+
+import granjax  # noqa: F401  (x64)
+from granjax import FitError, ParameterError
+from granjax.fit import (
+    FitResult, Param, fit_batch, fit_ragged, least_squares, multistart, profile_ci,
+)
+
+SIGMA = 0.02
+X = np.linspace(0.0, 3.0, 25)
+Y = 2.0 * np.exp(-1.3 * X) + SIGMA * np.random.default_rng(1).normal(size=X.size)
+
+
+def model(x, a, k):
+    return a * np.exp(-k * x)
+
+
+def residuals(v, x, y):
+    return (y - v["a"] * jnp.exp(-v["k"] * x)) / SIGMA
+
+
+PARAMS = {"a": Param(1.0), "k": Param(1.0, min=0.0)}
+
+
+@pytest.fixture(scope="module")
+def fit():
+    return least_squares(residuals, PARAMS, args=(X, Y))
+
+
+@pytest.mark.parametrize("absolute_sigma", [True, False])
+def test_matches_curve_fit(absolute_sigma):
+    result = least_squares(residuals, PARAMS, args=(X, Y), absolute_sigma=absolute_sigma)
+    popt, pcov = optimize.curve_fit(model, X, Y, p0=(1.0, 1.0), sigma=np.full(X.size, SIGMA),
+                                    absolute_sigma=absolute_sigma, xtol=1e-14, ftol=1e-14)
+    assert result.converged
+    np.testing.assert_allclose([result.values["a"], result.values["k"]], popt, rtol=1e-6)
+    np.testing.assert_allclose([result.stderr["a"], result.stderr["k"]], np.sqrt(np.diag(pcov)),
+                               rtol=1e-6)
+    np.testing.assert_allclose(result.covariance, pcov, rtol=1e-6)
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "huber", "cauchy"])
+def test_robust_losses_match_scipy(loss):
+    y = Y.copy()
+    y[5] += 0.5  # an outlier
+    result = least_squares(residuals, PARAMS, args=(X, y), loss=loss, f_scale=2.0)
+    ref = optimize.least_squares(lambda p: (y - model(X, *p)) / SIGMA, (1.0, 1.0), loss=loss,
+                                 f_scale=2.0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    np.testing.assert_allclose([result.values["a"], result.values["k"]], ref.x, rtol=1e-6)
+
+
+def test_parameter_at_bound_has_no_error_bar():
+    params = {"a": Param(1.0, max=1.5), "k": Param(1.0, min=0.0)}
+    result = least_squares(residuals, params, args=(X, Y))
+    assert result.converged
+    assert float(result.values["a"]) == pytest.approx(1.5, abs=1e-6)
+    assert np.isnan(result.stderr["a"]) and result.stderr_reason["a"] == "at bound"
+    assert np.isfinite(result.stderr["k"]) and result.stderr_reason["k"] == ""
+    # the free parameter's error bar is conditional on the bound one
+    ref = least_squares(residuals, {"a": Param(1.5, vary=False), "k": Param(1.0)}, args=(X, Y))
+    np.testing.assert_allclose(result.stderr["k"], ref.stderr["k"], rtol=1e-4)
+    assert result.to_dict()["stderr"]["a"] is None
+    assert "at bound" in result.report()
+
+
+def test_interior_bounds_do_not_change_the_fit(fit):
+    boxed = least_squares(residuals, {"a": Param(1.0, min=0, max=10), "k": Param(1.0, min=0.5)},
+                          args=(X, Y))
+    for n in "ak":
+        np.testing.assert_allclose(boxed.values[n], fit.values[n], rtol=1e-8)
+        np.testing.assert_allclose(boxed.stderr[n], fit.stderr[n], rtol=1e-6)
+
+
+def test_fixed_parameter_drops_out(fit):
+    result = least_squares(residuals, {"a": Param(2.0, vary=False), "k": 1.0}, args=(X, Y))
+    assert result.param_names == ("k",) and result.covariance.shape == (1, 1)
+    assert float(result.values["a"]) == 2.0 and result.stderr_reason["a"] == "fixed"
+    assert result.dof == X.size - 1
+
+
+def test_result_contents(fit):
+    assert isinstance(fit, FitResult) and fit.converged and fit.message == "converged"
+    chi2 = float(np.sum(np.asarray(fit.residual) ** 2))
+    assert float(fit.chi2) == pytest.approx(chi2)
+    assert fit.dof == X.size - 2 and float(fit.redchi) == pytest.approx(chi2 / (X.size - 2))
+    n = X.size
+    assert float(fit.aic) == pytest.approx(n * np.log(chi2 / n) + 4)
+    assert float(fit.bic) == pytest.approx(n * np.log(chi2 / n) + np.log(n) * 2)
+    np.testing.assert_allclose(np.diag(fit.correlation), 1.0)
+    d = fit.to_dict()
+    assert json.loads(json.dumps(d))["values"]["a"] == pytest.approx(float(fit.values["a"]))
+    text = fit.report()
+    assert "[[Variables]]" in text and "C(a, k)" in text and "<table>" in fit._repr_html_()
+    value, err = fit.derive(lambda v: v["a"] * v["k"])
+    g = np.array([fit.values["k"], fit.values["a"]])
+    assert float(err) == pytest.approx(np.sqrt(g @ np.asarray(fit.covariance) @ g))
+    assert len(jax.tree_util.tree_leaves(fit)) > 0  # a pytree
+
+
+def test_jit_vmap_float32(fit):
+    jitted = jax.jit(lambda y: least_squares(residuals, PARAMS, args=(X, y)).values["k"])
+    assert float(jitted(jnp.asarray(Y))) == pytest.approx(float(fit.values["k"]), rel=1e-10)
+    ys = jnp.stack([jnp.asarray(Y), jnp.asarray(Y) * 1.1])
+    batched = jax.vmap(lambda y: least_squares(residuals, PARAMS, args=(X, y)))(ys)
+    assert batched.batch_shape == (2,)
+    assert float(batched.values["k"][0]) == pytest.approx(float(fit.values["k"]), rel=1e-10)
+    res32 = least_squares(residuals, PARAMS, args=(X.astype(np.float32), Y.astype(np.float32)))
+    assert res32.values["k"].dtype == jnp.float32 and res32.converged
+    np.testing.assert_allclose(res32.values["k"], fit.values["k"], rtol=1e-4)
+    np.testing.assert_allclose(res32.stderr["k"], fit.stderr["k"], rtol=1e-3)
+
+
+def test_fit_batch_and_ragged(fit):
+    ys = np.stack([Y, 1.05 * Y, 0.95 * Y])
+    batch = fit_batch(residuals, PARAMS, (np.stack([X] * 3), ys))
+    assert batch.batch_shape == (3,) and bool(np.all(batch.converged))
+    np.testing.assert_allclose(batch.values["a"][1] / batch.values["a"][0], 1.05, rtol=1e-10)
+    assert batch.message == ["converged"] * 3
+    profiles = [(X[:n], Y[:n]) for n in (12, 20, 25)]
+    ragged = fit_ragged(residuals, PARAMS, profiles)
+    assert list(np.asarray(ragged.dof)) == [10, 18, 23]
+    for i, (x, y) in enumerate(profiles):
+        one = least_squares(residuals, PARAMS, args=(x, y))
+        np.testing.assert_allclose(ragged.values["k"][i], one.values["k"], rtol=1e-9)
+        np.testing.assert_allclose(ragged.stderr["k"][i], one.stderr["k"], rtol=1e-7)
+
+
+def test_gradient_methods_agree(fit):
+    for method in ("lbfgs", "adam"):
+        result = least_squares(residuals, PARAMS, args=(X, Y), method=method)
+        assert result.converged, method
+        np.testing.assert_allclose(result.values["k"], fit.values["k"], rtol=1e-5)
+
+
+def test_profile_ci_and_multistart(fit):
+    ci = profile_ci(residuals, fit, ["k"], args=(X, Y))
+    lo, hi = ci.intervals["k"][1]
+    k, s = float(fit.values["k"]), float(fit.stderr["k"])
+    assert lo < k < hi
+    np.testing.assert_allclose([k - lo, hi - k], [s, s], rtol=0.05)  # nearly linear here
+    lo2, hi2 = ci.intervals["k"][2]
+    assert lo2 < lo and hi2 > hi
+    ms = multistart(residuals, PARAMS, {"k": np.array([0.2, 1.0, 3.0, 8.0])}, args=(X, Y))
+    assert ms.n_converged >= 3 and ms.n_at_best >= 3
+    np.testing.assert_allclose(ms.best.values["k"], fit.values["k"], rtol=1e-8)
+
+
+def test_errors_name_the_parameter():
+    with pytest.raises(ParameterError, match="'k'"):
+        least_squares(residuals, {"a": 1.0, "k": Param(-1.0, min=0.0)}, args=(X, Y))
+    with pytest.raises(ParameterError, match="'a'"):
+        least_squares(residuals, {"a": Param(1.0, min=2, max=1), "k": 1.0}, args=(X, Y))
+    with pytest.raises(ParameterError, match="method"):
+        least_squares(residuals, PARAMS, args=(X, Y), method="newton")
+    with pytest.raises(ParameterError, match="loss"):
+        least_squares(residuals, PARAMS, args=(X, Y), loss="l7")
+    with pytest.raises(FitError, match="no varying"):
+        least_squares(residuals, {"a": Param(1.0, vary=False)}, args=(X, Y))
+    with pytest.raises(FitError, match="1-D"):
+        least_squares(lambda v, x: jnp.outer(x, x) * v["a"], {"a": 1.0}, args=(X,))
+    with pytest.raises(ParameterError, match="'k'"):
+        multistart(residuals, PARAMS, {"k": np.array([1.0, -2.0])}, args=(X, Y))
+
+
+def test_not_converged_is_reported():
+    result = least_squares(residuals, PARAMS, args=(X, Y), max_steps=1)
+    assert not result.converged and "maximum number of steps" in result.message
+    assert "not converged" in result.stderr_reason["k"]

@@ -18,6 +18,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(PY) -m granjax.demo
+	$(PY) -m granjax.plot --readme-figures docs/figures
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
@@ -29,4 +30,4 @@ bench-quick: $(STAMP)
 	$(PY) -m benchmarks.run --quick
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info fits/*/out

@@ -1,0 +1,293 @@
+"""granjax.plot: figures hold the data they were given, use the passed axes, survive NaN."""
+
+import json
+
+import matplotlib
+
+matplotlib.use("Agg")  # noqa: E402  (tests never open windows)
+
+import numpy as np
+import pandas as pd
+import pytest
+from matplotlib.figure import Figure
+
+from granjax import incline
+from granjax import plot as gp
+
+
+def _lines_with(ax, label):
+    """Lines labelled ``label``, including the data line of a labelled errorbar container."""
+    found = [ln for ln in ax.get_lines() if ln.get_label() == label]
+    found += [c.lines[0] for c in ax.containers if c.get_label() == label and c.lines[0] is not None]
+    return found
+
+
+def _xy(line):
+    return np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)
+
+
+def test_no_pyplot_state():
+    import matplotlib.pyplot as plt
+
+    before = plt.get_fignums()
+    gp.couette_velocity([0, 1, 2], [1.0, 0.5, 0.2])
+    assert plt.get_fignums() == before
+
+
+def test_couette_velocity_data_model_residuals_and_masking():
+    n = np.arange(8.0)
+    v = np.exp(-n)
+    v[5], v[6] = -1e-4, 0.0  # creep below zero
+    v[3] = np.nan
+    err = 0.1 * np.abs(v) + 1e-4
+    grid = np.linspace(0, 7, 29)
+    fig = gp.couette_velocity(n, v, v_err=err, model={"fit": (grid, np.exp(-grid))})
+    ax_v, ax_r = fig.axes
+    assert ax_v.get_yscale() == "log"
+    assert "velocity" in ax_v.get_ylabel() and "layer n" in ax_r.get_xlabel()
+    # the positive finite data points, exactly (errorbar line carries the label)
+    data = _lines_with(ax_v, "data")
+    x, y = _xy(data[0])
+    keep = np.isfinite(v) & (v > 0)
+    np.testing.assert_array_equal(x, n[keep])
+    np.testing.assert_array_equal(y, v[keep])
+    # non-positive layers marked off-axis and counted in the legend
+    labels = [t.get_text() for t in ax_v.get_legend().get_texts()]
+    assert any("2 layers" in t and "off the log axis" in t for t in labels)
+    off = [ln for ln in ax_v.get_lines() if "off the log axis" in ln.get_label()][0]
+    np.testing.assert_array_equal(off.get_xdata(), [5.0, 6.0])
+    # model curve
+    mx, my = _xy(_lines_with(ax_v, "fit")[0])
+    np.testing.assert_allclose(my, np.exp(-mx))
+    # residuals: (v - model)/err at the finite points; on the grid the model is exact
+    rx = np.concatenate([_xy(ln)[0] for ln in ax_r.get_lines() if len(ln.get_xdata()) > 2])
+    ry = np.concatenate([_xy(ln)[1] for ln in ax_r.get_lines() if len(ln.get_xdata()) > 2])
+    expect = (v - np.exp(-n)) / err
+    for xi, yi in zip(rx, ry):
+        np.testing.assert_allclose(yi, expect[int(xi)], rtol=1e-6, atol=1e-9)
+    assert "σ" in ax_r.get_ylabel()
+
+
+def test_couette_velocity_uses_passed_axes():
+    fig = Figure()
+    a, b = fig.subplots(2, 1)
+    assert gp.couette_velocity([0, 1], [1, 0.1], model=([0, 1], [1, 0.1]), ax=(a, b)) is fig
+    fig2 = Figure()
+    ax = fig2.subplots()
+    assert gp.couette_velocity([0, 1], [1, 0.1], ax=ax) is fig2
+    assert len(fig2.axes) == 1
+
+
+def test_couette_velocity_fitted_mask():
+    n = np.arange(5.0)
+    v = np.exp(-n)
+    fig = gp.couette_velocity(n, v, fitted=n < 3, residuals=False)
+    x, _ = _xy(_lines_with(fig.axes[0], "not fitted")[0])
+    np.testing.assert_array_equal(x, [3.0, 4.0])
+
+
+def test_couette_regime_verdict_and_lines():
+    n = np.arange(10.0)
+    lam, lam_star = 20.0, 0.5
+    v = np.exp(-n / lam_star - n * (n + 1) / (2 * lam))
+    fig = gp.couette_regime(n, v, lam=lam, lam_star=lam_star, log_v0=0.0)
+    a1, a2 = fig.axes
+    assert "exponential regime" in fig._suptitle.get_text()
+    x1, y1 = _xy(_lines_with(a1, "data")[0])
+    x2, _ = _xy(_lines_with(a2, "data")[0])
+    np.testing.assert_allclose(y1, np.log(v))
+    np.testing.assert_allclose(x2, n ** 2)
+    # one-sided model passes through the data exactly
+    mx, my = _xy(_lines_with(a1, "one-sided model")[0])
+    np.testing.assert_allclose(np.interp(n, mx, my), np.log(v), atol=0.05)
+    # Gaussian regime when lam_star ~ lam
+    fig = gp.couette_regime(n, v, lam=2.0, lam_star=4.5)
+    assert "Gaussian regime" in fig._suptitle.get_text()
+
+
+def test_couette_density_labels_and_shared_lambda():
+    n = np.arange(1.0, 10)
+    rho = 0.6 * (1 - 0.2 * np.exp(-n / 2))
+    rho[4] = np.nan
+    fig = gp.couette_density(n, rho, rho_err=np.full(9, 0.01), model=(n, rho), rho_cp=0.6,
+                             lam=2.0, lam_err=0.3)
+    ax = fig.axes[0]
+    texts = " ".join(t.get_text() for t in ax.get_legend().get_texts())
+    assert "λ = 2.00 ± 0.30 layers (shared with v)" in texts
+    x, y = _xy(_lines_with(ax, "data")[0])
+    np.testing.assert_array_equal(x, n[np.isfinite(rho)])
+
+
+PARAMS = {"mu_1": np.tan(np.radians(20.9)), "mu_2": np.tan(np.radians(32.76)), "L": 0.825}
+
+
+def test_incline_collapse_colours_per_angle_and_coordinates():
+    theta = np.radians([22.0, 22.0, 25.0, 25.0, 28.0])
+    h = np.array([2.0, 3.0, 2.0, 4.0, 3.0])
+    hs = np.asarray(incline.h_stop(theta, family="rational", **PARAMS))
+    u = 0.136 * h / hs * np.sqrt(h)
+    u[-1] = 0.0  # stopped run
+    fig = gp.incline_collapse(theta, h, u, family="rational", params={**PARAMS, "beta": 0.136},
+                              beta=0.136)
+    ax = fig.axes[0]
+    labs = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"θ = 22°", "θ = 25°", "θ = 28° (stopped)"} <= set(labs)
+    colours = {lab: str(_lines_with(ax, lab)[0].get_color()) for lab in labs if lab.startswith("θ")}
+    assert len(colours) == 3 and len(set(colours.values())) == 3
+    x, y = _xy(_lines_with(ax, "θ = 25°")[0])
+    np.testing.assert_allclose(x, h[2:4] / hs[2:4])
+    np.testing.assert_allclose(y, 0.136 * h[2:4] / hs[2:4])
+    assert "h_{\\rm stop}" in ax.get_xlabel() and "Froude" in ax.get_ylabel()
+
+
+class _Fit:  # the minimal duck type of a FitResult
+    def __init__(self, values, names, cov):
+        self.values, self.param_names, self.covariance = values, names, np.asarray(cov)
+
+
+def test_h_stop_band_matches_finite_differences():
+    names = ("mu_1", "mu_2", "L")
+    cov = np.diag([1e-6, 4e-6, 1e-3])
+    cov[0, 2] = cov[2, 0] = 2e-5
+    fit = _Fit(dict(PARAMS), names, cov)
+    theta = np.radians([23.0, 26.0, 30.0])
+    hs, sd = gp.h_stop_band(theta, fit, family="rational")
+    eps = 1e-6
+    jac = []
+    for k in names:
+        up = dict(PARAMS, **{k: PARAMS[k] + eps})
+        dn = dict(PARAMS, **{k: PARAMS[k] - eps})
+        jac.append((np.asarray(incline.h_stop(theta, family="rational", **up))
+                    - np.asarray(incline.h_stop(theta, family="rational", **dn))) / (2 * eps))
+    jac = np.array(jac).T
+    np.testing.assert_allclose(sd, np.sqrt(np.einsum("ij,jk,ik->i", jac, cov, jac)), rtol=1e-5)
+    np.testing.assert_allclose(hs, np.asarray(incline.h_stop(theta, family="rational", **PARAMS)))
+    # fixed parameters (not in param_names) contribute nothing
+    fit2 = _Fit(dict(PARAMS), ("L",), [[1e-3]])
+    _, sd2 = gp.h_stop_band(theta, fit2, family="rational")
+    np.testing.assert_allclose(sd2, np.abs(jac[:, 2]) * np.sqrt(1e-3), rtol=1e-5)
+
+
+def test_incline_h_stop_figure_band_and_points():
+    fit = _Fit(dict(PARAMS), ("mu_1", "mu_2", "L"), np.diag([1e-6, 4e-6, 1e-3]))
+    fl = (np.radians([25.0, 28.0]), [3.0, 2.0])
+    st = (np.radians([22.0]), [0.5])
+    fig = gp.incline_h_stop(fit, family="rational", flowing=fl, stopped=st)
+    ax = fig.axes[0]
+    assert len(ax.collections) >= 1  # the band
+    x, y = _xy(_lines_with(ax, "run stopped")[0])
+    np.testing.assert_allclose(x, [22.0])
+    assert "degrees" in ax.get_xlabel() and "(d)" in ax.get_ylabel()
+
+
+def test_incline_profile_bagnold_fit_recovers_prefactor():
+    h = 10.0
+    z = np.linspace(0.25, 11.75, 24)
+    v = 0.3 * (h ** 1.5 - np.clip(h - z, 0, None) ** 1.5)
+    v[z > h] = 0.5  # dilute top, not fitted
+    v[3] = np.nan
+    fig = gp.incline_profile(z, v, h=h, label="run")
+    ax = fig.axes[0]
+    line = [ln for ln in ax.get_lines() if hasattr(ln, "bagnold_K")][0]
+    assert line.bagnold_K == pytest.approx(0.3, rel=1e-12)
+    x, y = _xy(_lines_with(ax, "run")[0])
+    inside = np.isfinite(v) & (z <= h)
+    np.testing.assert_array_equal(y, z[inside])
+    assert "z" in ax.get_ylabel() and "velocity" in ax.get_xlabel()
+
+
+def test_incline_hysteresis_two_branches():
+    start = {"family": "rational", "mu_1": np.tan(np.radians(22.0)), "mu_2": PARAMS["mu_2"],
+             "L": 1.2}
+    fig = gp.incline_hysteresis(stop={"family": "rational", **PARAMS}, start=start,
+                                theta_range=np.radians([21.0, 32.0]))
+    ax = fig.axes[0]
+    (s,) = [ln for ln in ax.get_lines() if "h_{\\rm stop}" in ln.get_label()]
+    (b,) = [ln for ln in ax.get_lines() if "h_{\\rm start}" in ln.get_label()]
+    assert np.all(_xy(b)[1] >= _xy(s)[1])
+
+
+def test_correlation_matrix_values_and_nan():
+    corr = np.array([[1.0, -0.8, np.nan], [-0.8, 1.0, np.nan], [np.nan, np.nan, np.nan]])
+    fig = gp.correlation_matrix(corr, names=["a", "b", "c"])
+    ax = fig.axes[0]
+    texts = [t.get_text() for t in ax.texts]
+    assert texts.count("-0.80") == 2 and "n/a" in texts
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["a", "b", "c"]
+    np.testing.assert_array_equal(ax.images[0].get_array().mask, np.isnan(corr))
+
+
+def test_correlation_matrix_from_fit_result():
+    import jax.numpy as jnp
+
+    from granjax.fit import Param, least_squares
+
+    x = np.linspace(0, 1, 20)
+    y = 2.0 + 3.0 * x
+
+    def res(p, x, y):
+        return (y - p["a"] - p["b"] * x) / 0.1
+
+    r = least_squares(res, {"a": Param(1.0), "b": Param(1.0)}, args=(jnp.asarray(x), jnp.asarray(y)))
+    fig = gp.correlation_matrix(r)
+    c = np.asarray(r.correlation)
+    assert f"{c[0, 1]:+.2f}" in [t.get_text() for t in fig.axes[0].texts]
+
+
+def test_profile_likelihood_delta_chi2():
+    g = np.linspace(-2, 2, 9)
+    fig = gp.profile_likelihood({"p": (g, 10 + g ** 2)}, best={"p": 0.0, "chi2": 10.0},
+                                stderr={"p": 1.0})
+    ax = fig.axes[0]
+    x, y = _xy(_lines_with(ax, "profile")[0])
+    np.testing.assert_allclose(y, g ** 2)
+    assert ax.get_ylabel() == "Δχ²"
+
+
+def test_speed_vs_error_zero_error_and_log_axes():
+    df = pd.DataFrame({"name": ["a", "b"], "time_s": [1e-3, 1e-2], "error": [1e-8, 0.0],
+                       "kind": ["fidelity", "optimizer"]})
+    fig = gp.speed_vs_error(df, group="kind")
+    ax = fig.axes[0]
+    assert ax.get_xscale() == ax.get_yscale() == "log"
+    assert any("(error 0)" in ln.get_label() for ln in ax.get_lines())
+
+
+def test_write_scene_plots_couette_frames(tmp_path):
+    n = np.arange(0.0, 8)
+    v = np.exp(-n / 0.8)
+    model = pd.DataFrame({"n": n, "v_one_sided": v, "v_symmetric": v * 1.01, "v_coupled": v * 1.02,
+                          "v_model": v, "phi_model": np.exp(-n / 2), "rho_model": 0.6 * (1 - 0.2 * np.exp(-n / 2))})
+    frames = {"velocity": pd.DataFrame({"n": n, "v": v, "v_err_used": 0.1 * v}),
+              "density": pd.DataFrame({"n": n[1:], "rho": model["rho_model"][1:], "rho_err_used": 0.01}),
+              "model": model}
+    result = {"scene": "couette", "options": {"fidelity": "one_sided"},
+              "parameters": {k: {"value": val, "stderr": 0.1, "vary": True}
+                             for k, val in dict(log_v0=0.0, lam=2.0, lam_star=0.8, rho_cp=0.6, a=0.2).items()},
+              "correlation": {"lam": {"lam": 1.0, "a": 0.5}, "a": {"lam": 0.5, "a": 1.0}}}
+    for name, df in frames.items():  # result.json style: curves are CSV files next to it
+        df.to_csv(tmp_path / f"{name}.csv", index=False)
+    result["curves"] = {name: f"{name}.csv" for name in frames}
+    json.dumps(result)
+    paths = gp.write_scene_plots(result, tmp_path)
+    names = sorted(p.name for p in paths)
+    assert names == ["correlation.png", "couette_density.png", "couette_regime.png",
+                     "couette_velocity.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_write_scene_plots_incline_explicit(tmp_path):
+    theta_deg = np.array([22.0, 25.0, 28.0])
+    h = np.array([3.0, 3.0, 3.0])
+    hs = np.asarray(incline.h_stop(np.radians(theta_deg), family="rational", **PARAMS))
+    u = 0.136 * h / hs * np.sqrt(h)
+    fit = _Fit({**PARAMS, "beta": 0.136}, ("mu_1", "mu_2", "L"), np.diag([1e-6, 4e-6, 1e-3]))
+    paths = gp.write_scene_plots(None, tmp_path, kind="incline", fit=fit,
+                                 frames={"flows": pd.DataFrame({"theta_deg": theta_deg, "h": h, "u": u})})
+    assert sorted(p.name for p in paths) == ["correlation.png", "incline_collapse.png",
+                                             "incline_h_stop.png"]
+
+
+def test_write_scene_plots_rejects_unknown_kind(tmp_path):
+    with pytest.raises(ValueError, match="unknown scene kind"):
+        gp.write_scene_plots({"scene": "pipe"}, tmp_path)

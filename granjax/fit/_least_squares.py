@@ -24,6 +24,7 @@ from ._params import (
     as_dict,
     as_params,
     distance_to_bounds,
+    edges,
     scales,
     start_values,
     to_internal,
@@ -97,14 +98,15 @@ def working_dtype(params: dict[str, Param], args):
 # Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status).
 
 
-def _lm_run(fn, jac_fn, u0, identity, opts, rtol, atol):
+def _lm_run(fn, jac_fn, edge_fn, u0, identity, opts, rtol, atol):
     """One Levenberg-Marquardt run with Nielsen's damping update.
 
     The step solves ``min |J h + r|^2 + lam |D h|^2`` by least squares on the augmented system;
     ``D`` is the running maximum of the column norms of ``J`` (MINPACK's scale-invariant choice)
     or, where ``identity``, a constant (damping in the internal coordinates, scaled by the start
     values). Converged when the scaled gradient (cosine between ``r`` and each column of ``J``)
-    is below ``atol``, when an accepted step changes ``D u`` by less than ``rtol`` relative with
+    is below ``atol`` (parameters that sit on a bound with the cost falling towards it, see
+    ``_params.edges``, excepted: the KKT condition), when an accepted step changes ``D u`` by less than ``rtol`` relative with
     a relative decrease of the cost below ``rtol**2``, or when a rejected step finds that not even
     the undamped Gauss-Newton step predicts a decrease beyond rounding.
     """
@@ -114,10 +116,15 @@ def _lm_run(fn, jac_fn, u0, identity, opts, rtol, atol):
     def cost(r):
         return 0.5 * jnp.sum(jnp.square(r))
 
-    def gradient_small(r, jac):
+    def pinned(u, r, jac):
+        near, ue = edge_fn(u)
+        return near & ((jac.T @ r) * (ue - u) <= 0)
+
+    def gradient_small(u, r, jac):
         norms = jnp.linalg.norm(jac, axis=0)
         denom = jnp.maximum(norms * jnp.linalg.norm(r), jnp.finfo(r.dtype).tiny)
-        return jnp.max(jnp.where(norms > 0, jnp.abs(jac.T @ r) / denom, 0.0)) <= atol
+        active = (norms > 0) & ~pinned(u, r, jac)
+        return jnp.max(jnp.where(active, jnp.abs(jac.T @ r) / denom, 0.0)) <= atol
 
     def body(c):
         u, r, jac, d, lam, nu, step, _ = c
@@ -136,7 +143,7 @@ def _lm_run(fn, jac_fn, u0, identity, opts, rtol, atol):
         flat = (f - f_new <= rtol**2 * f) & (predicted <= rtol**2 * f)
         h_gn = jnp.linalg.lstsq(jac, -r)[0]
         at_floor = ~ok & (f - cost(r + jac @ h_gn) <= jnp.maximum(rtol**2, 16 * eps) * f)
-        done = (ok & (gradient_small(r_new, jac_new) | (small_step & flat) | (f_new == 0))) | at_floor
+        done = (ok & (gradient_small(u_new, r_new, jac_new) | (small_step & flat) | (f_new == 0))) | at_floor
         lam = jnp.where(ok, lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), lam * nu)
         nu = jnp.where(ok, 2.0, 2 * nu)
         stuck = ~ok & (lam > 1e16) & ~at_floor
@@ -155,43 +162,54 @@ def _lm_run(fn, jac_fn, u0, identity, opts, rtol, atol):
     d0 = jnp.linalg.norm(jac0, axis=0)
     d0 = jnp.where(identity, jnp.max(d0), d0)
     carry = (u0, r0, jac0, d0, jnp.asarray(1e-3, r0.dtype), jnp.asarray(2.0, r0.dtype),
-             jnp.asarray(0), gradient_small(r0, jac0).astype(int))
+             jnp.asarray(0), gradient_small(u0, r0, jac0).astype(int))
     u, r, jac, *_, steps, flag = jax.lax.while_loop(cond, body, carry)
+    # snap coordinates that converged onto a bound exactly onto it
+    near, ue = edge_fn(u)
+    snap = near & pinned(u, r, jac) & (flag == 1)
+    u_snap = jnp.where(snap, ue, u)
+    r_snap = fn(u_snap)
+    better = jnp.isfinite(cost(r_snap)) & (cost(r_snap) <= cost(r))
+    u, r = jnp.where(better, u_snap, u), jnp.where(better, r_snap, r)
     return u, cost(r), steps, flag, jac
 
 
-def _degenerate(u, jac, flag):
-    """Not converged, or stopped where some parameter has no resolvable effect (a plateau)."""
+def _degenerate(u, jac, flag, edge_fn):
+    """Not converged, or stopped where some parameter has no resolvable effect (a plateau).
+
+    A parameter snapped onto a bound has no effect by construction and does not count."""
     sensitivity = jnp.linalg.norm(jac, axis=0) * jnp.maximum(jnp.abs(u), 1.0)
     eps = jnp.finfo(u.dtype).eps
-    return (flag != 1) | jnp.any(sensitivity <= jnp.sqrt(eps) * jnp.max(sensitivity))
+    on_bound = edge_fn(u)[0]
+    flat = (sensitivity <= jnp.sqrt(eps) * jnp.max(sensitivity)) & ~on_bound
+    return (flag != 1) | jnp.any(flat)
 
 
-def _lm(fn, u0, opts, rtol, atol):
+def _lm(fn, u0, opts, rtol, atol, edge_fn):
     """Levenberg-Marquardt; a run that ends degenerate is retried with the other damping.
 
     The retry is a ``while_loop`` of at most one pass, so under ``vmap`` it costs nothing unless
     some member needs it; the better of the two runs (converged first, then lower cost) is kept.
     """
     jac_fn = jax.jacfwd(fn)
-    first = _lm_run(fn, jac_fn, u0, False, opts, rtol, atol)
+    first = _lm_run(fn, jac_fn, edge_fn, u0, False, opts, rtol, atol)
 
     def retry(c):
         best, _ = c
-        again = _lm_run(fn, jac_fn, u0, True, opts, rtol, atol)
+        again = _lm_run(fn, jac_fn, edge_fn, u0, True, opts, rtol, atol)
         better = ((again[3] == 1) & (best[3] != 1)) | (
             ((again[3] == 1) | (best[3] != 1)) & (again[1] < best[1]))
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), again, best)
         return keep[:2] + (best[2] + again[2],) + keep[3:], jnp.asarray(False)
 
     (u, _, steps, flag, _), _ = jax.lax.while_loop(
-        lambda c: c[1], retry, (first, _degenerate(first[0], first[4], first[3])))
+        lambda c: c[1], retry, (first, _degenerate(first[0], first[4], first[3], edge_fn)))
     status = jnp.where(flag == 1, STATUS_CONVERGED,
                        jnp.where(flag == 2, STATUS_FAILED, STATUS_MAX_STEPS))
     return u, steps, status
 
 
-def _gradient(fn, u0, opts, rtol, atol):
+def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
     """optax Adam or L-BFGS (zoom line search) on ``0.5 * sum(fn(u)**2)``.
 
     Converged when ``max|grad| <= rtol * max(cost, 1) + atol``.
@@ -302,7 +320,7 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
 
     u0 = to_internal(layout, x0_all, scale)
     minimise = _lm if opts.method == "lm" else _gradient
-    u, n_steps, status = minimise(fn, u0, opts, rtol, atol)
+    u, n_steps, status = minimise(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
     x_free = to_user(layout, u, scale)
     resid = raw(x_free)
     chi2 = jnp.sum(jnp.square(resid))

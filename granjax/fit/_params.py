@@ -163,6 +163,36 @@ def to_user(layout: Layout, u: jax.Array, scale: jax.Array) -> jax.Array:
     return jnp.stack(x)
 
 
+# Internal coordinates this close to a transform's stationary point sit on the bound (the user
+# value is within ~ s * _EDGE**2 / 2 of it).
+_EDGE = 1e-4
+
+
+def edges(layout: Layout, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(near, u_edge)``: which internal coordinates sit at a bound, and the bound's coordinate.
+
+    The bounded transforms reach a bound at a stationary point (``u = 0`` for a one-sided
+    bound, ``u = pi/2 + k pi`` for two), where ``dx/du = 0``: a parameter the data push beyond
+    its bound creeps towards it geometrically. The solver treats a coordinate within ``_EDGE``
+    of that point, with the cost falling towards it, as converged there (the KKT condition) and
+    snaps it onto the bound.
+    """
+    near, target = [], []
+    for k in range(len(layout.free)):
+        kind, uk = layout.kinds[k], u[k]
+        if kind == _FREE:
+            near.append(jnp.asarray(False))
+            target.append(uk)
+            continue
+        if kind == _BOTH:
+            ue = jnp.pi / 2 + jnp.pi * jnp.round((uk - jnp.pi / 2) / jnp.pi)
+        else:
+            ue = jnp.zeros_like(uk)
+        near.append(jnp.abs(uk - ue) < _EDGE)
+        target.append(ue)
+    return jnp.stack(near), jnp.stack(target)
+
+
 def distance_to_bounds(layout: Layout, x_free: jax.Array) -> jax.Array:
     """Distance of each varying parameter to its nearest bound (inf where unbounded)."""
     lo = np.asarray(layout.lower, dtype=float)

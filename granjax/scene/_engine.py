@@ -105,39 +105,7 @@ def run_fit(residuals, specs: dict[str, ParamSpec], args, *, absolute_sigma=True
                             absolute_sigma=absolute_sigma, max_steps=max_steps)
     except ParameterError as exc:
         raise FitError(str(exc)) from None
-    out = _out(res, absolute_sigma)
-    if not out.converged:
-        # A parameter creeping towards a bound makes the bounded transform converge slowly:
-        # hold it at the bound and refit the others (its error bar is then "at bound").
-        held = {}
-        for k, s in specs.items():
-            if not s.vary or s.min is None and s.max is None:
-                continue
-            x = out.values[k]
-            lo = -math.inf if s.min is None else s.min
-            hi = math.inf if s.max is None else s.max
-            width = (hi - lo) if math.isfinite(hi - lo) else max(abs(x), 1.0)
-            for b in (lo, hi):
-                if math.isfinite(b) and abs(x - b) <= 1e-4 * width:
-                    held[k] = b
-        if held and len(held) < sum(s.vary for s in specs.values()):
-            specs2 = {k: (ParamSpec(held[k], s.min, s.max, False, s.unit, s.doc) if k in held else
-                          ParamSpec(float(np.clip(out.values[k], -np.inf if s.min is None else s.min,
-                                                  np.inf if s.max is None else s.max)), s.min, s.max,
-                                    s.vary, s.unit, s.doc)) for k, s in specs.items()}
-            res2 = least_squares(residuals, _params(specs2), args=tuple(args), method="lm", loss=loss,
-                                 absolute_sigma=absolute_sigma, max_steps=max_steps)
-            out2 = _out(res2, absolute_sigma)
-            if out2.converged and out2.chi2 <= out.chi2 * (1 + 1e-6) + 1e-9:
-                for k in held:
-                    out2.stderr_reason[k] = "at bound (held there: the data push it beyond)"
-                    out2.stderr[k] = math.nan
-                out2.held = list(held)
-                # the held parameters are still parameters of the model: count them in AIC/BIC
-                out2.aic += 2 * len(held)
-                out2.bic += math.log(max(out2.ndata, 1)) * len(held)
-                return out2
-    return out
+    return _out(res, absolute_sigma)
 
 
 def run_batch(residuals, specs_list: list[dict[str, ParamSpec]], args_list: list[tuple], *,

@@ -82,8 +82,24 @@ def _save(fig, path, written):
     written.append(Path(path))
 
 
-def _couette(fr, fit, out, written, opts):
+MAX_BATCH_FIGURES = 6
+
+
+def _safe_name(pid) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(pid))[:40]
+
+
+def _couette(fr, fit, out, written, opts, suffix=""):
     vel, den, mod = fr.get("velocity"), fr.get("density"), fr.get("model")
+    multi = [df for df in (vel, den) if df is not None and "profile_id" in df.columns]
+    if multi:  # a batch: one set of figures per profile, for the first few
+        ids = list(dict.fromkeys(pd.concat([df["profile_id"] for df in multi]).astype(str)))
+        for pid in ids[:MAX_BATCH_FIGURES]:
+            sub = {k: (df[df["profile_id"].astype(str) == pid].drop(columns="profile_id")
+                       if "profile_id" in df.columns else df)
+                   for k, df in fr.items() if df is not None}
+            _couette(sub, None, out, written, opts, suffix=f"_{_safe_name(pid)}")
+        return
     values, free, cov = fit_parts(fit) if fit is not None else ({}, [], None)
     sd = {k: float(np.sqrt(cov[i, i])) for i, k in enumerate(free)} if cov is not None and len(free) else {}
     fidelity = _get(opts, "fidelity", default=None)
@@ -104,10 +120,10 @@ def _couette(fr, fit, out, written, opts):
             model = model or None
         fig = couette_velocity(_col(vel, "n"), _col(vel, "v"), v_err=_col(vel, "v_err_used", "v_err"),
                                model=model)
-        _save(fig, out / "couette_velocity.png", written)
+        _save(fig, out / f"couette_velocity{suffix}.png", written)
         fig = couette_regime(_col(vel, "n"), _col(vel, "v"), lam=values.get("lam"),
                              lam_star=values.get("lam_star"), log_v0=values.get("log_v0"))
-        _save(fig, out / "couette_regime.png", written)
+        _save(fig, out / f"couette_regime{suffix}.png", written)
     if den is not None:
         model = None
         if mod is not None and "rho_model" in mod:
@@ -115,7 +131,7 @@ def _couette(fr, fit, out, written, opts):
         fig = couette_density(_col(den, "n"), _col(den, "rho"), rho_err=_col(den, "rho_err_used", "rho_err"),
                               model=model, rho_cp=values.get("rho_cp"), lam=values.get("lam"),
                               lam_err=sd.get("lam"), shared=vel is not None)
-        _save(fig, out / "couette_density.png", written)
+        _save(fig, out / f"couette_density{suffix}.png", written)
 
 
 def _family_of(values, opts, family):
@@ -170,7 +186,9 @@ def write_scene_plots(result, out_dir, *, kind=None, frames=None, fit=None, fami
     """Write the figures of a fitted scene as PNG files in ``out_dir``; return their paths.
 
     Couette: ``couette_velocity.png`` (log profile, fit, residuals), ``couette_regime.png``
-    (exponential/Gaussian diagnostic), ``couette_density.png``. Incline:
+    (exponential/Gaussian diagnostic), ``couette_density.png``; for a multi-profile table the
+    same per profile (``couette_velocity_<profile_id>.png``, ...) for the first
+    ``MAX_BATCH_FIGURES`` profiles. Incline:
     ``incline_collapse.png``, ``incline_h_stop.png`` (with 1-sigma band), ``incline_profile.png``.
     Both: ``correlation.png``. See the module docstring for what ``result`` may be. A figure
     that cannot be drawn is skipped with a warning (the fit results are never lost to a plot).

@@ -71,8 +71,34 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None) 
     sc = load_scene(scene, data, base_dir=base_dir)
     loss, max_steps = _check_options(sc.options)
     if sc.kind == "couette":
+        if any(t.multi for t in sc.tables.values()):
+            return _fit_couette_batch(sc, fidelity, loss, max_steps, progress)
         return _fit_couette(sc, fidelity, loss, max_steps)
     return _fit_incline(sc, loss, max_steps, progress)
+
+
+def _fit_couette_batch(sc, fidelity, loss, max_steps, progress):
+    ids, probs, results, requested, chosen, reason, sig = C.fit_batch(
+        sc, fidelity=fidelity, loss=loss, max_steps=max_steps, progress=progress)
+    batch = C.batch_table(ids, probs, results, chosen)
+    notes = [n for t in sc.tables.values() for n in t.notes]
+    nonconv = int((~batch["converged"].astype(bool)).sum())
+    if nonconv:
+        notes.append(f"{nonconv} of {len(ids)} profile fit(s) did not converge (see profiles.csv)")
+    rules = {}
+    for p in probs:
+        for k, v in p.error_rules.items():
+            rules.setdefault(k, v)
+    opts = {"fidelity_requested": requested, "fidelity": chosen, "fidelity_reason": reason,
+            "layers_computed": probs[0].n_grid, "wall_at": probs[0].wall, "loss": loss,
+            "residuals": "linear space: (value - model) / sigma", "n_profiles": len(ids)}
+    model = (f"Couette " + " + ".join(t for t in ("velocity", "density") if t in sc.tables)
+             + f": {chosen}, {len(ids)} profiles")
+    return SceneResult(scene="couette", scene_file=None if sc.path is None else str(sc.path),
+                       title=sc.title, status="fit", model=model, parameters={}, derived={},
+                       correlation=None, statistics=_stats(None), options=opts,
+                       tables=_table_info(sc, rules), notes=notes, batch=batch,
+                       curves=C.batch_curves(ids, probs, results, chosen, sig))
 
 
 def _fit_couette(sc, fidelity, loss, max_steps):

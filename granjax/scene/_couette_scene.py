@@ -25,6 +25,7 @@ truncation error ``couette.profile`` bounds; the bound at the best fit is record
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -117,10 +118,10 @@ class CouetteProblem:
         self.has_v = "velocity" in t
         self.has_rho = "density" in t
         for name in t:
-            if t[name].multi:
+            if t[name].multi:  # a bug: multi-profile scenes go through split_profiles first
                 raise DataError(f"Invalid input in scene {scene.label}: table {name!r} holds "
-                                f"{t[name].n_profiles} profiles (profile_id); a Couette scene "
-                                "fits one profile per table, give one scene per profile.")
+                                f"{t[name].n_profiles} profiles (profile_id); fit it with "
+                                "fit_batch (granjax.fit_scene does).")
         ns = []
         self.error_rules = {}
         if self.has_v:
@@ -482,6 +483,165 @@ def compare(scene, *, loss="linear", max_steps=None):
     rows.append(("gaussian", g, "v = v0 exp(-n^2/(2 w^2))"))
     return rows, {"table": "velocity", "errors": prob.error_rules.get("velocity"),
                   "fidelity": chosen, "fidelity_reason": reason}
+
+
+# --------------------------------------------------------------------------------------------
+# many profiles (a profile_id column): one vmapped batch per table shape
+
+
+def split_profiles(scene):
+    """``(ids, scenes)``: one single-profile scene per ``profile_id``.
+
+    A table without a ``profile_id`` column is shared by every profile; a table with ids must
+    hold every id that another table has.
+    """
+    multi = {k: t for k, t in scene.tables.items() if t.multi}
+    ids = list(dict.fromkeys(pid for t in multi.values() for pid in t.df["profile_id"]))
+    # a one-profile table is shared by all profiles only when it has no profile_id of its own
+    multi.update({k: t for k, t in scene.tables.items()
+                  if not t.multi and set(t.df["profile_id"]) != {"all"}})
+    probs = Problems(f"scene {scene.label}")
+    for name, t in multi.items():
+        missing = [p for p in ids if p not in set(t.df["profile_id"])]
+        if missing:
+            probs.add(f"table {name!r} has no rows for profile_id {', '.join(map(str, missing[:5]))} "
+                      "that another table has", file=t.files[0] if t.files else None)
+    probs.raise_if_any()
+    scenes = []
+    for pid in ids:
+        tables = {k: (dataclasses.replace(t, df=t.df[t.df["profile_id"] == pid]) if k in multi else t)
+                  for k, t in scene.tables.items()}
+        scenes.append(dataclasses.replace(scene, tables=tables, title=f"{scene.title or scene.label} "
+                                          f"[profile {pid}]"))
+    return ids, scenes
+
+
+def _union_bounds(specs_list):
+    """Same bounds for every member of a batch (the fit's transforms are static): the union."""
+    out = []
+    for specs in specs_list:
+        new = {}
+        for k, sp in specs.items():
+            los = [s[k].min for s in specs_list]
+            his = [s[k].max for s in specs_list]
+            lo = None if any(x is None for x in los) else min(los)
+            hi = None if any(x is None for x in his) else max(his)
+            new[k] = ParamSpec(sp.value, lo, hi, sp.vary, sp.unit, sp.doc)
+        out.append(new)
+    return out
+
+
+def _batch_fit(probs, fid, specs_list, sigmas_list, loss, max_steps, progress, starts=True):
+    """Best of the multistart grid for every profile, each start one vmapped batch per shape."""
+    from ._engine import run_batch
+
+    best = [None] * len(probs)
+    groups: dict = {}
+    for i, p in enumerate(probs):
+        key = (len(getattr(p, "v", ())), len(getattr(p, "rho", ())))
+        groups.setdefault(key, []).append(i)
+    grid = list(zip(*[_starts(sp) for sp in specs_list])) if starts else [tuple(specs_list)]
+    for idx in groups.values():
+        fn = probs[idx[0]].fn(fid)
+        args = [probs[i].args(*sigmas_list[i]) for i in idx]
+        for k, start in enumerate(grid):
+            outs = run_batch(fn, _union_bounds([start[i] for i in idx]), args, loss=loss,
+                             max_steps=max_steps, progress=progress if k == 0 else False,
+                             chunk=min(len(idx), 256), desc=f"{len(idx)} profiles ({fid})")
+            for i, r in zip(idx, outs):
+                b = best[i]
+                if not np.isfinite(r.chi2):
+                    continue
+                if b is None or (r.converged and not b.converged) or (
+                        r.converged == b.converged and r.chi2 < b.chi2 * (1 - 1e-9)):
+                    best[i] = r
+    return best
+
+
+def fit_batch(scene, *, fidelity=None, loss="linear", max_steps=None, progress=None):
+    """Fit every profile of a multi-profile Couette scene with one fidelity, in batches.
+
+    ``fidelity = "auto"`` climbs the ladder for the whole batch: the cheaper fidelity is kept when
+    the next one differs from it by less than one error bar at every data point of every profile.
+    Returns ``(ids, problems, results, requested, chosen, reason, sigmas)``.
+    """
+    ids, scenes = split_profiles(scene)
+    probs = [CouetteProblem(sc) for sc in scenes]
+    n_grid = max(p.n_grid for p in probs)
+    for p in probs:  # one static grid: one compile for the whole table
+        if p.wall is None:
+            p.n_grid = n_grid
+    sig = [_scale_errors(p, loss, max_steps, p.notes) for p in probs]
+    requested = fidelity or scene.raw.get("fidelity", "auto")
+    if not probs[0].has_v:
+        requested_list = ["one_sided"]
+    elif requested != "auto":
+        requested_list = [requested]
+    else:
+        requested_list = list(FIDELITY_ORDER)
+    specs = [p.specs for p in probs]
+    chosen, results, reasons = None, None, []
+    for i, fid in enumerate(requested_list):
+        try:
+            cur = _batch_fit(probs, fid, specs, sig, loss, max_steps, progress, starts=results is None)
+        except Exception as exc:  # noqa: BLE001 - a fidelity that cannot be fitted ends the ladder
+            reasons.append(f"{fid} could not be fitted ({exc})")
+            break
+        if any(r is None for r in cur):
+            reasons.append(f"{fid} could not be fitted for every profile")
+            break
+        chosen, results = fid, cur
+        if len(requested_list) == 1:
+            reasons.append("given in the scene" if probs[0].has_v else
+                           "density only: phi_n = exp(-n/lam) for every fidelity")
+            break
+        if i == len(requested_list) - 1:
+            reasons.append("coupled is the highest fidelity")
+            break
+        nxt = requested_list[i + 1]
+        devs = [_max_dev(p, r.values, fid, nxt, *sg) for p, r, sg in zip(probs, cur, sig)]
+        why = next((w for _, w in devs if w), None)
+        worst = max(d for d, _ in devs)
+        if why:
+            reasons.append(f"{why} for some profile; keeping {fid}")
+            break
+        if worst < 1.0:
+            reasons.append(f"at the {fid} best fits, {nxt} differs by at most {worst:.3g} error bars "
+                           f"(< 1) at the data points of all {len(probs)} profiles")
+            break
+        reasons.append(f"at the {fid} best fits, {nxt} differs by up to {worst:.3g} error bars (>= 1): "
+                       f"going to {nxt}")
+        specs = [{k: ParamSpec(float(np.clip(r.values[k], s.min if s.min is not None else -np.inf,
+                                             s.max if s.max is not None else np.inf)),
+                               s.min, s.max, s.vary, s.unit, s.doc) for k, s in p.specs.items()}
+                 for p, r in zip(probs, cur)]
+    if results is None:
+        raise FitError(f"scene {scene.label}: no fidelity could be fitted: " + "; ".join(reasons))
+    return ids, probs, results, requested, chosen, "; ".join(reasons), sig
+
+
+def batch_table(ids, probs, results, fidelity) -> pd.DataFrame:
+    rows = []
+    for pid, p, r in zip(ids, probs, results):
+        row = {"profile_id": str(pid), "n_points": int(r.ndata), "fidelity": fidelity}
+        for k in p.specs:
+            row[k] = r.values[k]
+            row[k + "_err"] = r.stderr[k]
+        for k, d in derived(p, r).items():
+            row[k] = d["value"]
+            row[k + "_err"] = d["stderr"]
+        row.update({"chi2": r.chi2, "dof": r.dof, "redchi": r.redchi, "aic": r.aic, "bic": r.bic,
+                    "converged": r.converged})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def batch_curves(ids, probs, results, fidelity, sigmas_list) -> dict[str, pd.DataFrame]:
+    parts: dict[str, list] = {}
+    for pid, p, r, (sv, sr) in zip(ids, probs, results, sigmas_list):
+        for name, df in curves(p, r.values, fidelity, sv, sr).items():
+            parts.setdefault(name, []).append(df.assign(profile_id=str(pid)))
+    return {k: pd.concat(v, ignore_index=True) for k, v in parts.items()}
 
 
 def simulate(scene, values, fidelity):

@@ -248,7 +248,7 @@ def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
 # Covariance with the reasons an error bar is missing or unreliable.
 
 
-def _covariance(jac, dist, converged, chi2, dof, opts):
+def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
     """Covariance of the varying parameters from the Jacobian in user coordinates.
 
     Columns are scaled to unit norm (scale-invariant conditioning). A parameter at (or within a
@@ -276,7 +276,10 @@ def _covariance(jac, dist, converged, chi2, dof, opts):
         scale = jnp.where(dof > 0, chi2 / jnp.maximum(dof, 1), jnp.nan)
     cov_all, _, _ = scaled_cov(jnp.ones(p, bool))
     sigma_all = jnp.sqrt(jnp.abs(jnp.diag(cov_all) * scale))
-    at_bound = dist <= 1e-2 * jnp.nan_to_num(sigma_all, nan=0.0, posinf=0.0)
+    # near a bound in units of its error bar, and close to it in absolute terms too (a parameter
+    # running off towards an open side has a huge error bar, but it is not at a bound)
+    near_abs = dist <= 1e-3 * jnp.maximum(jnp.abs(x_free), 1.0)
+    at_bound = (dist <= 1e-2 * jnp.nan_to_num(sigma_all, nan=0.0, posinf=0.0)) & near_abs
     cov, full_rank, cond = scaled_cov(~at_bound)
     cov = cov * scale
     held = at_bound[:, None] | at_bound[None, :]
@@ -331,8 +334,8 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     n_data = jnp.asarray(n_data)
     dof = n_data - len(layout.free)
     jac = jax.jacfwd(effective)(x_free)
-    cov, flags, cond = _covariance(jac, distance_to_bounds(layout, x_free), converged, chi2, dof,
-                                   opts)
+    cov, flags, cond = _covariance(jac, distance_to_bounds(layout, x_free), x_free, converged, chi2,
+                                   dof, opts)
     x_all = x0_all.at[free].set(x_free)
     stderr_free = jnp.sqrt(jnp.diag(cov))
     stderr_all = jnp.full(x_all.shape, jnp.nan, dtype).at[free].set(stderr_free)

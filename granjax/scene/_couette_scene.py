@@ -335,6 +335,31 @@ def _max_dev(prob, values, fid_a, fid_b, sv, sr):
     return dev, None
 
 
+def _restart(specs, values):
+    """The specs with start values moved to ``values`` (clipped into the bounds)."""
+    lo = lambda s: -np.inf if s.min is None else s.min  # noqa: E731
+    hi = lambda s: np.inf if s.max is None else s.max  # noqa: E731
+    return {k: ParamSpec(float(np.clip(values[k], lo(s), hi(s))), s.min, s.max, s.vary, s.unit, s.doc)
+            for k, s in specs.items()}
+
+
+def _ladder_step(fid, nxt, devs):
+    """``(reason, climb)`` of the "auto" ladder at ``fid`` given ``[(max_dev, why), ...]``, one per
+    profile: keep ``fid`` when ``nxt`` has no solution or differs by less than one error bar at
+    every data point of every profile."""
+    scope = "the data points" if len(devs) == 1 else f"the data points of all {len(devs)} profiles"
+    fits = "fit" if len(devs) == 1 else "fits"
+    why = next((w for _, w in devs if w), None)
+    if why:
+        return f"{why}{'' if len(devs) == 1 else ' for some profile'}; keeping {fid}", False
+    worst = max(d for d, _ in devs)
+    if worst < 1.0:
+        return (f"at the {fid} best {fits}, {nxt} differs by at most {worst:.3g} error bars (< 1) "
+                f"at {scope}"), False
+    return (f"at the {fid} best {fits}, {nxt} differs by up to {worst:.3g} error bars (>= 1): "
+            f"going to {nxt}"), True
+
+
 def fit(scene, *, fidelity=None, loss="linear", max_steps=None):
     prob = CouetteProblem(scene)
     requested = fidelity or scene.raw.get("fidelity", "auto")
@@ -351,11 +376,7 @@ def fit(scene, *, fidelity=None, loss="linear", max_steps=None):
     else:
         chosen, res, reasons = None, None, []
         for i, fid in enumerate(FIDELITY_ORDER):
-            start = prob.specs
-            if res is not None:  # start from the previous best fit
-                start = {k: ParamSpec(float(np.clip(res.values[k], s.min if s.min is not None else -np.inf,
-                                                    s.max if s.max is not None else np.inf)),
-                                      s.min, s.max, s.vary, s.unit, s.doc) for k, s in prob.specs.items()}
+            start = prob.specs if res is None else _restart(prob.specs, res.values)
             try:
                 cur = _fit_one(prob, fid, sv, sr, loss, max_steps, specs=start, multistart=res is None)
             except Exception as exc:  # noqa: BLE001 - a fidelity that cannot be fitted ends the ladder
@@ -370,16 +391,10 @@ def fit(scene, *, fidelity=None, loss="linear", max_steps=None):
                 reasons.append("coupled is the highest fidelity")
                 break
             nxt = FIDELITY_ORDER[i + 1]
-            dev, why = _max_dev(prob, cur.values, fid, nxt, sv, sr)
-            if why:
-                reasons.append(f"{why}; keeping {fid}")
+            text, climb = _ladder_step(fid, nxt, [_max_dev(prob, cur.values, fid, nxt, sv, sr)])
+            reasons.append(text)
+            if not climb:
                 break
-            if dev < 1.0:
-                reasons.append(f"at the {fid} best fit, {nxt} differs by at most {dev:.3g} error "
-                               f"bars (< 1) at the data points")
-                break
-            reasons.append(f"at the {fid} best fit, {nxt} differs by up to {dev:.3g} error bars "
-                           f"(>= 1): going to {nxt}")
         if res is None:
             raise FitError(f"scene {scene.label}: no fidelity could be fitted: " + "; ".join(reasons))
         reason = "; ".join(reasons)
@@ -599,22 +614,12 @@ def fit_batch(scene, *, fidelity=None, loss="linear", max_steps=None, progress=N
             reasons.append("coupled is the highest fidelity")
             break
         nxt = requested_list[i + 1]
-        devs = [_max_dev(p, r.values, fid, nxt, *sg) for p, r, sg in zip(probs, cur, sig)]
-        why = next((w for _, w in devs if w), None)
-        worst = max(d for d, _ in devs)
-        if why:
-            reasons.append(f"{why} for some profile; keeping {fid}")
+        text, climb = _ladder_step(fid, nxt, [_max_dev(p, r.values, fid, nxt, *sg)
+                                              for p, r, sg in zip(probs, cur, sig)])
+        reasons.append(text)
+        if not climb:
             break
-        if worst < 1.0:
-            reasons.append(f"at the {fid} best fits, {nxt} differs by at most {worst:.3g} error bars "
-                           f"(< 1) at the data points of all {len(probs)} profiles")
-            break
-        reasons.append(f"at the {fid} best fits, {nxt} differs by up to {worst:.3g} error bars (>= 1): "
-                       f"going to {nxt}")
-        specs = [{k: ParamSpec(float(np.clip(r.values[k], s.min if s.min is not None else -np.inf,
-                                             s.max if s.max is not None else np.inf)),
-                               s.min, s.max, s.vary, s.unit, s.doc) for k, s in p.specs.items()}
-                 for p, r in zip(probs, cur)]
+        specs = [_restart(p.specs, r.values) for p, r in zip(probs, cur)]
     if results is None:
         raise FitError(f"scene {scene.label}: no fidelity could be fitted: " + "; ".join(reasons))
     return ids, probs, results, requested, chosen, "; ".join(reasons), sig

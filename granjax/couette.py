@@ -15,12 +15,10 @@ and (vcouette1) reads :math:`v_n = c_n (v_{n-1} + v_{n+1})`. Three fidelities:
 ``"symmetric"``
     The full recursion (vcouette1) with both neighbours, ``v_0`` given and ``v -> 0`` deep in a
     semi-infinite solid (or ``v = 0`` at a stationary wall at layer ``wall_at``). Solved by the
-    tridiagonal system in the scaled variables :math:`w_n = v_n/g_n`, with :math:`g_n` the
-    one-sided profile: :math:`w_n - w_{n-1} - c_n c_{n+1} w_{n+1} = 0`, O(1) coefficients, O(N)
-    solve (the forward recursion :math:`v_{n+1} = v_n/c_n - v_{n-1}` amplifies the growing
-    solution and is never used). The ratio :math:`r_n = v_n/v_{n-1}` obeys
-    :math:`r_n = c_n/(1 - c_n r_{n+1})`, and a positive decaying solution exists only while
-    :math:`1 - c_n r_{n+1} = w_{n-1}/w_n > 0` for every ``n``, i.e. while every :math:`w_n > 0`.
+    backward ratio recursion :math:`r_n = v_n/v_{n-1} = c_n/(1 - c_n r_{n+1})` evaluated in log
+    space (Miller-type: the decaying solution is the minimal one, the forward recursion is
+    unstable). A positive decaying solution exists only while :math:`1 - c_n r_{n+1} > 0` for every
+    ``n``.
 ``"coupled"``
     The free-volume closure with the :math:`v_{n+2}` term of (flux) kept: :math:`J_{n,n+1} = 0`
     gives :math:`\phi_{n+1}/\phi_n = (v_{n-1} + e^{1/\lambda} v_{n+2})/(e^{1/\lambda} v_{n-1} +
@@ -29,9 +27,8 @@ and (vcouette1) reads :math:`v_n = c_n (v_{n-1} + v_{n+1})`. Three fidelities:
     :math:`J_{n,n+1} = 0` for ``n = 0, 1, ...``, a stationary wall at layer ``N`` has
     :math:`v_N = v_{N+1} = 0`.
 
-Numerics. ``ln v`` is the exact one-sided exponent plus ``ln w`` (symmetric) or a sum of log
-ratios :math:`x_n = \ln r_n` (coupled), so ``ln v`` far below the float64 range
-(``ln v = -1e5``) is exact. For the semi-infinite solid the grid stops
+Numerics. Everything is computed from the log ratios :math:`x_n = \ln r_n`, so ``ln v`` far
+below the float64 range (``ln v = -1e5``) is exact. For the semi-infinite solid the grid stops
 ``tail`` layers below the deepest requested layer; the true ratio at the truncation point lies
 between the "wall" closure (:math:`r_{M+1} = 0`) and the constant-coupling closure
 (:math:`r_{M+1} = r^*(c_{M+1})`, the fixed point of :math:`r = c/(1 - c r)`), because the map
@@ -123,6 +120,11 @@ def density(phi, *, rho_cp, a):
 # ----------------------------------------------------------------------------- helpers
 
 
+def _log1mexp(x):
+    """ln(1 - e^x) for x < 0, accurate at both ends (Maechler 2012)."""
+    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)), jnp.log1p(-jnp.exp(x)))
+
+
 def _tail_log_ratio(log_c):
     r"""ln r* of the fixed point r* = 2c/(1 + sqrt(1 - 4c^2)) of r = c/(1 - c r), for c < 1/2."""
     c = jnp.exp(log_c)
@@ -130,36 +132,30 @@ def _tail_log_ratio(log_c):
     return log_c + jnp.log(2.0) - jnp.log1p(jnp.sqrt(jnp.maximum(1.0 - 4.0 * safe * safe, 0.0)))
 
 
-def _symmetric_solve(log_c, log_g, log_v0, last_x):
-    r"""ln v_n, n = 0..m, of (vcouette1) on layers 1..m in the scaled variables w_n = v_n / g_n.
+def _ratio_recursion(log_c, x_last):
+    r"""Backward recursion ln r_k = ln c_k - ln(1 - c_k r_{k+1}) for k = M..1.
 
-    With :math:`g_n = v_0\prod_{k\le n} c_k` (the one-sided profile; ``log_g`` is
-    :math:`\ln(g_n/v_0)`, k = 1..m) the recursion :math:`v_n = c_n(v_{n-1} + v_{n+1})` becomes
-    :math:`w_n - w_{n-1} - c_n c_{n+1} w_{n+1} = 0` with :math:`w_0 = 1`: a tridiagonal system whose
-    coefficients are O(1) (no under- or overflow, however small v gets), solved in O(m). The
-    closure at the last layer, :math:`r_{m+1} = v_{m+1}/v_m`, enters through its diagonal,
-    :math:`1 - c_m r_{m+1}`; ``last_x`` holds :math:`\ln r_{m+1}` for B closures at once.
-
-    Since :math:`1 - c_n r_{n+1} = w_{n-1}/w_n`, a positive decaying solution exists (every
-    :math:`1 - c_n r_{n+1} > 0`) exactly when every w_n > 0. Returns ``(log_v (m+1, B), ok (B,))``;
-    where ``ok`` is False the values are kept finite (clamped) and must be flagged.
+    ``log_c``: shape (M,), ``ln c_k`` for k = 1..M; ``x_last``: shape (B,), ``ln r_{M+1}`` for
+    B closures at once. Returns (x, ok) with x of shape (M, B) and ok (B,) whether every
+    ``1 - c_k r_{k+1}`` was positive. Where it is not, the value is clamped (kept finite) and
+    flagged.
     """
-    m = log_c.shape[0]
-    dtype = log_c.dtype
-    e = jnp.exp(log_c[:-1] + log_c[1:])  # c_k c_{k+1}, k = 1..m-1
-    dl = jnp.concatenate([jnp.zeros((1,), dtype), -jnp.ones((m - 1,), dtype)])
-    du = jnp.concatenate([-e, jnp.zeros((1,), dtype)])
-    # one solve with the wall closure (r_{m+1} = 0) and the unit vector at the last layer as a
-    # second right-hand side; every other closure is a rank-one update (Sherman-Morrison)
-    b = jnp.zeros((m, 2), dtype).at[0, 0].set(1.0).at[-1, 1].set(1.0)
-    sol = jax.lax.linalg.tridiagonal_solve(dl, jnp.ones((m,), dtype), du, b)
-    w0, z = sol[:, :1], sol[:, 1:]
-    delta = -jnp.exp(log_c[-1] + last_x)  # change of the last diagonal entry, (B,)
-    w = w0 - z * (delta * w0[-1] / (1.0 + delta * z[-1]))  # (m, B)
-    ok = jnp.all((w > 0) & jnp.isfinite(w), axis=0)
-    log_w = jnp.log(jnp.where(w > 0, w, jnp.finfo(dtype).tiny))
-    log_v = log_v0 + jnp.concatenate([jnp.zeros_like(log_w[:1]), log_g[:, None] + log_w], axis=0)
-    return log_v, ok
+    tiny = jnp.finfo(log_c.dtype).eps
+
+    def step(x_next, lc):
+        y = lc + x_next
+        bad = y >= -tiny
+        x = lc - _log1mexp(jnp.minimum(y, -tiny))
+        return x, (x, bad)
+
+    _, (x, bad) = jax.lax.scan(step, x_last, log_c, reverse=True)
+    return x, ~jnp.any(bad, axis=0)
+
+
+def _log_v_from_ratios(x, log_v0):
+    """ln v_n for n = 0..M from ln r_1..ln r_M (shape (M, ...))."""
+    zero = jnp.zeros_like(x[:1])
+    return log_v0 + jnp.concatenate([zero, jnp.cumsum(x, axis=0)], axis=0)
 
 
 def _softplus(x):
@@ -282,39 +278,38 @@ def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
 
     k = jnp.arange(1, m + 1, dtype=dtype)
     log_c = -1.0 / lam_star - k / lam  # ln c_k = ln s - k / lam
-    log_g = -k / lam_star - k * (k + 1.0) / (2.0 * lam)  # ln of the one-sided profile, exactly
     log_c_next = -1.0 / lam_star - (m + 1.0) / lam
     if wall:
         closures = jnp.full((1,), _PAD_LOG, dtype)  # r_N = 0 at the wall (N = m + 1)
     else:
         closures = jnp.stack([jnp.asarray(_PAD_LOG, dtype), _tail_log_ratio(log_c_next)])
-    lv_sym, ok_sym = _symmetric_solve(log_c, log_g, log_v0, closures)
+    x_sym, ok_sym = _ratio_recursion(log_c, closures)
     tail_ok = jnp.asarray(True) if wall else (log_c_next < jnp.log(jnp.asarray(0.5, dtype)))
 
-    def bracket(lv):
-        return 0.5 * (lv[:, 0] + lv[:, -1]), 0.5 * jnp.abs(lv[:, -1] - lv[:, 0])
-
     if fidelity == "symmetric":
-        lv_mid, half_width = bracket(lv_sym)
+        lv = _log_v_from_ratios(x_sym, log_v0)  # (m + 1, B)
+        lv_mid = 0.5 * (lv[:, 0] + lv[:, -1])
+        half_width = 0.5 * jnp.abs(lv[:, -1] - lv[:, 0])
         phi = phi_exp
         exists_core = jnp.all(ok_sym)
         status_bad = jnp.asarray(1)
         residual = zero
     else:  # coupled
-        x0 = jax.lax.stop_gradient(jnp.diff(lv_sym[:, 0]))  # ln r_k of the symmetric solution
+        x0 = jax.lax.stop_gradient(x_sym[:, 0])
         x = _solve_coupled(x0, lam, lam_star)
         f, log_phi = _coupled_residual(x, lam, lam_star)
         residual = jnp.max(jnp.abs(f))
         tol = 1e3 * jnp.finfo(dtype).eps
         converged = (residual < tol) & jnp.all(jnp.isfinite(x)) & jnp.all(ok_sym)
-        lv_mid = log_v0 + jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(x)])
+        lv_mid = _log_v_from_ratios(x, log_v0)
         # truncation bound: symmetric bracket at the converged coupling c_k = s phi_k
         if wall:
             half_width = jnp.zeros_like(lv_mid)
         else:
             lc = jax.lax.stop_gradient(log_phi[1:] - 1.0 / lam_star)
-            lvb, _ = _symmetric_solve(lc, jnp.cumsum(lc), jax.lax.stop_gradient(log_v0), closures)
-            half_width = bracket(lvb)[1]
+            xb, _ = _ratio_recursion(lc, closures)
+            lvb = _log_v_from_ratios(xb, log_v0)
+            half_width = 0.5 * jnp.abs(lvb[:, -1] - lvb[:, 0])
         phi_grid = jnp.exp(log_phi)
         safe_n = jnp.clip(n, 0, m)
         phi = jnp.where(n <= m, phi_grid[safe_n], phi_grid[-1] * jnp.exp(-(nf - m) / lam))

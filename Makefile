@@ -27,7 +27,8 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.run
 
 bench-quick: $(STAMP)
-	$(PY) -m benchmarks.run --quick
+	$(PY) -m benchmarks.run --quick --out benchmarks/out/quick
+	test -s benchmarks/out/quick/RESULTS.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info fits/*/out

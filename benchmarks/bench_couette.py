@@ -40,7 +40,7 @@ def fidelity(quick: bool, fig_dir) -> Section:
     import matplotlib.pyplot as plt
 
     sec = Section("1. Fidelity: error against the next level, time per profile")
-    k = 9 if quick else 21
+    k = 5 if quick else 21
     lams = np.logspace(-1, 2, k)
     stars = np.logspace(-1, 1.3, k)
     L, S = np.meshgrid(lams, stars, indexing="ij")
@@ -109,7 +109,7 @@ def scaling(quick: bool, fig_dir) -> Section:
     import matplotlib.pyplot as plt
 
     sec = Section("4. Scaling with the number of layers N")
-    sizes = [10, 100, 1000, 10_000] if quick else [10, 100, 1000, 10_000, 100_000]
+    sizes = [10, 100, 1000] if quick else [10, 100, 1000, 10_000, 100_000]
     rows = []
     data = {f: ([], [], []) for f in couette.FIDELITIES}
     for fid in couette.FIDELITIES:
@@ -128,13 +128,13 @@ def scaling(quick: bool, fig_dir) -> Section:
     sec.table(["fidelity", "N", "time per profile (median)", "XLA temp + output memory"], rows)
     slopes = {}
     for fid, (ns, ts, ms) in data.items():
-        big = np.array(ns) >= 1000
+        big = np.array(ns) >= (100 if quick else 1000)
         slopes[fid] = (
             float(np.polyfit(np.log(np.array(ns)[big]), np.log(np.array(ts)[big]), 1)[0]),
             float(np.polyfit(np.log(np.array(ns)[big]), np.log(np.array(ms)[big]), 1)[0]),
         )
     sec.text(
-        "Log-log slopes for N >= 1000 (1 = O(N)): "
+        f"Log-log slopes for N >= {100 if quick else 1000} (1 = O(N)): "
         + "; ".join(f"{f}: time {s[0]:.2f}, memory {s[1]:.2f}" for f, s in slopes.items())
     )
     sec.headline["scaling_slopes"] = slopes

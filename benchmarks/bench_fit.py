@@ -120,7 +120,7 @@ def _interleaved_times(rows, quick) -> None:
     """Steady times of all methods of one problem, sampled in turns (method 1, 2, ..., then
     again), so that a change in the machine's load hits every method alike; the median over the
     rounds. Sets ``time`` and, for compiled methods, ``compile`` = first call - median."""
-    rounds = 3 if quick else 5
+    rounds = 2 if quick else 5
     samples = [[] for _ in rows]
     for _ in range(rounds):
         for k, r in enumerate(rows):
@@ -281,7 +281,7 @@ def fitting(quick: bool, fig_dir) -> Section:
 
     sec.text(
         "Each problem is fitted from the same start by every method; times are medians over "
-        f"{3 if quick else 5} rounds in which the methods of a problem take turns (so that the "
+        f"{2 if quick else 5} rounds in which the methods of a problem take turns (so that the "
         "shared machine's changing load hits all alike), after the first call (granjax: after "
         "compilation; `compile` = first call minus the median, i.e. tracing + XLA compilation). scipy and lmfit use NumPy residuals "
         "(`benchmarks/_baselines.py`, `_fit_problems.py`) with their default tolerances, "
@@ -527,7 +527,7 @@ def _scipy_loop(count):
 def batches(quick: bool, fig_dir) -> Section:
     plt = _plt()
     sec = Section("3. Batches: fits per second against batch size")
-    sizes = [10, 1000] if quick else [1, 10, 100, 1000, 10_000]
+    sizes = [1000] if quick else [1, 10, 100, 1000, 10_000]
     loop_n = 20 if quick else 50
     t_scipy_before, ok_scipy = _scipy_loop(loop_n)
     rows, data = [], []
@@ -661,7 +661,7 @@ def startup(quick: bool, fig_dir) -> Section:
             env = dict(base, GRANJAX_CACHE_DIR=str(tmp / f"cache{i}"))
             cmd = cli + ["fit", str(scene), "--out", str(tmp / f"out{i}"), "--no-plots",
                          "--no-progress", "-q"]
-            for kind in ("cold", "warm"):
+            for kind in (("cold",) if quick else ("cold", "warm")):
                 t, rc, err = _wall(cmd, env)
                 times[kind].append(t)
                 if rc != 0:
@@ -696,9 +696,10 @@ def startup(quick: bool, fig_dir) -> Section:
         + ("" if quick else " `import` is `python -c 'import granjax.fit, granjax.couette'`, the "
            "floor that JAX's import sets for any granjax process.")
     )
-    rows = [["granjax fit, cold cache", fmt_time(med["cold"])],
-            ["granjax fit, warm cache", fmt_time(med["warm"])],
-            ["plain scipy script", fmt_time(med["scipy"])]]
+    rows = [["granjax fit, cold cache", fmt_time(med["cold"])]]
+    if "warm" in med:
+        rows.append(["granjax fit, warm cache", fmt_time(med["warm"])])
+    rows.append(["plain scipy script", fmt_time(med["scipy"])])
     if "import" in med:
         rows.append(["import granjax (no fit)", fmt_time(med["import"])])
     sec.table(["run", "wall time"], rows)
@@ -707,14 +708,17 @@ def startup(quick: bool, fig_dir) -> Section:
                  "scipy stops at its default tolerances).")
     if fails:
         sec.text("Problems: " + "; ".join(fails))
-    sec.text(
+    if "warm" not in med:
+        sec.text("Quick mode: the warm-cache run is measured only by the full benchmark.")
+    else:
+        sec.text(
         f"The warm cache saves {fmt_time(med['cold'] - med['warm'])} of compilation; what is left "
         f"of the warm run ({med['warm'] / med['scipy']:.1f}x the scipy script) is importing JAX and "
         "granjax, loading the cached programs and the CLI's fixed work (scene and table checks, "
         "the derived quantities and model curves for every fidelity, result files). For one "
         "small fit a plain scipy script starts faster; granjax's start-up is paid once per "
         "process, not per fit."
-    )
+        )
     sec.headline.update({f"{k}_s": v for k, v in med.items()})
     fig, ax = plt.subplots(figsize=(6, 3), constrained_layout=True)
     labels = [r[0] for r in rows]

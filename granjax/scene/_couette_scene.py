@@ -199,12 +199,8 @@ class CouetteProblem:
             d[name] = spec
         from ._engine import check_params
 
-        check_params(d, self.scene.label, probs)
         n_points = (len(self.v) if self.has_v else 0) + (len(self.rho) if self.has_rho else 0)
-        n_free = sum(s.vary for s in d.values())
-        if n_points <= n_free:
-            probs.add(f"{n_points} data points for {n_free} free parameters: at least "
-                      f"{n_free + 1} are needed")
+        check_params(d, self.scene.label, probs, n_points=n_points)
         probs.raise_if_any()
         return d
 

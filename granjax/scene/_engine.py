@@ -61,7 +61,15 @@ class FitOut:
         return float(v), float(e)
 
 
-def check_params(specs: dict[str, ParamSpec], label: str, probs) -> None:
+def check_params(specs: dict[str, ParamSpec], label: str, probs, *, n_points=None,
+                 points_of="") -> None:
+    """Bounds and start values of every parameter; with ``n_points``, enough data for the free
+    ones (``points_of`` names the tables counted, e.g. " (flow, h_stop, h_start)")."""
+    if n_points is not None:
+        n_free = sum(s.vary for s in specs.values())
+        if n_points <= n_free:
+            probs.add(f"{n_points} data points{points_of} for {n_free} free parameters: at least "
+                      f"{n_free + 1} are needed")
     for name, p in specs.items():
         lo = -math.inf if p.min is None else p.min
         hi = math.inf if p.max is None else p.max

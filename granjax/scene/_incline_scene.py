@@ -186,12 +186,9 @@ class InclineProblem:
                 probs.add(f"key parameters.{lp}: a flow table without an h_stop table constrains only "
                           f"beta/{lp}, not beta and {lp} separately; fix {lp} (e.g. {lp} = {{ value = 1.0, "
                           "vary = false }) or add an h_stop table")
-        check_params(d, self.scene.label, probs)
         n_points = sum(len(p[0]) for p in (self.flow, self.hstop, self.hstart) if p is not None)
-        n_free = sum(s.vary for s in d.values())
-        if n_points <= n_free:
-            probs.add(f"{n_points} data points (flow, h_stop, h_start) for {n_free} free parameters: "
-                      f"at least {n_free + 1} are needed")
+        check_params(d, self.scene.label, probs, n_points=n_points,
+                     points_of=" (flow, h_stop, h_start)")
         probs.raise_if_any()
         return d
 

@@ -14,7 +14,8 @@ from scipy.linalg import solve_banded
 TAIL = 128
 
 
-def symmetric_v(n_max: int, lam: float, lam_star: float, v0: float) -> np.ndarray:
+def symmetric_system(n_max: int, lam: float, lam_star: float, v0: float):
+    """``(k, c, ab, rhs)``: layers 1..M, couplings, banded matrix and right-hand side."""
     m = n_max + TAIL
     k = np.arange(1, m + 1)
     c = np.exp(-1.0 / lam_star - k / lam)
@@ -24,6 +25,11 @@ def symmetric_v(n_max: int, lam: float, lam_star: float, v0: float) -> np.ndarra
     ab[2, :-1] = -c[1:]  # sub-diagonal: row i+1, column i -> -c_{i+1}
     rhs = np.zeros(m)
     rhs[0] = c[0] * v0
+    return k, c, ab, rhs
+
+
+def symmetric_v(n_max: int, lam: float, lam_star: float, v0: float) -> np.ndarray:
+    _, _, ab, rhs = symmetric_system(n_max, lam, lam_star, v0)
     v = solve_banded((1, 1), ab, rhs)
     return np.concatenate([[v0], v[:n_max]])
 

@@ -97,16 +97,8 @@ def symmetric_velocity_jac(p, n, v, v_err):
     for lam and lam_star (one more banded solve with two right-hand sides) and dv/dlog_v0 = v."""
     log_v0, lam, lam_star = p
     n_max = int(n.max())
-    m = n_max + _baselines.TAIL
-    k = np.arange(1, m + 1)
-    c = np.exp(-1.0 / lam_star - k / lam)
-    ab = np.zeros((3, m))
-    ab[0, 1:] = -c[:-1]
-    ab[1, :] = 1.0
-    ab[2, :-1] = -c[1:]
     v0 = np.exp(log_v0)
-    rhs = np.zeros(m)
-    rhs[0] = c[0] * v0
+    k, c, ab, rhs = _baselines.symmetric_system(n_max, lam, lam_star, v0)
     vin = solve_banded((1, 1), ab, rhs)
     full = np.concatenate([[v0], vin, [0.0]])
     neigh = full[:-2] + full[2:]

@@ -212,12 +212,7 @@ def incline_h_stop(fit, *, family, theta_range=None, data=None, flowing=None, st
         e = np.asarray(data[2], float) if len(data) > 2 and data[2] is not None else None
         ax.errorbar(np.degrees(t), hd, yerr=e, fmt="s", ms=5, color="C0", capsize=2,
                     label="h_stop data", zorder=3)
-    if flowing is not None:
-        ax.plot(np.degrees(np.asarray(flowing[0], float)), flowing[1], "o", ms=6, color="C2",
-                label="run kept flowing", zorder=3)
-    if stopped is not None:
-        ax.plot(np.degrees(np.asarray(stopped[0], float)), stopped[1], "o", ms=6, mfc="none",
-                mew=1.5, color="C3", label="run stopped", zorder=3)
+    _plot_runs(ax, flowing, stopped)
     finite = hs[ok]
     top = [np.nanmax(np.asarray(d[1], float)) for d in (data, flowing, stopped) if d is not None]
     top = 1.5 * max(top) if top else (np.percentile(finite, 90) if finite.size else 1.0)
@@ -229,6 +224,16 @@ def incline_h_stop(fit, *, family, theta_range=None, data=None, flowing=None, st
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="small", loc="upper right")
     return fig
+
+
+def _plot_runs(ax, flowing, stopped):
+    """Runs that kept flowing (filled) and runs that stopped (open), ``(theta, h)`` in radians."""
+    if flowing is not None:
+        ax.plot(np.degrees(np.asarray(flowing[0], float)), flowing[1], "o", ms=6, color="C2",
+                label="run kept flowing", zorder=3)
+    if stopped is not None:
+        ax.plot(np.degrees(np.asarray(stopped[0], float)), stopped[1], "o", ms=6, mfc="none",
+                mew=1.5, color="C3", label="run stopped", zorder=3)
 
 
 def incline_hysteresis(*, stop, start, theta_range, flowing=None, stopped=None, length_unit="d",
@@ -255,12 +260,7 @@ def incline_hysteresis(*, stop, start, theta_range, flowing=None, stopped=None, 
     ax.plot(deg[ok], hb[ok], "-", color="C3", lw=1.6, label=r"$h_{\rm start}$: a layer at rest starts above")
     ax.fill_between(deg[ok], hs[ok], hb[ok], color="0.6", alpha=0.25, lw=0,
                     label="bistable: flows only if already flowing")
-    if flowing is not None:
-        ax.plot(np.degrees(np.asarray(flowing[0], float)), flowing[1], "o", ms=6, color="C2",
-                label="run kept flowing", zorder=3)
-    if stopped is not None:
-        ax.plot(np.degrees(np.asarray(stopped[0], float)), stopped[1], "o", ms=6, mfc="none",
-                mew=1.5, color="C3", label="run stopped", zorder=3)
+    _plot_runs(ax, flowing, stopped)
     top = np.nanmax(hb[ok]) if ok.any() else 1.0
     pts = [np.nanmax(np.asarray(d[1], float)) for d in (flowing, stopped) if d is not None]
     ymax = 1.1 * max([top] + pts) if not pts else 1.25 * max(pts + [np.nanmin(hb[ok])])

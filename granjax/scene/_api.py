@@ -40,7 +40,7 @@ def _stats(res, n_free=None):
                 "n_points": 0, "n_free": 0, "converged": None, "message": None, "n_steps": None,
                 "absolute_sigma": None}
     return {"chi2": res.chi2, "dof": res.dof, "redchi": res.redchi, "aic": res.aic, "bic": res.bic,
-            "n_points": res.ndata, "n_free": len(res.free) + len(res.held), "converged": res.converged,
+            "n_points": res.ndata, "n_free": len(res.free), "converged": res.converged,
             "message": res.message, "n_steps": res.n_steps, "absolute_sigma": res.absolute_sigma}
 
 
@@ -250,7 +250,7 @@ def compare_scene(scene, data=None, *, base_dir=None, progress=None) -> pd.DataF
     if sc.kind == "couette":
         fits, info = C.compare(sc, loss=loss, max_steps=max_steps)
         for name, r, formula in fits:
-            rows.append({"data": "velocity", "model": name, "formula": formula, "k": len(r.free) + len(r.held),
+            rows.append({"data": "velocity", "model": name, "formula": formula, "k": len(r.free),
                          "n": r.ndata, "chi2": r.chi2, "aic": r.aic, "bic": r.bic, "converged": r.converged,
                          "parameters": ", ".join(f"{k}={r.values[k]:.4g}" for k in r.free)})
     else:
@@ -276,7 +276,7 @@ def compare_scene(scene, data=None, *, base_dir=None, progress=None) -> pd.DataF
                                  "formula": {"rational": "h_stop = L (mu_2 - t)/(t - mu_1)",
                                              "exponential": "h_stop = A ln((mu_2 - mu_1)/(t - mu_1))",
                                              "power": "h_stop = xi_0 (t - mu_0)^-nu"}[fam],
-                                 "k": len(r.free) + len(r.held), "n": r.ndata, "chi2": r.chi2, "aic": r.aic, "bic": r.bic,
+                                 "k": len(r.free), "n": r.ndata, "chi2": r.chi2, "aic": r.aic, "bic": r.bic,
                                  "converged": r.converged,
                                  "parameters": ", ".join(f"{k}={r.values[k]:.4g}" for k in r.free)})
                 except DataError as exc:
@@ -290,7 +290,7 @@ def compare_scene(scene, data=None, *, base_dir=None, progress=None) -> pd.DataF
                     formula = "v = k z"
                 rs = pp.fit(model=model, loss=loss, max_steps=max_steps, progress=progress)
                 rows.append({"data": f"profile ({len(rs)})", "model": model, "formula": formula,
-                             "k": sum(len(r.free) + len(r.held) for r in rs), "n": sum(r.ndata for r in rs),
+                             "k": sum(len(r.free) for r in rs), "n": sum(r.ndata for r in rs),
                              "chi2": sum(r.chi2 for r in rs), "aic": sum(r.aic for r in rs),
                              "bic": sum(r.bic for r in rs), "converged": all(r.converged for r in rs),
                              "parameters": "; ".join(", ".join(f"{k}={r.values[k]:.4g}" for k in r.free)

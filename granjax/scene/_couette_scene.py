@@ -399,7 +399,7 @@ def fit(scene, *, fidelity=None, loss="linear", max_steps=None):
 
 def derived(prob, res):
     out = {}
-    held = set(getattr(res, "held", [])) | {k for k, r in res.stderr_reason.items() if "at bound" in r}
+    held = {k for k, r in res.stderr_reason.items() if "at bound" in r}
 
     class _R:  # derived values of a held (at-bound) parameter have no error bar
         @staticmethod

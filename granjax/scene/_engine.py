@@ -43,7 +43,6 @@ class FitOut:
     n_steps: int
     absolute_sigma: bool
     raw: object = None
-    held: list = dataclasses.field(default_factory=list)
 
     @property
     def correlation(self) -> dict:

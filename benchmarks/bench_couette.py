@@ -21,7 +21,8 @@ def _grid_fn(fidelity, n_layers):
     m = n_layers - 1 + 128
 
     def one(lam, lam_star):
-        return _core_jit(n, lam, lam_star, 0.0, fidelity=fidelity, m=m, wall=False)
+        return _core_jit(n, lam, lam_star, 0.0, fidelity=fidelity, m=m, wall=False,
+                         n_layers=n_layers)
 
     return jax.jit(jax.vmap(one))
 
@@ -115,7 +116,7 @@ def scaling(quick: bool, fig_dir) -> Section:
     for fid in couette.FIDELITIES:
         for N in sizes:
             n = jnp.arange(N)
-            f = jax.jit(lambda lam, ls, n=n, N=N, fid=fid: _core_jit(n, lam, ls, 0.0, fidelity=fid, m=N - 1 + 128, wall=False))
+            f = jax.jit(lambda lam, ls, n=n, N=N, fid=fid: _core_jit(n, lam, ls, 0.0, fidelity=fid, m=N - 1 + 128, wall=False, n_layers=N))
             compiled = f.lower(2.0, 1.0).compile()
             mem = compiled.memory_analysis()
             mem_bytes = (mem.temp_size_in_bytes + mem.output_size_in_bytes) if mem is not None else float("nan")

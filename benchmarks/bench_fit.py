@@ -375,22 +375,20 @@ def fitting(quick: bool, fig_dir) -> Section:
                    f"({s1['time'] / gj1['time']:.2f}x) when the call is inside the user's "
                    f"`jax.jit`: of each direct call {fmt_time(max(g1['time'] - gj1['time'], 0))} "
                    "is Python dispatch (parameter checks, equinox filter_jit).")
+        per_step = lm["time"] / max(int(str(lm["evals"]).split()[0]), 1)
         sec.text(
-            "Why: the cost is the symmetric model, not the LM engine. granjax evaluates the "
-            "recursion as a backward scan in log space over all M = 40 + 128 (tail) layers, for "
-            "two closures (the truncation bracket), with about five transcendental functions per "
-            "layer and closure, and differentiates it in forward mode (3 tangents). Measured in this "
+            "Why: at this size every LM step is a chain of tiny XLA kernels, and on XLA:CPU each "
+            "costs a fixed launch overhead. granjax's step evaluates the residuals and the "
+            "Jacobian of the symmetric model in one forward pass (the recursion and its 3 "
+            "tangents share one backward scan over the M = 40 + 128 (tail) layers, a custom JVP) "
+            "and solves the damped step from a Householder QR in plain jnp. Measured in this "
             f"run: a jitted granjax residual costs {fmt_time(costs['gj_res'])} and its Jacobian "
-            f"{fmt_time(costs['gj_jac'])}; the NumPy baseline solves the same tridiagonal system in "
-            f"linear space with one LAPACK banded solve, {fmt_time(costs['np_res'])} per residual "
-            f"and {fmt_time(costs['np_jac'])} per exact Jacobian; scipy's finite-difference "
-            f"Jacobian (4 residuals, ~{fmt_time(4 * costs['np_res'])}) costs "
-            + ("less than" if 4 * costs["np_res"] < 0.8 * costs["gj_jac"] else "about as much as"
-               if 4 * costs["np_res"] < 1.25 * costs["gj_jac"] else "more than")
-            + " the JAX one." + eng +
-            " A faster symmetric model (a linear-space tridiagonal solve with a custom JVP, or "
-            "an associative scan of the 2 x 2 transfer matrices, and a shorter default tail where "
-            "the truncation bound allows) is the fix; it is a change to granjax.couette."
+            f"{fmt_time(costs['gj_jac'])} (both including the ~10 us launch of a jitted call), "
+            f"about {fmt_time(per_step)} per LM step in all; the NumPy baseline solves the same "
+            f"tridiagonal system with one LAPACK banded solve, {fmt_time(costs['np_res'])} per "
+            f"residual and {fmt_time(costs['np_jac'])} per exact Jacobian, and scipy's "
+            f"finite-difference Jacobian costs 4 residuals (~{fmt_time(4 * costs['np_res'])})."
+            + eng
         )
 
     # time to reach a given error
@@ -579,14 +577,13 @@ def batches(quick: bool, fig_dir) -> Section:
         sec.text(msg + " The >= 50x target is met.")
     else:
         sec.text(
-            msg + " **The >= 50x target is missed.** Why: on a 2-core CPU `vmap` does not turn "
-            "the fits into wide parallel work. The symmetric recursion is a sequential scan over "
-            "168 layers whose per-layer work (transcendentals for 2 closures x batch) vectorizes "
-            "but does not get cheaper than NumPy's linear banded solve per profile; the LM step's "
-            "small dense linear algebra (two 43 x 3 least-squares solves per step, SVDs for the "
-            "covariance) becomes one LAPACK call per member; and the batched `while_loop` runs "
-            "every member until the slowest has converged (and the degenerate-start retry for all "
-            "when any member needs it). So the time per fit stays between "
+            msg + " **The >= 50x target is missed.** Why: on a 2-core CPU `vmap` makes the "
+            "fits wide vector work but not parallel work. The symmetric recursion is a sequential "
+            "scan over 168 layers; per layer and LM step the batch does a few vector operations "
+            "on batch x 2 closures x (1 + 3 tangents) numbers, which is memory-bound; and the "
+            "batched `while_loop` runs every member until the slowest has converged (members "
+            "that have converged are frozen, and the degenerate-start retry now runs only for "
+            "the members that need it). So the time per fit stays between "
             f"{fmt_time(best['time'] / best['count'])} (batch of {best['count']:,}) and "
             f"{fmt_time(worst['time'] / worst['count'])} (batch of {worst['count']:,}) over all batch "
             f"sizes, against {fmt_time(t_scipy)} for scipy; large batches also leave the caches "

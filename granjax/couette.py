@@ -15,9 +15,8 @@ and (vcouette1) reads :math:`v_n = c_n (v_{n-1} + v_{n+1})`. Three fidelities:
 ``"symmetric"``
     The full recursion (vcouette1) with both neighbours, ``v_0`` given and ``v -> 0`` deep in a
     semi-infinite solid (or ``v = 0`` at a stationary wall at layer ``wall_at``). Solved by the
-    backward ratio recursion :math:`r_n = v_n/v_{n-1} = c_n/(1 - c_n r_{n+1})` evaluated in log
-    space (Miller-type: the decaying solution is the minimal one, the forward recursion is
-    unstable). A positive decaying solution exists only while :math:`1 - c_n r_{n+1} > 0` for every
+    backward ratio recursion :math:`r_n = v_n/v_{n-1} = c_n/(1 - c_n r_{n+1})` (Miller-type: the
+    decaying solution is the minimal one, the forward recursion is unstable). A positive decaying solution exists only while :math:`1 - c_n r_{n+1} > 0` for every
     ``n``.
 ``"coupled"``
     The free-volume closure with the :math:`v_{n+2}` term of (flux) kept: :math:`J_{n,n+1} = 0`
@@ -27,8 +26,13 @@ and (vcouette1) reads :math:`v_n = c_n (v_{n-1} + v_{n+1})`. Three fidelities:
     :math:`J_{n,n+1} = 0` for ``n = 0, 1, ...``, a stationary wall at layer ``N`` has
     :math:`v_N = v_{N+1} = 0`.
 
-Numerics. Everything is computed from the log ratios :math:`x_n = \ln r_n`, so ``ln v`` far
-below the float64 range (``ln v = -1e5``) is exact. For the semi-infinite solid the grid stops
+Numerics. The profile is assembled from the log ratios :math:`x_n = \ln r_n`, so ``ln v`` far
+below the float64 range (``ln v = -1e5``) is exact. The recursion itself runs in linear space
+(only :math:`q_n = c_n r_{n+1}` and one quotient per layer are sequential; the logarithms
+:math:`x_n = \ln c_n - \ln(1 - q_n)` are taken afterwards, vectorised, for the requested layers
+only; an underflowing ``q`` is exactly 0 there), and its derivative is a custom JVP: the tangent
+obeys the linear recursion :math:`\dot x_n = (1 + w_n)\dot{\ln c_n} + w_n \dot x_{n+1}`,
+:math:`w_n = q_n/(1 - q_n)`, run in the same backward scan. For the semi-infinite solid the grid stops
 ``tail`` layers below the deepest requested layer; the true ratio at the truncation point lies
 between the "wall" closure (:math:`r_{M+1} = 0`) and the constant-coupling closure
 (:math:`r_{M+1} = r^*(c_{M+1})`, the fixed point of :math:`r = c/(1 - c r)`), because the map
@@ -45,6 +49,7 @@ Inside ``jit``/``vmap`` no exception can be raised: the result carries ``exists`
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -132,30 +137,99 @@ def _tail_log_ratio(log_c):
     return log_c + jnp.log(2.0) - jnp.log1p(jnp.sqrt(jnp.maximum(1.0 - 4.0 * safe * safe, 0.0)))
 
 
-def _ratio_recursion(log_c, x_last):
-    r"""Backward recursion ln r_k = ln c_k - ln(1 - c_k r_{k+1}) for k = M..1.
+def _backward_scan(step, init, xs, k):
+    """Reverse scan of ``step`` over the leading axis of ``xs`` in two parts: the layers ``>= k``
+    carry only (no per-layer output is stored), the ``k`` requested ones emit theirs."""
+    tail = jax.tree_util.tree_map(lambda a: a[k:], xs)
+    head = jax.tree_util.tree_map(lambda a: a[:k], xs)
+    carry, _ = jax.lax.scan(lambda c, x: (step(c, x)[0], None), init, tail, reverse=True)
+    return jax.lax.scan(step, carry, head, reverse=True)
 
-    ``log_c``: shape (M,), ``ln c_k`` for k = 1..M; ``x_last``: shape (B,), ``ln r_{M+1}`` for
-    B closures at once. Returns (x, ok) with x of shape (M, B) and ok (B,) whether every
-    ``1 - c_k r_{k+1}`` was positive. Where it is not, the value is clamped (kept finite) and
-    flagged.
+
+def _ratio_step(carry, cj, one):
+    """One layer of the primal recursion; the carry also tracks max q_j and max (c_j + q_j)."""
+    r_next, q_max, mono = carry[0], carry[-2], carry[-1]
+    q = cj * r_next
+    r = cj / (1.0 - jnp.minimum(q, one))
+    return r, q, jnp.maximum(q_max, q), jnp.maximum(mono, cj + q)
+
+
+def _ratio_scan(log_c, x_last, k):
+    r"""The primal recursion in linear space: ``q_j = c_j r_{j+1}``, ``r_j = c_j / (1 - q_j)``.
+
+    Only a product and a quotient run sequentially; the logarithms are taken afterwards,
+    vectorised and only for the ``k`` layers that are asked for:
+    :math:`\ln r_j = \ln c_j - \ln(1 - q_j)`. Underflow is harmless: ``r`` enters only through
+    ``q`` and ``q`` only through ``log1p(-q)``, so a ``q`` below the float range is exactly 0
+    there. Where ``q_j >= 1`` (no positive solution) it is clamped below 1 so that everything
+    stays finite (and flagged by the caller). Returns ``(x[:k], max_j q_j, max_j (c_j + q_j))``;
+    the solution exists while the first is below 1, it is monotone while the second is
+    (``r_j < 1`` is ``c_j + q_j < 1``).
     """
-    tiny = jnp.finfo(log_c.dtype).eps
+    one = 1.0 - jnp.finfo(log_c.dtype).eps
 
-    def step(x_next, lc):
-        y = lc + x_next
-        bad = y >= -tiny
-        x = lc - _log1mexp(jnp.minimum(y, -tiny))
-        return x, (x, bad)
+    def step(carry, cj):
+        r, q, q_max, mono = _ratio_step(carry, cj, one)
+        return (r, q_max, mono), q
 
-    _, (x, bad) = jax.lax.scan(step, x_last, log_c, reverse=True)
-    return x, ~jnp.any(bad, axis=0)
+    r_last = jnp.exp(x_last)
+    zero = jnp.zeros_like(r_last)
+    (_, q_max, mono), q = _backward_scan(step, (r_last, zero, zero), jnp.exp(log_c), k)
+    return log_c[:k, None] - jnp.log1p(-jnp.minimum(q, one)), q_max, mono
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _ratio_recursion_xq(log_c, x_last, k):
+    return _ratio_scan(log_c, x_last, k)
+
+
+@_ratio_recursion_xq.defjvp
+def _ratio_recursion_jvp(k, primals, tangents):
+    r"""Tangent of the recursion, itself a linear first-order recursion run in the same backward
+    scan as the primal: :math:`\dot x_j = (1 + w_j)\,\dot{\ln c_j} + w_j\,\dot x_{j+1}` with
+    :math:`w_j = q_j/(1 - q_j)` (zero where ``q_j`` was clamped). Cheaper than differentiating
+    the scan body, and exact. The two flags' maxima get zero tangents (they are only compared)."""
+    log_c, x_last = primals
+    dlc, dxl = tangents
+    one = 1.0 - jnp.finfo(log_c.dtype).eps
+
+    def step(carry, inp):
+        cj, dj = inp
+        r, q, q_max, mono = _ratio_step(carry, cj, one)
+        live = q < one
+        w = jnp.where(live, q / (1.0 - jnp.where(live, q, 0.0)), 0.0)
+        d = (1.0 + w) * dj + w * carry[1]
+        return (r, d, q_max, mono), (q, d)
+
+    r_last = jnp.exp(x_last)
+    zero = jnp.zeros_like(r_last)
+    init = (r_last, jnp.broadcast_to(dxl, r_last.shape), zero, zero)
+    (_, _, q_max, mono), (q, dx) = _backward_scan(step, init, (jnp.exp(log_c), dlc), k)
+    x = log_c[:k, None] - jnp.log1p(-jnp.minimum(q, one))
+    return (x, q_max, mono), (dx, jnp.zeros_like(q_max), jnp.zeros_like(mono))
+
+
+def _ratio_recursion(log_c, x_last, k=None):
+    r"""Backward recursion ln r_j = ln c_j - ln(1 - c_j r_{j+1}) for j = M..1.
+
+    ``log_c``: shape (M,), ``ln c_j`` for j = 1..M; ``x_last``: shape (B,), ``ln r_{M+1}`` for
+    B closures at once; ``k`` (static, default M): how many of the ratios ``ln r_1..ln r_k`` to
+    return. Returns ``(x, ok, monotone)``: x of shape (k, B); ok (B,) whether every
+    ``1 - c_j r_{j+1}`` was positive (where it is not, the value is clamped, kept finite, and
+    flagged); monotone (B,) whether every ratio ``r_j = c_j/(1 - q_j)`` is below 1.
+    """
+    k = log_c.shape[0] if k is None else int(k)
+    x, q_max, mono = _ratio_recursion_xq(log_c, x_last, k)
+    return x, q_max < 1.0 - jnp.finfo(log_c.dtype).eps, mono < 1.0
 
 
 def _log_v_from_ratios(x, log_v0):
-    """ln v_n for n = 0..M from ln r_1..ln r_M (shape (M, ...))."""
+    """ln v_n for n = 0..M from ln r_1..ln r_M (shape (M, ...)).
+
+    The running sum is an associative (pairwise) scan: log-depth vector adds, and pairwise
+    summation's rounding, where ``jnp.cumsum`` lowers to an O(M^2) ``reduce_window`` on CPU."""
     zero = jnp.zeros_like(x[:1])
-    return log_v0 + jnp.concatenate([zero, jnp.cumsum(x, axis=0)], axis=0)
+    return log_v0 + jnp.concatenate([zero, jax.lax.associative_scan(jnp.add, x, axis=0)], axis=0)
 
 
 def _softplus(x):
@@ -262,8 +336,9 @@ def _solve_coupled(x0, lam, lam_star):
 # ----------------------------------------------------------------------------- core
 
 
-def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
-    """Profile on layers 1..m (static m), gathered at the integer layers ``n``."""
+def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall, n_layers=None):
+    """Profile on layers 1..m (static m), gathered at the integer layers ``n < n_layers``
+    (``n_layers=None``: the log ratios of all m layers are formed)."""
     dtype = jnp.result_type(lam, lam_star, log_v0, 0.0)
     lam, lam_star, log_v0 = (jnp.asarray(p, dtype) for p in (lam, lam_star, log_v0))
     nf = n.astype(dtype)
@@ -283,17 +358,21 @@ def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
         closures = jnp.full((1,), _PAD_LOG, dtype)  # r_N = 0 at the wall (N = m + 1)
     else:
         closures = jnp.stack([jnp.asarray(_PAD_LOG, dtype), _tail_log_ratio(log_c_next)])
-    x_sym, ok_sym = _ratio_recursion(log_c, closures)
+    # symmetric: only ln r_1..ln r_K of the requested layers are needed (the deeper ones act
+    # through the recursion); coupled: all of them (Newton's start)
+    k_head = m if fidelity == "coupled" or n_layers is None else min(m, max(n_layers - 1, 1))
+    x_sym, ok_sym, mono_sym = _ratio_recursion(log_c, closures, k_head)
     tail_ok = jnp.asarray(True) if wall else (log_c_next < jnp.log(jnp.asarray(0.5, dtype)))
 
     if fidelity == "symmetric":
-        lv = _log_v_from_ratios(x_sym, log_v0)  # (m + 1, B)
+        lv = _log_v_from_ratios(x_sym, log_v0)  # (k_head + 1, B)
         lv_mid = 0.5 * (lv[:, 0] + lv[:, -1])
         half_width = 0.5 * jnp.abs(lv[:, -1] - lv[:, 0])
         phi = phi_exp
         exists_core = jnp.all(ok_sym)
         status_bad = jnp.asarray(1)
         residual = zero
+        monotone = jnp.all(mono_sym)  # every ratio of both closures below 1, all m layers
     else:  # coupled
         x0 = jax.lax.stop_gradient(x_sym[:, 0])
         x = _solve_coupled(x0, lam, lam_star)
@@ -307,7 +386,7 @@ def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
             half_width = jnp.zeros_like(lv_mid)
         else:
             lc = jax.lax.stop_gradient(log_phi[1:] - 1.0 / lam_star)
-            xb, _ = _ratio_recursion(lc, closures)
+            xb, _, _ = _ratio_recursion(lc, closures)
             lvb = _log_v_from_ratios(xb, log_v0)
             half_width = 0.5 * jnp.abs(lvb[:, -1] - lvb[:, 0])
         phi_grid = jnp.exp(log_phi)
@@ -315,8 +394,9 @@ def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
         phi = jnp.where(n <= m, phi_grid[safe_n], phi_grid[-1] * jnp.exp(-(nf - m) / lam))
         exists_core = converged
         status_bad = jnp.asarray(3)
+        monotone = jnp.all(jnp.diff(lv_mid) < 0)
 
-    safe_n = jnp.clip(n, 0, m)
+    safe_n = jnp.clip(n, 0, lv_mid.shape[0] - 1)
     behind_wall = n > m if wall else jnp.zeros(n.shape, bool)
     log_v = jnp.where(behind_wall, -jnp.inf, lv_mid[safe_n])
     trunc = jnp.max(jnp.where(behind_wall, 0.0, half_width[safe_n]), initial=0.0)
@@ -326,11 +406,10 @@ def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall):
     exists = status == 0
     if fidelity == "coupled":
         status = jnp.where(~jnp.all(ok_sym) & ~converged, 1, status)
-    monotone = jnp.all(jnp.diff(lv_mid) < 0)
     return CouetteProfile(log_v, phi, exists, status, trunc, residual, jnp.asarray(monotone))
 
 
-_core_jit = jax.jit(_core, static_argnames=("fidelity", "m", "wall"))
+_core_jit = jax.jit(_core, static_argnames=("fidelity", "m", "wall", "n_layers"))
 
 
 def _is_concrete(*xs):
@@ -407,7 +486,8 @@ def profile(
         for name, val in (("lam", lam), ("lam_star", lam_star)):
             if np.any(~(np.asarray(val) > 0)):
                 raise ParameterError(f"{name} = {val} must be positive and finite")
-    out = _core_jit(n, lam, lam_star, log_v0, fidelity=fidelity, m=m, wall=wall_at is not None)
+    out = _core_jit(n, lam, lam_star, log_v0, fidelity=fidelity, m=m, wall=wall_at is not None,
+                    n_layers=n_layers)
     if _is_concrete(out.status, lam, lam_star, log_v0):
         status = np.asarray(out.status)
         if np.any(status != 0):

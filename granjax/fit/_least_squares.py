@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import optax
 
 from .._errors import FitError, ParameterError
+from ._linalg import damped_step, qr_r, svd_small
 from ._losses import check_loss, robust_residuals
 from ._params import (
     Layout,
@@ -98,10 +99,12 @@ def working_dtype(params: dict[str, Param], args):
 # Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status).
 
 
-def _lm_run(fn, jac_fn, edge_fn, u0, identity, opts, rtol, atol):
+def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=True):
     """One Levenberg-Marquardt run with Nielsen's damping update.
 
-    The step solves ``min |J h + r|^2 + lam |D h|^2`` by least squares on the augmented system;
+    The step solves ``min |J h + r|^2 + lam |D h|^2`` from the QR factorisation ``J = QR`` kept
+    with each new Jacobian (``_linalg.damped_step``: the ``2p x p`` system ``[R; sqrt(lam) D]``);
+    the residuals and the Jacobian of a trial point come from one forward-mode pass;
     ``D`` is the running maximum of the column norms of ``J`` (MINPACK's scale-invariant choice)
     or, where ``identity``, a constant (damping in the internal coordinates, scaled by the start
     values). Converged when the scaled gradient (cosine between ``r`` and each column of ``J``)
@@ -127,22 +130,22 @@ def _lm_run(fn, jac_fn, edge_fn, u0, identity, opts, rtol, atol):
         return jnp.max(jnp.where(active, jnp.abs(jac.T @ r) / denom, 0.0)) <= atol
 
     def body(c):
-        u, r, jac, d, lam, nu, step, _ = c
+        u, r, jac, rr, qtr, d, lam, nu, step, _ = c
         d = jnp.where(identity, d, jnp.maximum(d, jnp.linalg.norm(jac, axis=0)))
-        aug = jnp.concatenate([jac, jnp.diag(jnp.sqrt(lam) * d)], axis=0)
-        h = jnp.linalg.lstsq(aug, -jnp.concatenate([r, jnp.zeros(p, r.dtype)]))[0]
+        h = damped_step(rr, qtr, lam, d)
         u_new = u + h
-        r_new = fn(u_new)
+        r_new, jac_trial = value_and_jac(u_new)
         f, f_new = cost(r), cost(r_new)
         jh = jac @ h
         predicted = -(r @ jh) - 0.5 * (jh @ jh)  # no cancellation against f
         rho = (f - f_new) / jnp.where(predicted > 0, predicted, 1.0)
         ok = jnp.isfinite(f_new) & (predicted > 0) & (rho > 1e-4)
-        jac_new = jax.lax.cond(ok, jac_fn, lambda _: jac, u_new)
+        jac_new = jnp.where(ok, jac_trial, jac)
+        rr_new, qtr_new = qr_r(jac_trial, r_new)
         small_step = jnp.linalg.norm(d * h) <= rtol * (jnp.linalg.norm(d * u) + rtol)
         flat = (f - f_new <= rtol**2 * f) & (predicted <= rtol**2 * f)
-        h_gn = jnp.linalg.lstsq(jac, -r)[0]
-        at_floor = ~ok & (f - cost(r + jac @ h_gn) <= jnp.maximum(rtol**2, 16 * eps) * f)
+        # the undamped (Gauss-Newton) model's best decrease, 0.5 |Q^T r|^2 (no cancellation)
+        at_floor = ~ok & (0.5 * (qtr @ qtr) <= jnp.maximum(rtol**2, 16 * eps) * f)
         done = (ok & (gradient_small(u_new, r_new, jac_new) | (small_step & flat) | (f_new == 0))) | at_floor
         lam = jnp.where(ok, lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), lam * nu)
         nu = jnp.where(ok, 2.0, 2 * nu)
@@ -152,17 +155,18 @@ def _lm_run(fn, jac_fn, edge_fn, u0, identity, opts, rtol, atol):
         g_rel = jnp.abs(jac.T @ r) / jnp.maximum(d * jnp.linalg.norm(r), jnp.finfo(r.dtype).tiny)
         settled = stuck & (jnp.max(g_rel) <= jnp.sqrt(atol))
         flag = jnp.where(settled | done, 1, jnp.where(stuck, 2, 0))
-        return (jnp.where(ok, u_new, u), jnp.where(ok, r_new, r), jac_new, d, lam, nu,
-                step + 1, flag)
+        return (jnp.where(ok, u_new, u), jnp.where(ok, r_new, r), jac_new,
+                jnp.where(ok, rr_new, rr), jnp.where(ok, qtr_new, qtr), d, lam, nu, step + 1, flag)
 
     def cond(c):
         return (c[-1] == 0) & (c[-2] < opts.max_steps)
 
-    r0, jac0 = fn(u0), jac_fn(u0)
+    r0, jac0 = value_and_jac(u0)
+    rr0, qtr0 = qr_r(jac0, r0)
     d0 = jnp.linalg.norm(jac0, axis=0)
     d0 = jnp.where(identity, jnp.max(d0), d0)
-    carry = (u0, r0, jac0, d0, jnp.asarray(1e-3, r0.dtype), jnp.asarray(2.0, r0.dtype),
-             jnp.asarray(0), gradient_small(u0, r0, jac0).astype(int))
+    carry = (u0, r0, jac0, rr0, qtr0, d0, jnp.asarray(1e-3, r0.dtype), jnp.asarray(2.0, r0.dtype),
+             jnp.asarray(0), jnp.where(active, gradient_small(u0, r0, jac0).astype(int), 1))
     u, r, jac, *_, steps, flag = jax.lax.while_loop(cond, body, carry)
     # snap coordinates that converged onto a bound exactly onto it
     near, ue = edge_fn(u)
@@ -191,14 +195,21 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     The retry is a ``while_loop`` of at most one pass, so under ``vmap`` it costs nothing unless
     some member needs it; the better of the two runs (converged first, then lower cost) is kept.
     """
-    jac_fn = jax.jacfwd(fn)
-    first = _lm_run(fn, jac_fn, edge_fn, u0, False, opts, rtol, atol)
+    def value_and_jac(u):
+        # jax.jacfwd's own construction, keeping the primal: one pass gives r and J
+        basis = jnp.eye(u.shape[0], dtype=u.dtype)
+        return jax.vmap(lambda t: jax.jvp(fn, (u,), (t,)), out_axes=(None, -1))(basis)
+
+    first = _lm_run(value_and_jac, fn, edge_fn, u0, False, opts, rtol, atol)
 
     def retry(c):
-        best, _ = c
-        again = _lm_run(fn, jac_fn, edge_fn, u0, True, opts, rtol, atol)
+        best, active = c
+        # members that need no retry start (and stay) done: under vmap the retry's loop then runs
+        # only as long as the retried members need, not as long as the slowest of the batch would
+        again = _lm_run(value_and_jac, fn, edge_fn, u0, True, opts, rtol, atol, active)
         better = ((again[3] == 1) & (best[3] != 1)) | (
             ((again[3] == 1) | (best[3] != 1)) & (again[1] < best[1]))
+        better = better & active
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), again, best)
         return keep[:2] + (best[2] + again[2],) + keep[3:], jnp.asarray(False)
 
@@ -265,7 +276,7 @@ def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
     def scaled_cov(keep):
         js = jnp.where(keep, jac / safe, 0.0)
         aug = jnp.concatenate([js, jnp.diag((~keep).astype(dtype))], axis=0)
-        _, sv, vt = jnp.linalg.svd(aug, full_matrices=False)
+        sv, vt = svd_small(qr_r(aug))  # the singular values of aug are those of its R
         rank_ok = sv[-1] > sv[0] * eps * max(n, p)
         inv = jnp.where(sv > 0, 1.0 / jnp.where(sv > 0, sv, 1.0) ** 2, 0.0)
         cov = (vt.T * inv) @ vt / jnp.outer(safe, safe)

@@ -113,8 +113,14 @@ class Layout:
 
 
 def start_values(params: dict[str, Param], dtype) -> jax.Array:
-    """All parameter values (start or fixed) as one array."""
-    return jnp.stack([jnp.asarray(p.value, dtype) for p in params.values()])
+    """All parameter values (start or fixed) as one array.
+
+    Concrete values are stacked in NumPy (no eager JAX dispatch on the per-call path); traced
+    ones (a ``vmap`` over start values) with ``jnp``."""
+    values = [p.value for p in params.values()]
+    if any(isinstance(v, jax.core.Tracer) for v in values):
+        return jnp.stack([jnp.asarray(v, dtype) for v in values])
+    return np.stack([np.asarray(v, dtype) for v in values])
 
 
 def scales(layout: Layout, x0: jax.Array) -> jax.Array:

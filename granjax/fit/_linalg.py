@@ -1,0 +1,119 @@
+"""Small dense linear algebra for the fit engine, in plain ``jnp`` (no LAPACK custom calls).
+
+A fit has few parameters (p <= ~20) and many residuals. The LM step and the covariance need a
+QR factorisation of an ``n x p`` Jacobian and the SVD of a ``p x p`` triangle. Written here as
+Householder reflections (a static loop over the ``p`` columns) and a one-sided Jacobi SVD, they
+are ordinary vector operations: under ``vmap`` the whole batch is factorised at once instead of
+one LAPACK call per member, and no call into the intra-op thread pool is made. The latter
+matters: jaxlib's batched LAPACK kernels (``svd``, ``gesdd`` via ``lstsq``) split their batch
+over that pool and wait for it, and two of them running concurrently inside a vmapped
+``while_loop`` on a 2-thread pool deadlock (observed with jaxlib 0.10.2 on a 2-core CPU: both
+pool threads wait in ``jax::ParallelBatchMap``, the process sits at 0 % CPU forever).
+
+Accuracy: Householder QR is backward stable (the same algorithm as LAPACK ``geqrf``) and the
+one-sided (Hestenes) Jacobi SVD computes singular values to high relative accuracy, so the NIST
+StRD tests hold at the same digits as with LAPACK.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+_JACOBI_SWEEPS = 12  # quadratic convergence: 6-8 sweeps reach float64 rounding for p <= 20
+
+
+def qr_r(a, b=None):
+    r"""Householder QR of ``a`` (n x p, n >= p): returns ``R`` (p x p, upper triangular) and,
+    if ``b`` (n,) or (n, k) is given, the first p rows of :math:`Q^T b`.
+
+    ``b`` rides along as extra columns of ``a``, so Q is never formed. A zero column is left as it
+    is (its diagonal entry of R is 0).
+    """
+    n, p = a.shape
+    vec = b is not None and b.ndim == 1
+    work = a if b is None else jnp.concatenate([a, b[:, None] if vec else b], axis=1)
+    rows = jnp.arange(n)
+    tiny = jnp.finfo(a.dtype).tiny
+    for k in range(p):
+        col = jnp.where(rows >= k, work[:, k], 0.0)
+        norm = jnp.sqrt(jnp.sum(jnp.square(col)))
+        akk = work[k, k]
+        alpha = -jnp.where(akk >= 0, 1.0, -1.0) * norm
+        v = col.at[k].add(-alpha)
+        vv = jnp.sum(jnp.square(v))
+        beta = jnp.where(vv > tiny, 2.0 / jnp.where(vv > tiny, vv, 1.0), 0.0)
+        work = work - (beta * v)[:, None] * (v @ work)[None, :]
+    r = jnp.triu(work[:p, :p])
+    if b is None:
+        return r
+    qtb = work[:p, p:]
+    return r, (qtb[:, 0] if vec else qtb)
+
+
+def solve_upper(r, y):
+    """Back substitution ``R x = y`` for upper-triangular ``R`` (p x p); a zero (or
+    rounding-level) pivot gives the component 0 (the basic solution of a singular system)."""
+    p = r.shape[0]
+    scale = jnp.max(jnp.abs(jnp.diag(r)))
+    small = jnp.finfo(r.dtype).eps * p * scale
+    x = jnp.zeros_like(y)
+    for i in reversed(range(p)):
+        piv = r[i, i]
+        ok = jnp.abs(piv) > small
+        xi = (y[i] - r[i, i + 1:] @ x[i + 1:]) / jnp.where(ok, piv, 1.0)
+        x = x.at[i].set(jnp.where(ok, xi, 0.0))
+    return x
+
+
+def damped_step(r, qtr, lam, d):
+    r"""The LM step :math:`h = \arg\min |J h + r|^2 + \lambda |D h|^2` from ``J = QR``:
+    the same minimum as :math:`|R h + Q^T r|^2 + \lambda |D h|^2`, solved by a QR of the
+    ``2p x p`` matrix :math:`[R; \sqrt{\lambda} D]` (MINPACK's approach, no normal equations)."""
+    p = r.shape[0]
+    aug = jnp.concatenate([r, jnp.diag(jnp.sqrt(lam) * d)], axis=0)
+    rhs = -jnp.concatenate([qtr, jnp.zeros(p, qtr.dtype)])
+    r2, y = qr_r(aug, rhs)
+    return solve_upper(r2, y)
+
+
+def _rotate(u, v, i, j):
+    """One Jacobi rotation making columns i and j of ``u`` orthogonal (applied to ``v`` too)."""
+    ui, uj = u[:, i], u[:, j]
+    alpha, beta, gamma = ui @ ui, uj @ uj, ui @ uj
+    tiny = jnp.finfo(u.dtype).tiny
+    live = jnp.abs(gamma) > jnp.finfo(u.dtype).eps * jnp.sqrt(alpha * beta) + tiny
+    zeta = (beta - alpha) / (2.0 * jnp.where(live, gamma, 1.0))
+    t = jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta))
+    t = jnp.where(live, t, 0.0)
+    c = 1.0 / jnp.sqrt(1.0 + t * t)
+    s = c * t
+
+    def apply(m):
+        mi, mj = m[:, i], m[:, j]
+        return m.at[:, i].set(c * mi - s * mj).at[:, j].set(s * mi + c * mj)
+
+    return apply(u), apply(v)
+
+
+def svd_small(a):
+    r"""SVD of a small square matrix by one-sided (Hestenes) Jacobi: returns ``(s, vt)`` with the
+    singular values in decreasing order and :math:`A = U \operatorname{diag}(s) V^T`.
+
+    Columns of :math:`U\Sigma = A V` are orthogonalised pairwise by plane rotations, a fixed
+    number of cyclic sweeps (a ``fori_loop``); the singular values are the column norms.
+    """
+    p = a.shape[1]
+    v0 = jnp.eye(p, dtype=a.dtype)
+    pairs = [(i, j) for i in range(p) for j in range(i + 1, p)]
+
+    def sweep(_, uv):
+        u, v = uv
+        for i, j in pairs:
+            u, v = _rotate(u, v, i, j)
+        return u, v
+
+    u, v = jax.lax.fori_loop(0, _JACOBI_SWEEPS, sweep, (a, v0)) if pairs else (a, v0)
+    s = jnp.sqrt(jnp.sum(jnp.square(u), axis=0))
+    order = jnp.argsort(-s)
+    return s[order], v[:, order].T

@@ -113,7 +113,6 @@ def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=T
     a relative decrease of the cost below ``rtol**2``, or when a rejected step finds that not even
     the undamped Gauss-Newton step predicts a decrease beyond rounding.
     """
-    p = u0.shape[0]
     eps = jnp.finfo(u0.dtype).eps
 
     def cost(r):

@@ -138,7 +138,7 @@ def _run_granjax(prob, method, quick, **extra):
     x = np.array([float(r.values[k]) for k in prob.names])
     label = GJ_LABEL[method] + "".join(f" ({k} {v:g})" for k, v in extra.items())
     jac = "exact (JAX forward mode)" if method == "lm" else "exact (JAX reverse mode)"
-    return dict(row, method=label, jac=jac, x=x, ok=bool(r.converged),
+    return dict(row, method=label, jac=jac, x=x, ok=bool(r.converged), steps=int(r.n_steps),
                 evals=f"{int(r.n_steps)} steps", chi2=float(r.chi2))
 
 
@@ -375,7 +375,7 @@ def fitting(quick: bool, fig_dir) -> Section:
                    f"({s1['time'] / gj1['time']:.2f}x) when the call is inside the user's "
                    f"`jax.jit`: of each direct call {fmt_time(max(g1['time'] - gj1['time'], 0))} "
                    "is Python dispatch (parameter checks, equinox filter_jit).")
-        per_step = lm["time"] / max(int(str(lm["evals"]).split()[0]), 1)
+        per_step = lm["time"] / max(lm["steps"], 1)
         sec.text(
             "Why: at this size every LM step is a chain of tiny XLA kernels, and on XLA:CPU each "
             "costs a fixed launch overhead. granjax's step evaluates the residuals and the "

@@ -125,9 +125,9 @@ def density(phi, *, rho_cp, a):
 # ----------------------------------------------------------------------------- helpers
 
 
-def _log1mexp(x):
-    """ln(1 - e^x) for x < 0, accurate at both ends (Maechler 2012)."""
-    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)), jnp.log1p(-jnp.exp(x)))
+def _below_one(dtype):
+    """The largest ``q`` kept in ``1 - q``: where ``q`` reaches it, no positive solution exists."""
+    return 1.0 - jnp.finfo(dtype).eps
 
 
 def _tail_log_ratio(log_c):
@@ -146,9 +146,8 @@ def _backward_scan(step, init, xs, k):
     return jax.lax.scan(step, carry, head, reverse=True)
 
 
-def _ratio_step(carry, cj, one):
-    """One layer of the primal recursion; the carry also tracks max q_j and max (c_j + q_j)."""
-    r_next, q_max, mono = carry[0], carry[-2], carry[-1]
+def _ratio_step(r_next, q_max, mono, cj, one):
+    """One layer of the primal recursion, also tracking max q_j and max (c_j + q_j)."""
     q = cj * r_next
     r = cj / (1.0 - jnp.minimum(q, one))
     return r, q, jnp.maximum(q_max, q), jnp.maximum(mono, cj + q)
@@ -166,10 +165,10 @@ def _ratio_scan(log_c, x_last, k):
     the solution exists while the first is below 1, it is monotone while the second is
     (``r_j < 1`` is ``c_j + q_j < 1``).
     """
-    one = 1.0 - jnp.finfo(log_c.dtype).eps
+    one = _below_one(log_c.dtype)
 
     def step(carry, cj):
-        r, q, q_max, mono = _ratio_step(carry, cj, one)
+        r, q, q_max, mono = _ratio_step(*carry, cj, one)
         return (r, q_max, mono), q
 
     r_last = jnp.exp(x_last)
@@ -191,14 +190,15 @@ def _ratio_recursion_jvp(k, primals, tangents):
     the scan body, and exact. The two flags' maxima get zero tangents (they are only compared)."""
     log_c, x_last = primals
     dlc, dxl = tangents
-    one = 1.0 - jnp.finfo(log_c.dtype).eps
+    one = _below_one(log_c.dtype)
 
     def step(carry, inp):
+        r_next, d_next, q_max, mono = carry
         cj, dj = inp
-        r, q, q_max, mono = _ratio_step(carry, cj, one)
+        r, q, q_max, mono = _ratio_step(r_next, q_max, mono, cj, one)
         live = q < one
         w = jnp.where(live, q / (1.0 - jnp.where(live, q, 0.0)), 0.0)
-        d = (1.0 + w) * dj + w * carry[1]
+        d = (1.0 + w) * dj + w * d_next
         return (r, d, q_max, mono), (q, d)
 
     r_last = jnp.exp(x_last)
@@ -220,7 +220,7 @@ def _ratio_recursion(log_c, x_last, k=None):
     """
     k = log_c.shape[0] if k is None else int(k)
     x, q_max, mono = _ratio_recursion_xq(log_c, x_last, k)
-    return x, q_max < 1.0 - jnp.finfo(log_c.dtype).eps, mono < 1.0
+    return x, q_max < _below_one(log_c.dtype), mono < 1.0
 
 
 def _log_v_from_ratios(x, log_v0):
@@ -336,9 +336,8 @@ def _solve_coupled(x0, lam, lam_star):
 # ----------------------------------------------------------------------------- core
 
 
-def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall, n_layers=None):
-    """Profile on layers 1..m (static m), gathered at the integer layers ``n < n_layers``
-    (``n_layers=None``: the log ratios of all m layers are formed)."""
+def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall, n_layers):
+    """Profile on layers 1..m (static m), gathered at the integer layers ``n < n_layers``."""
     dtype = jnp.result_type(lam, lam_star, log_v0, 0.0)
     lam, lam_star, log_v0 = (jnp.asarray(p, dtype) for p in (lam, lam_star, log_v0))
     nf = n.astype(dtype)
@@ -360,7 +359,7 @@ def _core(n, lam, lam_star, log_v0, *, fidelity, m, wall, n_layers=None):
         closures = jnp.stack([jnp.asarray(_PAD_LOG, dtype), _tail_log_ratio(log_c_next)])
     # symmetric: only ln r_1..ln r_K of the requested layers are needed (the deeper ones act
     # through the recursion); coupled: all of them (Newton's start)
-    k_head = m if fidelity == "coupled" or n_layers is None else min(m, max(n_layers - 1, 1))
+    k_head = m if fidelity == "coupled" else min(m, max(n_layers - 1, 1))
     x_sym, ok_sym, mono_sym = _ratio_recursion(log_c, closures, k_head)
     tail_ok = jnp.asarray(True) if wall else (log_c_next < jnp.log(jnp.asarray(0.5, dtype)))
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-_JACOBI_SWEEPS = 12  # quadratic convergence: 6-8 sweeps reach float64 rounding for p <= 20
+_JACOBI_SWEEPS = 30  # a bound only: sweeps stop once none rotates (3-6 for p <= 20 in float64)
 
 
 def qr_r(a, b=None):
@@ -78,7 +78,8 @@ def damped_step(r, qtr, lam, d):
 
 
 def _rotate(u, v, i, j):
-    """One Jacobi rotation making columns i and j of ``u`` orthogonal (applied to ``v`` too)."""
+    """One Jacobi rotation making columns i and j of ``u`` orthogonal (applied to ``v`` too);
+    also returns whether the pair was not yet orthogonal to rounding (else it is left as is)."""
     ui, uj = u[:, i], u[:, j]
     alpha, beta, gamma = ui @ ui, uj @ uj, ui @ uj
     tiny = jnp.finfo(u.dtype).tiny
@@ -93,27 +94,33 @@ def _rotate(u, v, i, j):
         mi, mj = m[:, i], m[:, j]
         return m.at[:, i].set(c * mi - s * mj).at[:, j].set(s * mi + c * mj)
 
-    return apply(u), apply(v)
+    return apply(u), apply(v), live
 
 
 def svd_small(a):
     r"""SVD of a small square matrix by one-sided (Hestenes) Jacobi: returns ``(s, vt)`` with the
     singular values in decreasing order and :math:`A = U \operatorname{diag}(s) V^T`.
 
-    Columns of :math:`U\Sigma = A V` are orthogonalised pairwise by plane rotations, a fixed
-    number of cyclic sweeps (a ``fori_loop``); the singular values are the column norms.
+    Columns of :math:`U\Sigma = A V` are orthogonalised pairwise by plane rotations, in cyclic
+    sweeps until a sweep rotates no pair (a ``while_loop``; a sweep that rotates nothing changes
+    nothing, so stopping there is exact); the singular values are the column norms.
     """
     p = a.shape[1]
     v0 = jnp.eye(p, dtype=a.dtype)
     pairs = [(i, j) for i in range(p) for j in range(i + 1, p)]
+    if not pairs:
+        return jnp.sqrt(jnp.sum(jnp.square(a), axis=0)), v0
 
-    def sweep(_, uv):
-        u, v = uv
+    def sweep(c):
+        u, v, n, _ = c
+        rotated = jnp.asarray(False)
         for i, j in pairs:
-            u, v = _rotate(u, v, i, j)
-        return u, v
+            u, v, live = _rotate(u, v, i, j)
+            rotated = rotated | live
+        return u, v, n + 1, rotated
 
-    u, v = jax.lax.fori_loop(0, _JACOBI_SWEEPS, sweep, (a, v0)) if pairs else (a, v0)
+    u, v, _, _ = jax.lax.while_loop(lambda c: c[3] & (c[2] < _JACOBI_SWEEPS), sweep,
+                                    (a, v0, jnp.asarray(0), jnp.asarray(True)))
     s = jnp.sqrt(jnp.sum(jnp.square(u), axis=0))
     order = jnp.argsort(-s)
     return s[order], v[:, order].T

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.optimize import least_squares as scipy_least_squares
 
 from granjax.fit import fit_batch, least_squares
+from granjax.fit._batch import CPU_CHUNK
 
 from . import _fit_problems as P
 from ._common import Section, first_call_time, fmt_time, median_time
@@ -374,13 +375,14 @@ def fitting(quick: bool, fig_dir) -> Section:
                    f"({s1['time'] / g1['time']:.2f}x), and {fmt_time(gj1['time'])} "
                    f"({s1['time'] / gj1['time']:.2f}x) when the call is inside the user's "
                    f"`jax.jit`: of each direct call {fmt_time(max(g1['time'] - gj1['time'], 0))} "
-                   "is Python dispatch (parameter checks, equinox filter_jit).")
+                   "is Python dispatch (parameter checks, the jitted call).")
         per_step = lm["time"] / max(lm["steps"], 1)
         sec.text(
             "Why: at this size every LM step is a chain of tiny XLA kernels, and on XLA:CPU each "
             "costs a fixed launch overhead. granjax's step evaluates the residuals and the "
-            "Jacobian of the symmetric model in one forward pass (the recursion and its 3 "
-            "tangents share one backward scan over the M = 40 + 128 (tail) layers, a custom JVP) "
+            "Jacobian of the symmetric model in one forward pass (the recursion and its tangent "
+            "coefficients share one backward scan over the 39 requested layers and an adaptive "
+            "tail, a custom JVP) "
             "and solves the damped step from a Householder QR in plain jnp. Measured in this "
             f"run: a jitted granjax residual costs {fmt_time(costs['gj_res'])} and its Jacobian "
             f"{fmt_time(costs['gj_jac'])} (both including the ~10 us launch of a jitted call), "
@@ -530,8 +532,7 @@ def batches(quick: bool, fig_dir) -> Section:
     t_scipy_before, ok_scipy = _scipy_loop(loop_n)
     rows, data = [], []
     for count in sizes:
-        reps = 3 if count < 1000 else 1
-        d = _run_batch(count, reps)
+        d = _run_batch(count, 3)
         data.append(d)
     t_scipy_after, _ = _scipy_loop(loop_n)
     t_scipy = 0.5 * (t_scipy_before + t_scipy_after)
@@ -547,7 +548,10 @@ def batches(quick: bool, fig_dir) -> Section:
         f"Couette 3-parameter fits ({P.N_LAYERS} layers, symmetric, the data of section 2 drawn "
         "again with one seed per batch) in one `granjax.fit.fit_batch` call, jitted once per batch "
         "size (`compile` = trace + XLA compile, reported apart; the time is the median of the "
-        "compiled call over 3 runs below 1,000 profiles, a single run from 1,000 on). The scipy loop runs "
+        "compiled call over 3 runs). `fit_batch` runs a batch of more than "
+        f"{CPU_CHUNK} profiles on a CPU as a sequence of equal vmapped chunks of at most "
+        f"{CPU_CHUNK} (its default `chunk_size=\"auto\"`): each chunk's LM loop stops when its "
+        "own slowest member has converged, and its arrays stay in the caches. The scipy loop runs "
         f"{loop_n} fits (trf, finite differences, bounds) one after the other, before and after "
         f"the granjax batches ({fmt_time(t_scipy_before)} and {fmt_time(t_scipy_after)} per fit), "
         f"extrapolated per fit from the mean: {fmt_time(t_scipy)} per fit, {1 / t_scipy:.0f} fits/s ({100 * ok_scipy:.0f} % "
@@ -582,9 +586,9 @@ def batches(quick: bool, fig_dir) -> Section:
             "scan over the 39 requested layers plus an adaptive tail (~10 layers here); per layer "
             "and LM step the batch does a few vector operations on batch x 2 closures x (ratio + "
             "2 tangent coefficients) numbers, which is memory-bound; and the "
-            "batched `while_loop` runs every member until the slowest has converged (members "
-            "that have converged are frozen, and the degenerate-start retry now runs only for "
-            "the members that need it). So the time per fit stays between "
+            "batched `while_loop` runs every member of a chunk until the chunk's slowest has "
+            "converged (members that have converged are frozen, and the degenerate-start retry "
+            "runs only for the members that need it). So the time per fit stays between "
             f"{fmt_time(best['time'] / best['count'])} (batch of {best['count']:,}) and "
             f"{fmt_time(worst['time'] / worst['count'])} (batch of {worst['count']:,}) over all batch "
             f"sizes, against {fmt_time(t_scipy)} for scipy; large batches also leave the caches "

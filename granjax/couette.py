@@ -265,8 +265,16 @@ def _symmetric_pass(log_s, inv_lam, k, wall, t):
                                   (k + t, (r0, a0, b0, flags, flags)))
     jh = jnp.arange(1, k + 1, dtype=dtype)
     log_c = log_s - jh * inv_lam
-    (_, _, _, q_max, mono), (q, a, b) = jax.lax.scan(
-        lambda c, xs: _sym_step(c, *xs, one), carry, (jnp.exp(log_c), jh), reverse=True)
+    c = jnp.exp(log_c)
+    r_k1, a_k1, b_k1, q_max, mono = carry
+
+    def head_step(state, xs):  # the flags are reduced afterwards, over all k layers at once
+        (r, a, b, _, _), out = _sym_step((*state, q_max, mono), *xs, one)
+        return (r, a, b), out
+
+    _, (q, a, b) = jax.lax.scan(head_step, (r_k1, a_k1, b_k1), (c, jh), reverse=True)
+    q_max = jnp.maximum(q_max, jnp.max(q, axis=0))
+    mono = jnp.maximum(mono, jnp.max(c[:, None] + q, axis=0))
     x = log_c[:, None] - jnp.log1p(-jnp.minimum(q, one))
     return x, a, b, q_max, mono, tail_ok
 

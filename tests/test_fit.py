@@ -133,6 +133,47 @@ def test_fit_batch_and_ragged(fit):
         np.testing.assert_allclose(ragged.stderr["k"][i], one.stderr["k"], rtol=1e-7)
 
 
+def test_fit_batch_in_chunks_matches_one_vmap():
+    """Chunks of 2 over a batch of 5 (3 chunks, one padded member dropped again): every member
+    has the same fit as in one vmap over all 5 and as a single fit, with a mask and an unbatched
+    argument (in_axes None) too. Members never interact, so they agree to the solver's
+    tolerance; bit equality is not expected, as XLA may order a member's sums differently for
+    another batch shape."""
+    scale = np.array([1.0, 1.05, 0.95, 1.1, 0.9])
+    ys = Y[None, :] * scale[:, None]
+    mask = np.ones(ys.shape, bool)
+    mask[3, 20:] = False
+    kw = dict(in_axes=(None, 0), mask=mask)
+    whole = fit_batch(residuals, PARAMS, (X, ys), chunk_size=None, **kw)
+    chunked = fit_batch(residuals, PARAMS, (X, ys), chunk_size=2, **kw)
+    assert chunked.batch_shape == (5,) and bool(np.all(chunked.converged))
+    assert list(np.asarray(chunked.dof)) == [23, 23, 23, 18, 23]
+    for k in ("a", "k"):
+        np.testing.assert_allclose(chunked.values[k], whole.values[k], rtol=1e-10)
+        np.testing.assert_allclose(chunked.stderr[k], whole.stderr[k], rtol=1e-8)
+    one = least_squares(residuals, PARAMS, args=(X[:20], ys[3, :20]))
+    np.testing.assert_allclose(chunked.values["k"][3], one.values["k"], rtol=1e-9)
+    np.testing.assert_allclose(chunked.values["a"][1] / chunked.values["a"][0], 1.05, rtol=1e-10)
+
+
+def test_fit_batch_chunk_size_rules():
+    from granjax.fit._batch import CPU_CHUNK, _chunk_size
+
+    assert _chunk_size(None, 10_000) == 0
+    assert _chunk_size(600, 500) == 0  # one chunk: a plain vmap
+    assert _chunk_size(512, 10_000) == 500  # 20 equal chunks, not 19 of 512 and a remainder
+    assert _chunk_size(3, 10) == 3  # 4 chunks of 3: two padded members
+    assert _chunk_size("auto", 10 * CPU_CHUNK) == (CPU_CHUNK if jax.default_backend() == "cpu"
+                                                   else 0)
+    for bad in (0, -3, 2.5, True, "fast"):
+        with pytest.raises(ParameterError, match="chunk_size"):
+            fit_batch(residuals, PARAMS, (np.stack([X] * 2), np.stack([Y] * 2)), chunk_size=bad)
+    with pytest.raises(granjax.DataError, match="batch size"):
+        fit_batch(residuals, PARAMS, (np.stack([X] * 2), np.stack([Y] * 3)), chunk_size=1)
+    with pytest.raises(granjax.DataError, match="argument 1 .* no batch axis"):
+        fit_batch(residuals, PARAMS, (np.stack([X] * 2), 1.0))
+
+
 def test_gradient_methods_agree(fit):
     for method in ("lbfgs", "adam"):
         result = least_squares(residuals, PARAMS, args=(X, Y), method=method)

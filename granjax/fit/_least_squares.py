@@ -1,15 +1,16 @@
 """The fit engine's one jitted core: bounded least squares with covariance, pure jnp.
 
-``least_squares`` checks its inputs in Python (where they are concrete), then calls ``_core``, an
-``equinox.filter_jit`` function: its non-array inputs (residual function, parameter layout,
-solver options, non-array ``args``) are static, its arrays (start values, ``args``, an optional
-mask) traced. ``_core`` has bounded steps (a ``lax.while_loop`` with ``max_steps``), so ``jax.vmap`` of it over ``args`` or start values is one
+``least_squares`` checks its inputs in Python (where they are concrete), then calls ``_core``, a
+jitted function (as with ``equinox.filter_jit``): its non-array inputs (residual function,
+parameter layout, solver options, non-array ``args``) are static, its arrays (start values,
+``args``, an optional mask) traced. ``_core`` has bounded steps (a ``lax.while_loop`` with ``max_steps``), so ``jax.vmap`` of it over ``args`` or start values is one
 compile; under ``vmap`` members that have converged are frozen by the batched loop's select.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -97,6 +98,23 @@ def working_dtype(params: dict[str, Param], args):
 
 # --------------------------------------------------------------------------------------------
 # Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status).
+
+
+def _twice(r):
+    return r, r
+
+
+def _value_and_jac(pair_fn, u):
+    """``(a, J_b)`` for ``pair_fn(u) = (a, b)`` in one forward-mode pass: ``jax.jacfwd``'s own
+    construction (a vmapped JVP over the unit basis) keeping the primal ``a`` and the Jacobian of
+    ``b`` only (the tangents of ``a`` are never used and are not computed)."""
+    basis = jnp.eye(u.shape[0], dtype=u.dtype)
+
+    def one(t):
+        (a, _), (_, db) = jax.jvp(pair_fn, (u,), (t,))
+        return a, db
+
+    return jax.vmap(one, out_axes=(None, -1))(basis)
 
 
 def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=True):
@@ -195,9 +213,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     some member needs it; the better of the two runs (converged first, then lower cost) is kept.
     """
     def value_and_jac(u):
-        # jax.jacfwd's own construction, keeping the primal: one pass gives r and J
-        basis = jnp.eye(u.shape[0], dtype=u.dtype)
-        return jax.vmap(lambda t: jax.jvp(fn, (u,), (t,)), out_axes=(None, -1))(basis)
+        return _value_and_jac(lambda v: _twice(fn(v)), u)
 
     first = _lm_run(value_and_jac, fn, edge_fn, u0, False, opts, rtol, atol)
 
@@ -284,13 +300,16 @@ def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
     scale = 1.0
     if not opts.absolute_sigma:
         scale = jnp.where(dof > 0, chi2 / jnp.maximum(dof, 1), jnp.nan)
-    cov_all, _, _ = scaled_cov(jnp.ones(p, bool))
-    sigma_all = jnp.sqrt(jnp.abs(jnp.diag(cov_all) * scale))
+    first = scaled_cov(jnp.ones(p, bool))
+    sigma_all = jnp.sqrt(jnp.abs(jnp.diag(first[0]) * scale))
     # near a bound in units of its error bar, and close to it in absolute terms too (a parameter
     # running off towards an open side has a huge error bar, but it is not at a bound)
     near_abs = dist <= 1e-3 * jnp.maximum(jnp.abs(x_free), 1.0)
     at_bound = (dist <= 1e-2 * jnp.nan_to_num(sigma_all, nan=0.0, posinf=0.0)) & near_abs
-    cov, full_rank, cond = scaled_cov(~at_bound)
+    # held parameters: factorise again without them (with none held that is the first result,
+    # bit for bit; under vmap the cond is a select of both)
+    cov, full_rank, cond = jax.lax.cond(jnp.any(at_bound), lambda: scaled_cov(~at_bound),
+                                        lambda: first)
     cov = cov * scale
     held = at_bound[:, None] | at_bound[None, :]
     cov = jnp.where(held | ~full_rank, jnp.nan, cov)
@@ -308,8 +327,30 @@ def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
 # --------------------------------------------------------------------------------------------
 
 
-@eqx.filter_jit
 def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
+    """The jitted fit: ``residuals``, ``layout``, ``opts`` and the non-array leaves of ``args``
+    are static, the start values, the array leaves of ``args`` and ``mask`` traced.
+
+    Like ``equinox.filter_jit``, but the compiled function for one set of static inputs is kept
+    (:func:`_jitted_core`) and called through ``jax.jit``'s C++ dispatch: a single fit of a small
+    model spends less time in Python than in XLA."""
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(static)
+    fn = _jitted_core(residuals, layout, opts, treedef, tuple(leaves))
+    return fn(x0_all, dynamic, mask)
+
+
+@functools.lru_cache(maxsize=256)
+def _jitted_core(residuals, layout, opts, static_treedef, static_leaves):
+    static = jax.tree.unflatten(static_treedef, static_leaves)
+
+    def run(x0_all, dynamic, mask):
+        return _fit(residuals, layout, opts, x0_all, eqx.combine(dynamic, static), mask)
+
+    return jax.jit(run)
+
+
+def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     dtype = x0_all.dtype
     rtol, atol = opts.tolerances(dtype)
     free = jnp.asarray(layout.free)
@@ -335,7 +376,9 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     minimise = _lm if opts.method == "lm" else _gradient
     u, n_steps, status = minimise(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
     x_free = to_user(layout, u, scale)
-    resid = raw(x_free)
+    # the raw residuals and the Jacobian of the effective ones in user coordinates, one pass
+    resid, jac = _value_and_jac(
+        lambda x: (lambda r: (r, robust_residuals(r, opts.loss, opts.f_scale)))(raw(x)), x_free)
     chi2 = jnp.sum(jnp.square(resid))
     status = jnp.where(jnp.isfinite(chi2) & jnp.all(jnp.isfinite(x_free)), status,
                        STATUS_NONFINITE)
@@ -343,7 +386,6 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     n_data = resid.shape[0] if mask is None else jnp.sum(mask)
     n_data = jnp.asarray(n_data)
     dof = n_data - len(layout.free)
-    jac = jax.jacfwd(effective)(x_free)
     cov, flags, cond = _covariance(jac, distance_to_bounds(layout, x_free), x_free, converged, chi2,
                                    dof, opts)
     x_all = x0_all.at[free].set(x_free)

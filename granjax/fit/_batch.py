@@ -16,7 +16,8 @@ __all__ = ["fit_batch", "fit_ragged"]
 #: Members fitted at once by ``fit_batch(..., chunk_size="auto")`` on a CPU: large enough to fill
 #: the vector units and both intra-op threads, small enough that a chunk's working set stays in
 #: the caches (measured on the 2-core benchmark machine: 10,000 Couette profiles in chunks of 500
-#: ran 1.5x faster than one vmap over all of them; see benchmarks/RESULTS.md, section 3).
+#: ran 1.1x-1.5x faster than one vmap over all of them, over repeated runs; chunks of 250-400 were
+#: slower than no chunking, as their fusions no longer split over both threads).
 CPU_CHUNK = 512
 
 

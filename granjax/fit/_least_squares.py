@@ -189,7 +189,8 @@ def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=T
     near, ue = edge_fn(u)
     snap = near & pinned(u, r, jac) & (flag == 1)
     u_snap = jnp.where(snap, ue, u)
-    r_snap = fn(u_snap)
+    # evaluated only where something snaps (under vmap the cond is a select of both)
+    r_snap = jax.lax.cond(jnp.any(snap), fn, lambda _: r, u_snap)
     better = jnp.isfinite(cost(r_snap)) & (cost(r_snap) <= cost(r))
     u, r = jnp.where(better, u_snap, u), jnp.where(better, r_snap, r)
     return u, cost(r), steps, flag, jac

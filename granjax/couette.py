@@ -147,12 +147,20 @@ def _tail_log_ratio(log_c):
     return log_c + jnp.log(2.0) - jnp.log1p(root), slope
 
 
-def _ratio_step(r_next, q_max, mono, cj, one):
-    """One layer of the primal recursion, also tracking max q_j and max (c_j + q_j); returns
-    ``(r_j, q_j, 1/(1 - q_j), q_max, mono)`` (one division per layer)."""
+def _ratio_step(r_next, cj, one):
+    """One layer of the primal recursion: ``(r_j, q_j, 1/(1 - q_j))``, one division per layer."""
     q = cj * r_next
     inv = 1.0 / (1.0 - jnp.minimum(q, one))
-    return cj * inv, q, inv, jnp.maximum(q_max, q), jnp.maximum(mono, cj + q)
+    return cj * inv, q, inv
+
+
+def _flags(q_max, mono, c, q):
+    """The running maxima of ``q_j`` and ``c_j + q_j`` behind the existence and monotonicity flags,
+    updated with the layers of ``c`` and ``q`` (leading layer axis, or one layer)."""
+    if q.ndim > jnp.ndim(q_max):
+        return (jnp.maximum(q_max, jnp.max(q, axis=0)),
+                jnp.maximum(mono, jnp.max(jnp.expand_dims(c, -1) + q, axis=0)))
+    return jnp.maximum(q_max, q), jnp.maximum(mono, c + q)
 
 
 def _ratio_recursion(log_c, x_last):
@@ -171,13 +179,14 @@ def _ratio_recursion(log_c, x_last):
     """
     one = _below_one(log_c.dtype)
 
-    def step(carry, cj):
-        r, q, _, q_max, mono = _ratio_step(*carry, cj, one)
-        return (r, q_max, mono), q
+    def step(r_next, cj):
+        r, q, _ = _ratio_step(r_next, cj, one)
+        return r, q
 
-    r_last = jnp.exp(x_last)
-    zero = jnp.zeros_like(r_last)
-    (_, q_max, mono), q = jax.lax.scan(step, (r_last, zero, zero), jnp.exp(log_c), reverse=True)
+    c = jnp.exp(log_c)
+    _, q = jax.lax.scan(step, jnp.exp(x_last), c, reverse=True)
+    zero = jnp.zeros_like(x_last)
+    q_max, mono = _flags(zero, zero, c, q)
     x = log_c[:, None] - jnp.log1p(-jnp.minimum(q, one))
     return x, q_max < one, mono < 1.0
 
@@ -221,18 +230,19 @@ def _tail_length(log_s, inv_lam, k, cap):
     return jnp.maximum(t, 1.0).astype(jnp.int32)
 
 
-def _sym_step(carry, cj, jf, one):
+def _sym_step(state, cj, jf, one):
     r"""One layer for all closures, with the tangent's coefficients: ``x_j`` depends on
     :math:`\ln s` and :math:`1/\lambda` through :math:`\ln c_j = \ln s - j/\lambda`, so
     :math:`\dot x_j = a_j\,\dot{\ln s} + b_j\,\dot{(1/\lambda)}` with
     :math:`a_j = (1 + w_j) + w_j a_{j+1}`, :math:`b_j = -(1 + w_j) j + w_j b_{j+1}`,
-    :math:`w_j = q_j/(1 - q_j)` (zero where ``q_j`` was clamped)."""
-    r_next, a_next, b_next, q_max, mono = carry
-    r, q, inv, q_max, mono = _ratio_step(r_next, q_max, mono, cj, one)
+    :math:`w_j = q_j/(1 - q_j)` (zero where ``q_j`` was clamped). ``state`` is
+    ``(r, a, b)`` of layer ``j + 1``; returns that of layer ``j`` and ``q_j``."""
+    r_next, a_next, b_next = state
+    r, q, inv = _ratio_step(r_next, cj, one)
     w = jnp.where(q < one, q * inv, 0.0)
     a = (1.0 + w) + w * a_next
     b = w * b_next - (1.0 + w) * jf
-    return (r, a, b, q_max, mono), (q, a, b)
+    return (r, a, b), q
 
 
 def _symmetric_pass(log_s, inv_lam, k, wall, t):
@@ -256,25 +266,25 @@ def _symmetric_pass(log_s, inv_lam, k, wall, t):
         tail_ok = log_c_end < jnp.log(jnp.asarray(0.5, dtype))
     flags = jnp.zeros_like(r0)
 
-    def tail_step(c):
-        j, carry = c
+    def tail_step(carry):  # the flags are carried: the tail's layers are not kept
+        j, state, q_max, mono = carry
         jf = j.astype(dtype)
-        return j - 1, _sym_step(carry, jnp.exp(log_s - jf * inv_lam), jf, one)[0]
+        cj = jnp.exp(log_s - jf * inv_lam)
+        state, q = _sym_step(state, cj, jf, one)
+        return (j - 1, state, *_flags(q_max, mono, cj, q))
 
-    _, carry = jax.lax.while_loop(lambda c: c[0] > k, tail_step,
-                                  (k + t, (r0, a0, b0, flags, flags)))
+    _, state, q_max, mono = jax.lax.while_loop(lambda c: c[0] > k, tail_step,
+                                               (k + t, (r0, a0, b0), flags, flags))
     jh = jnp.arange(1, k + 1, dtype=dtype)
     log_c = log_s - jh * inv_lam
     c = jnp.exp(log_c)
-    r_k1, a_k1, b_k1, q_max, mono = carry
 
     def head_step(state, xs):  # the flags are reduced afterwards, over all k layers at once
-        (r, a, b, _, _), out = _sym_step((*state, q_max, mono), *xs, one)
-        return (r, a, b), out
+        state, q = _sym_step(state, *xs, one)
+        return state, (q, state[1], state[2])
 
-    _, (q, a, b) = jax.lax.scan(head_step, (r_k1, a_k1, b_k1), (c, jh), reverse=True)
-    q_max = jnp.maximum(q_max, jnp.max(q, axis=0))
-    mono = jnp.maximum(mono, jnp.max(c[:, None] + q, axis=0))
+    _, (q, a, b) = jax.lax.scan(head_step, state, (c, jh), reverse=True)
+    q_max, mono = _flags(q_max, mono, c, q)
     x = log_c[:, None] - jnp.log1p(-jnp.minimum(q, one))
     return x, a, b, q_max, mono, tail_ok
 

@@ -240,7 +240,7 @@ def test_symmetric_adaptive_tail_equals_full_tail(lam, lam_star):
             continue
         # the tail never exceeds the cap (the old fixed depth) and never drops to zero layers,
         # since the fixed-point closure needs one layer to act through
-        assert 1 <= t <= 128
+        assert 1 <= t <= 128, f"tail of {t} layers: expected 1 (the closure's layer) to 128 (cap)"
         x_short, x_full = np.asarray(short[0]), np.asarray(full[0])
         eps = np.finfo(float).eps
         assert np.all(np.abs(x_short - x_full) <= 4 * eps * np.maximum(np.abs(x_full), 1.0))

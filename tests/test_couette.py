@@ -231,16 +231,18 @@ def test_symmetric_adaptive_tail_equals_full_tail(lam, lam_star):
 
     log_s, inv_lam = np.float64(-1.0 / lam_star), np.float64(1.0 / lam)
     weak = np.exp(log_s - inv_lam) < 0.5  # c_1 < 1/2
+    cap = 128  # the old fixed tail depth
     for k in (1, 10, 39):
-        t = int(_tail_length(log_s, inv_lam, k, 128))
+        t = int(_tail_length(log_s, inv_lam, k, cap))
         short = _symmetric_pass(log_s, inv_lam, k, False, np.int32(t))
-        full = _symmetric_pass(log_s, inv_lam, k, False, np.int32(128))
+        full = _symmetric_pass(log_s, inv_lam, k, False, np.int32(cap))
         if not weak:
-            assert t == 128
+            assert t == cap
             continue
-        # the tail never exceeds the cap (the old fixed depth) and never drops to zero layers,
-        # since the fixed-point closure needs one layer to act through
-        assert 1 <= t <= 128, f"tail of {t} layers: expected 1 (the closure's layer) to 128 (cap)"
+        # the tail never exceeds the cap and never drops to zero layers, since the fixed-point
+        # closure needs one layer to act through
+        assert t >= 1, f"tail of {t} layers"
+        assert t <= cap, f"tail of {t} layers above the cap {cap}"
         x_short, x_full = np.asarray(short[0]), np.asarray(full[0])
         eps = np.finfo(float).eps
         assert np.all(np.abs(x_short - x_full) <= 4 * eps * np.maximum(np.abs(x_full), 1.0))

@@ -1,5 +1,6 @@
-"""The fit engine's plain-jnp linear algebra (granjax.fit._linalg) against NumPy/LAPACK, and the
-check that a batched fit compiles without LAPACK custom calls (the CPU deadlock they caused)."""
+"""The fit engine's linear algebra (granjax.fit._linalg) against NumPy/LAPACK on both of its
+paths (LAPACK for one matrix, plain jnp under vmap), and the checks that a batched fit compiles
+without LAPACK custom calls (the CPU deadlock they caused) while a single fit uses them."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +8,19 @@ import numpy as np
 import pytest
 
 from granjax import couette
-from granjax.fit import Param, fit_batch
+from granjax.fit import Param, fit_batch, least_squares
 from granjax.fit._linalg import damped_step, qr_r, solve_upper, svd_small
+
+# "lapack": a plain call (one LAPACK call each); "vmap": the vectorised path that a batch takes
+# (Householder QR, one-sided Jacobi SVD), run here on a batch of one.
+PATHS = ("lapack", "vmap")
+
+
+def _on(path, fn, *args):
+    if path == "lapack":
+        return jax.jit(fn)(*args)
+    out = jax.jit(jax.vmap(fn))(*(x[None] for x in args))
+    return jax.tree.map(lambda x: x[0], out)
 
 RNG = np.random.default_rng(7)
 
@@ -23,11 +35,12 @@ def _cases():
     return {"random": a, "scaled": scaled, "ill": ill, "zero_col": zero_col, "7 params": tall}
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("name", list(_cases()))
-def test_qr_matches_lapack(name):
+def test_qr_matches_lapack(name, path):
     a = _cases()[name]
     b = RNG.normal(size=a.shape[0])
-    r, qtb = (np.asarray(x) for x in jax.jit(qr_r)(jnp.asarray(a), jnp.asarray(b)))
+    r, qtb = (np.asarray(x) for x in _on(path, qr_r, jnp.asarray(a), jnp.asarray(b)))
     assert np.allclose(np.tril(r, -1), 0.0)
     # invariants of any QR (backward stability): R^T R = A^T A and R^T Q^T b = A^T b
     ata = a.T @ a
@@ -41,13 +54,19 @@ def test_qr_matches_lapack(name):
         np.testing.assert_allclose(qtb * signs, q_ref.T @ b, atol=1e-12 * np.linalg.norm(b))
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("lam", [0.0, 1e-8, 1e-3, 1.0, 1e6])
-def test_damped_step_matches_augmented_lstsq(lam):
+def test_damped_step_matches_augmented_lstsq(lam, path):
     a = _cases()["scaled"]
     res = RNG.normal(size=a.shape[0])
     d = np.linalg.norm(a, axis=0)
-    r, qtr = qr_r(jnp.asarray(a), jnp.asarray(res))
-    h = np.asarray(damped_step(r, qtr, jnp.asarray(lam), jnp.asarray(d)))
+
+    def step(a, res, lam, d):
+        r, qtr = qr_r(a, res)
+        return damped_step(r, qtr, lam, d)
+
+    h = np.asarray(_on(path, step, jnp.asarray(a), jnp.asarray(res), jnp.asarray(lam),
+                       jnp.asarray(d)))
     aug = np.vstack([a, np.sqrt(lam) * np.diag(d)])
     h_ref = np.linalg.lstsq(aug, -np.concatenate([res, np.zeros(3)]), rcond=None)[0]
     np.testing.assert_allclose(h * d, h_ref * d, rtol=1e-9, atol=1e-12 * np.abs(h_ref * d).max())
@@ -60,11 +79,12 @@ def test_solve_upper_singular_gives_basic_solution():
     np.testing.assert_allclose(x, [1.5, 0.0, 2.0])
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("name", list(_cases()))
-def test_svd_small_matches_lapack(name):
+def test_svd_small_matches_lapack(name, path):
     a = _cases()[name]
     r = qr_r(jnp.asarray(a))
-    s, vt = jax.jit(svd_small)(r)
+    s, vt = _on(path, svd_small, r)
     s_ref = np.linalg.svd(a, compute_uv=False)
     # singular values to high relative accuracy (Jacobi), the smallest one included
     np.testing.assert_allclose(np.asarray(s), s_ref, rtol=1e-10, atol=1e-14 * s_ref[0])
@@ -76,14 +96,32 @@ def test_svd_small_matches_lapack(name):
                                atol=1e-11 * np.abs(ata).max())
 
 
-def test_float32_and_vmap():
+@pytest.mark.parametrize("path", PATHS)
+def test_float32(path):
     a = np.stack([_cases()["random"] for _ in range(5)]).astype(np.float32)
     b = RNG.normal(size=(5, 43)).astype(np.float32)
-    r, qtb = jax.vmap(qr_r)(jnp.asarray(a), jnp.asarray(b))
-    assert r.dtype == jnp.float32
-    s, _ = jax.vmap(svd_small)(r)
+    if path == "lapack":
+        r, qtb = zip(*(qr_r(jnp.asarray(x), jnp.asarray(y)) for x, y in zip(a, b)))
+        r = jnp.stack(r)
+        s = jnp.stack([svd_small(x)[0] for x in r])
+    else:
+        r, qtb = jax.vmap(qr_r)(jnp.asarray(a), jnp.asarray(b))
+        s, _ = jax.vmap(svd_small)(r)
+    assert r.dtype == jnp.float32 and s.dtype == jnp.float32
     s_ref = np.linalg.svd(a.astype(np.float64), compute_uv=False)
     np.testing.assert_allclose(np.asarray(s), s_ref, rtol=2e-5)
+
+
+def test_nested_vmap_takes_the_vectorised_path():
+    """vmap of vmap (a batch of multi-starts, say) reaches the batching rule at each level."""
+    a = np.stack([np.stack([_cases()["random"]] * 2)] * 3)
+    r = jax.jit(jax.vmap(jax.vmap(qr_r)))(jnp.asarray(a))
+    s, _ = jax.jit(jax.vmap(jax.vmap(svd_small)))(r)
+    assert r.shape == (3, 2, 3, 3) and s.shape == (3, 2, 3)
+    np.testing.assert_allclose(np.asarray(s[1, 0]), np.linalg.svd(a[1, 0], compute_uv=False),
+                               rtol=1e-12)
+    hlo = jax.jit(jax.vmap(jax.vmap(qr_r))).lower(jnp.asarray(a)).as_text()
+    assert "lapack" not in hlo.lower()
 
 
 def _residuals(values, n, v, v_err):
@@ -103,3 +141,15 @@ def test_batched_fit_has_no_lapack_custom_calls():
         (n, v, 0.03 * v + 1e-5)).as_text()
     targets = [line for line in hlo.splitlines() if "custom_call" in line]
     assert not [t for t in targets if "lapack" in t.lower()], targets[:3]
+
+
+def test_single_fit_uses_lapack():
+    """The other side of the switch: one fit, not batched, factorises with LAPACK (a few
+    microseconds a call on a CPU, where the vectorised QR runs as ~50 small kernels)."""
+    n = jnp.arange(20)
+    v = jnp.exp(-0.3 * n.astype(float))
+    params = {"log_v0": Param(0.0), "lam": Param(5.0, min=0.05), "lam_star": Param(1.0, min=0.05)}
+    hlo = jax.jit(lambda a: least_squares(_residuals, params, args=a)).lower(
+        (n, v, 0.03 * v + 1e-5)).as_text()
+    calls = [line for line in hlo.splitlines() if "custom_call" in line and "lapack" in line.lower()]
+    assert any("geqrf" in c for c in calls) and any("gesdd" in c or "gesvd" in c for c in calls), calls[:3]

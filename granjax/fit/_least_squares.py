@@ -92,12 +92,20 @@ def make_options(*, method, loss, f_scale, absolute_sigma, max_steps, rtol, atol
 def working_dtype(params: dict[str, Param], args):
     """float64 (under x64) unless the data or start values are in a narrower float type."""
     leaves = [p.value for p in params.values()] + jax.tree_util.tree_leaves(args)
-    floats = [x for x in leaves if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)]
-    return jnp.result_type(float, *floats)
+    dtypes = frozenset(x.dtype for x in leaves if hasattr(x, "dtype"))
+    # keyed on the canonical float too, which follows jax_enable_x64
+    return _float_result(dtypes, jax.dtypes.canonicalize_dtype(float))
+
+
+@functools.lru_cache(maxsize=256)
+def _float_result(dtypes, canonical_float):
+    return jnp.result_type(float, *(d for d in dtypes if jnp.issubdtype(d, jnp.floating)))
 
 
 # --------------------------------------------------------------------------------------------
-# Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status).
+# Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status,
+# fallback): ``fallback`` is None, or (u_plain, cost there, whether u differs) where ``u`` was
+# snapped onto a bound and is to be kept only if it is no worse (see ``_fit``).
 
 
 def _twice(r):
@@ -117,19 +125,29 @@ def _value_and_jac(pair_fn, u):
     return jax.vmap(one, out_axes=(None, -1))(basis)
 
 
-def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=True):
-    """One Levenberg-Marquardt run with Nielsen's damping update.
+def _lm(fn, u0, opts, rtol, atol, edge_fn):
+    """Levenberg-Marquardt with Nielsen's damping update; a run that ends degenerate is retried
+    once with the other damping, and the better of the two runs (converged first, then lower
+    cost) is kept.
 
     The step solves ``min |J h + r|^2 + lam |D h|^2`` from the QR factorisation ``J = QR`` kept
     with each new Jacobian (``_linalg.damped_step``: the ``2p x p`` system ``[R; sqrt(lam) D]``);
     the residuals and the Jacobian of a trial point come from one forward-mode pass;
     ``D`` is the running maximum of the column norms of ``J`` (MINPACK's scale-invariant choice)
-    or, where ``identity``, a constant (damping in the internal coordinates, scaled by the start
+    or, in the retry, a constant (damping in the internal coordinates, scaled by the start
     values). Converged when the scaled gradient (cosine between ``r`` and each column of ``J``)
     is below ``atol`` (parameters that sit on a bound with the cost falling towards it, see
-    ``_params.edges``, excepted: the KKT condition), when an accepted step changes ``D u`` by less than ``rtol`` relative with
-    a relative decrease of the cost below ``rtol**2``, or when a rejected step finds that not even
-    the undamped Gauss-Newton step predicts a decrease beyond rounding.
+    ``_params.edges``, excepted: the KKT condition), when an accepted step changes ``D u`` by
+    less than ``rtol`` relative with a relative decrease of the cost below ``rtol**2``, or when a
+    rejected step finds that not even the undamped Gauss-Newton step predicts a decrease beyond
+    rounding (that last step is still taken if it lowers the gradient: the "floor" below).
+    A rejected step raises ``lam`` to at least ``nu * lam`` and the curvature ``|J h|^2/|D h|^2``
+    along the failed step.
+
+    Both runs are phases of one ``while_loop`` (phase 0, the retry phase 1, done 2): a run that
+    ends degenerate restarts from ``u0`` in the next pass. So the model is compiled into one loop
+    body, not two (XLA:CPU's launch cost grows with the size of the executable, run or not), and
+    under ``vmap`` a member retries as soon as its own first run ends.
     """
     eps = jnp.finfo(u0.dtype).eps
 
@@ -140,13 +158,20 @@ def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=T
         near, ue = edge_fn(u)
         return near & ((jac.T @ r) * (ue - u) <= 0)
 
-    def gradient_small(u, r, jac):
+    def cosine(u, r, jac):
+        """The largest cosine between ``r`` and a column of ``jac`` (pinned columns excepted)."""
         norms = jnp.linalg.norm(jac, axis=0)
         denom = jnp.maximum(norms * jnp.linalg.norm(r), jnp.finfo(r.dtype).tiny)
         active = (norms > 0) & ~pinned(u, r, jac)
-        return jnp.max(jnp.where(active, jnp.abs(jac.T @ r) / denom, 0.0)) <= atol
+        return jnp.max(jnp.where(active, jnp.abs(jac.T @ r) / denom, 0.0))
 
-    def body(c):
+    def gradient_small(u, r, jac):
+        return cosine(u, r, jac) <= atol
+
+    def value_and_jac(u):
+        return _value_and_jac(lambda v: _twice(fn(v)), u)
+
+    def step_(c, identity):
         u, r, jac, rr, qtr, d, lam, nu, step, _ = c
         d = jnp.where(identity, d, jnp.maximum(d, jnp.linalg.norm(jac, axis=0)))
         h = damped_step(rr, qtr, lam, d)
@@ -157,14 +182,31 @@ def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=T
         predicted = -(r @ jh) - 0.5 * (jh @ jh)  # no cancellation against f
         rho = (f - f_new) / jnp.where(predicted > 0, predicted, 1.0)
         ok = jnp.isfinite(f_new) & (predicted > 0) & (rho > 1e-4)
-        jac_new = jnp.where(ok, jac_trial, jac)
         rr_new, qtr_new = qr_r(jac_trial, r_new)
         small_step = jnp.linalg.norm(d * h) <= rtol * (jnp.linalg.norm(d * u) + rtol)
         flat = (f - f_new <= rtol**2 * f) & (predicted <= rtol**2 * f)
         # the undamped (Gauss-Newton) model's best decrease, 0.5 |Q^T r|^2 (no cancellation)
-        at_floor = ~ok & (0.5 * (qtr @ qtr) <= jnp.maximum(rtol**2, 16 * eps) * f)
-        done = (ok & (gradient_small(u_new, r_new, jac_new) | (small_step & flat) | (f_new == 0))) | at_floor
-        lam = jnp.where(ok, lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), lam * nu)
+        floor = jnp.maximum(rtol**2, 16 * eps) * f
+        at_floor = ~ok & (0.5 * (qtr @ qtr) <= floor)
+        # At the floor the cost no longer tells a better point from a worse one, but the step
+        # still does: Q^T r is far above rounding (|Q^T r|^2 ~ eps |r|^2, not eps^2 |r|^2), so
+        # the (nearly Gauss-Newton) step is accurate. It is taken where it lowers the gradient
+        # (the largest cosine) without raising the cost beyond rounding, and the run ends there.
+        # (Without this the run stopped up to ~2e-10 relative short of the minimum, depending on
+        # rounding in the last accepted step.)
+        cos_new = cosine(u_new, r_new, jac_trial)
+        polish = at_floor & jnp.isfinite(f_new) & (f_new - f <= 1e3 * floor) & (
+            cos_new < cosine(u, r, jac))
+        take = ok | polish
+        jac_new = jnp.where(take, jac_trial, jac)
+        done = (ok & ((cos_new <= atol) | (small_step & flat) | (f_new == 0))) | at_floor
+        # A rejected step is too long. Raising lam to at least the model's curvature along it
+        # (the Rayleigh quotient |J h|^2 / |D h|^2) about halves that step's component at the
+        # next try (a trust-region shrink); doubling alone takes several rejections to get there
+        # when lam started far below the curvature of the direction that failed.
+        curvature = (jh @ jh) / jnp.maximum(jnp.sum(jnp.square(d * h)), jnp.finfo(h.dtype).tiny)
+        lam_rej = jnp.maximum(lam * nu, curvature)
+        lam = jnp.where(ok, lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), lam_rej)
         nu = jnp.where(ok, 2.0, 2 * nu)
         stuck = ~ok & (lam > 1e16) & ~at_floor
         # Stuck at rounding level with a gradient small against the largest column norms seen
@@ -172,28 +214,58 @@ def _lm_run(value_and_jac, fn, edge_fn, u0, identity, opts, rtol, atol, active=T
         g_rel = jnp.abs(jac.T @ r) / jnp.maximum(d * jnp.linalg.norm(r), jnp.finfo(r.dtype).tiny)
         settled = stuck & (jnp.max(g_rel) <= jnp.sqrt(atol))
         flag = jnp.where(settled | done, 1, jnp.where(stuck, 2, 0))
-        return (jnp.where(ok, u_new, u), jnp.where(ok, r_new, r), jac_new,
-                jnp.where(ok, rr_new, rr), jnp.where(ok, qtr_new, qtr), d, lam, nu, step + 1, flag)
-
-    def cond(c):
-        return (c[-1] == 0) & (c[-2] < opts.max_steps)
+        return (jnp.where(take, u_new, u), jnp.where(take, r_new, r), jac_new,
+                jnp.where(take, rr_new, rr), jnp.where(take, qtr_new, qtr), d, lam, nu, step + 1,
+                flag)
 
     r0, jac0 = value_and_jac(u0)
     rr0, qtr0 = qr_r(jac0, r0)
-    d0 = jnp.linalg.norm(jac0, axis=0)
-    d0 = jnp.where(identity, jnp.max(d0), d0)
-    carry = (u0, r0, jac0, rr0, qtr0, d0, jnp.asarray(1e-3, r0.dtype), jnp.asarray(2.0, r0.dtype),
-             jnp.asarray(0), jnp.where(active, gradient_small(u0, r0, jac0).astype(int), 1))
-    u, r, jac, *_, steps, flag = jax.lax.while_loop(cond, body, carry)
-    # snap coordinates that converged onto a bound exactly onto it
+
+    def start(identity):
+        d0 = jnp.linalg.norm(jac0, axis=0)
+        d0 = jnp.where(identity, jnp.max(d0), d0)
+        return (u0, r0, jac0, rr0, qtr0, d0, jnp.asarray(1e-3, r0.dtype),
+                jnp.asarray(2.0, r0.dtype), jnp.asarray(0), gradient_small(u0, r0, jac0).astype(int))
+
+    def select(which, a, b):
+        return jax.tree_util.tree_map(lambda x, y: jnp.where(which, x, y), a, b)
+
+    def advance(run, phase, best):
+        """After a pass: a run that has ended is kept (``best``: u, r, steps, flag, jac), and
+        phase 0 moves on to the retry if it ended degenerate, else to done."""
+        u, r, jac, *_, step, flag = run
+        ended = ((flag != 0) | (step >= opts.max_steps)) & (phase < 2)
+        this = (u, r, step, flag, jac)
+        retry = ended & (phase == 0) & _degenerate(u, jac, flag, edge_fn)
+        # the retry's result replaces the first run's if it converged where the first did not,
+        # or if it is no worse in that respect and reached a lower cost
+        better = ((flag == 1) & (best[3] != 1)) | (
+            ((flag == 1) | (best[3] != 1)) & (cost(r) < cost(best[1])))
+        keep = jnp.where(phase == 0, True, better)
+        kept = select(keep, this, best)
+        kept = kept[:2] + (jnp.where(phase == 0, step, best[2] + step),) + kept[3:]
+        best = select(ended, kept, best)
+        run = select(retry, start(True), run)
+        phase = jnp.where(ended, jnp.where(retry, 1, 2), phase)
+        return run, phase, best
+
+    def body(c):
+        run, phase, best = c
+        return advance(step_(run, phase == 1), phase, best)
+
+    first = start(False)
+    best0 = (u0, r0, jnp.asarray(0), jnp.asarray(0), jac0)
+    # twice: a start that already satisfies the tolerances ends both runs without a step
+    init = advance(*advance(first, jnp.asarray(0), best0))
+    _, _, (u, r, steps, flag, jac) = jax.lax.while_loop(lambda c: c[1] < 2, body, init)
+    # snap coordinates that converged onto a bound exactly onto it; the final evaluation
+    # (_fit) checks that this is no worse and falls back to ``u`` otherwise
     near, ue = edge_fn(u)
     snap = near & pinned(u, r, jac) & (flag == 1)
     u_snap = jnp.where(snap, ue, u)
-    # evaluated only where something snaps (under vmap the cond is a select of both)
-    r_snap = jax.lax.cond(jnp.any(snap), fn, lambda _: r, u_snap)
-    better = jnp.isfinite(cost(r_snap)) & (cost(r_snap) <= cost(r))
-    u, r = jnp.where(better, u_snap, u), jnp.where(better, r_snap, r)
-    return u, cost(r), steps, flag, jac
+    status = jnp.where(flag == 1, STATUS_CONVERGED,
+                       jnp.where(flag == 2, STATUS_FAILED, STATUS_MAX_STEPS))
+    return u_snap, steps, status, (u, cost(r), jnp.any(snap))
 
 
 def _degenerate(u, jac, flag, edge_fn):
@@ -205,35 +277,6 @@ def _degenerate(u, jac, flag, edge_fn):
     on_bound = edge_fn(u)[0]
     flat = (sensitivity <= jnp.sqrt(eps) * jnp.max(sensitivity)) & ~on_bound
     return (flag != 1) | jnp.any(flat)
-
-
-def _lm(fn, u0, opts, rtol, atol, edge_fn):
-    """Levenberg-Marquardt; a run that ends degenerate is retried with the other damping.
-
-    The retry is a ``while_loop`` of at most one pass, so under ``vmap`` it costs nothing unless
-    some member needs it; the better of the two runs (converged first, then lower cost) is kept.
-    """
-    def value_and_jac(u):
-        return _value_and_jac(lambda v: _twice(fn(v)), u)
-
-    first = _lm_run(value_and_jac, fn, edge_fn, u0, False, opts, rtol, atol)
-
-    def retry(c):
-        best, active = c
-        # members that need no retry start (and stay) done: under vmap the retry's loop then runs
-        # only as long as the retried members need, not as long as the slowest of the batch would
-        again = _lm_run(value_and_jac, fn, edge_fn, u0, True, opts, rtol, atol, active)
-        better = ((again[3] == 1) & (best[3] != 1)) | (
-            ((again[3] == 1) | (best[3] != 1)) & (again[1] < best[1]))
-        better = better & active
-        keep = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), again, best)
-        return keep[:2] + (best[2] + again[2],) + keep[3:], jnp.asarray(False)
-
-    (u, _, steps, flag, _), _ = jax.lax.while_loop(
-        lambda c: c[1], retry, (first, _degenerate(first[0], first[4], first[3], edge_fn)))
-    status = jnp.where(flag == 1, STATUS_CONVERGED,
-                       jnp.where(flag == 2, STATUS_FAILED, STATUS_MAX_STEPS))
-    return u, steps, status
 
 
 def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
@@ -268,7 +311,7 @@ def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
 
     carry = (u0, opt.init(u0), jnp.asarray(0), jnp.asarray(False))
     u, _, steps, done = jax.lax.while_loop(cond, body, carry)
-    return u, steps, jnp.where(done, STATUS_CONVERGED, STATUS_MAX_STEPS)
+    return u, steps, jnp.where(done, STATUS_CONVERGED, STATUS_MAX_STEPS), None
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,18 +378,22 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     Like ``equinox.filter_jit``, but the compiled function for one set of static inputs is kept
     (:func:`_jitted_core`) and called through ``jax.jit``'s C++ dispatch: a single fit of a small
     model spends less time in Python than in XLA."""
-    dynamic, static = eqx.partition(args, eqx.is_array)
-    leaves, treedef = jax.tree.flatten(static)
-    fn = _jitted_core(residuals, layout, opts, treedef, tuple(leaves))
+    leaves, treedef = jax.tree.flatten(args)
+    arrays = [eqx.is_array(x) for x in leaves]
+    dynamic = [x if a else None for x, a in zip(leaves, arrays)]
+    static = tuple(None if a else x for x, a in zip(leaves, arrays))
+    fn = _jitted_core(residuals, layout, opts, treedef, static)
     return fn(x0_all, dynamic, mask)
 
 
 @functools.lru_cache(maxsize=256)
-def _jitted_core(residuals, layout, opts, static_treedef, static_leaves):
-    static = jax.tree.unflatten(static_treedef, static_leaves)
+def _jitted_core(residuals, layout, opts, treedef, static):
+    """The jitted fit for one set of static inputs; ``static`` holds the non-array leaves of
+    ``args`` (``None`` where the leaf is an array: a pytree leaf is never ``None``)."""
 
     def run(x0_all, dynamic, mask):
-        return _fit(residuals, layout, opts, x0_all, eqx.combine(dynamic, static), mask)
+        leaves = [s if d is None else d for d, s in zip(dynamic, static)]
+        return _fit(residuals, layout, opts, x0_all, jax.tree.unflatten(treedef, leaves), mask)
 
     return jax.jit(run)
 
@@ -375,11 +422,34 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
 
     u0 = to_internal(layout, x0_all, scale)
     minimise = _lm if opts.method == "lm" else _gradient
-    u, n_steps, status = minimise(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
-    x_free = to_user(layout, u, scale)
-    # the raw residuals and the Jacobian of the effective ones in user coordinates, one pass
-    resid, jac = _value_and_jac(
-        lambda x: (lambda r: (r, robust_residuals(r, opts.loss, opts.f_scale)))(raw(x)), x_free)
+    u, n_steps, status, fallback = minimise(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
+
+    def final(u):
+        """The raw residuals and the Jacobian of the effective ones in user coordinates."""
+        x = to_user(layout, u, scale)
+        resid, jac = _value_and_jac(
+            lambda x: (lambda r: (r, robust_residuals(r, opts.loss, opts.f_scale)))(raw(x)), x)
+        return x, resid, jac
+
+    if fallback is None:
+        x_free, resid, jac = final(u)
+    else:
+        # A point snapped onto a bound is kept if its cost is finite and no higher than where
+        # the solver stopped; else that point is evaluated instead. One loop of at most two
+        # passes, so the model is compiled once here (XLA:CPU's launch cost grows with the
+        # size of the program) and the second pass runs only where a member needs it.
+        u_plain, f_plain, snapped = fallback
+
+        def once(c):
+            k, u_eval, *_ = c
+            x, resid, jac = final(u_eval)
+            f = 0.5 * jnp.sum(jnp.square(robust_residuals(resid, opts.loss, opts.f_scale)))
+            worse = (k == 0) & snapped & ~(jnp.isfinite(f) & (f <= f_plain))
+            return k + jnp.where(worse, 1, 2), jnp.where(worse, u_plain, u_eval), x, resid, jac
+
+        shapes = jax.eval_shape(final, u)
+        init = (jnp.asarray(0), u, *(jnp.zeros(a.shape, a.dtype) for a in shapes))
+        _, _, x_free, resid, jac = jax.lax.while_loop(lambda c: c[0] < 2, once, init)
     chi2 = jnp.sum(jnp.square(resid))
     status = jnp.where(jnp.isfinite(chi2) & jnp.all(jnp.isfinite(x_free)), status,
                        STATUS_NONFINITE)

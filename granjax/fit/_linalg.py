@@ -1,21 +1,32 @@
-"""Small dense linear algebra for the fit engine, in plain ``jnp`` (no LAPACK custom calls).
+"""Small dense linear algebra for the fit engine: LAPACK for one fit, plain ``jnp`` under vmap.
 
 A fit has few parameters (p <= ~20) and many residuals. The LM step and the covariance need a
-QR factorisation of an ``n x p`` Jacobian and the SVD of a ``p x p`` triangle. Written here as
-Householder reflections (a static loop over the ``p`` columns) and a one-sided Jacobi SVD, they
-are ordinary vector operations: under ``vmap`` the whole batch is factorised at once instead of
-one LAPACK call per member, and no call into the intra-op thread pool is made. The latter
-matters: jaxlib's batched LAPACK kernels (``svd``, ``gesdd`` via ``lstsq``) split their batch
-over that pool and wait for it, and two of them running concurrently inside a vmapped
-``while_loop`` on a 2-thread pool deadlock (observed with jaxlib 0.10.2 on a 2-core CPU: both
-pool threads wait in ``jax::ParallelBatchMap``, the process sits at 0 % CPU forever).
+QR factorisation of an ``n x p`` Jacobian and the SVD of a ``p x p`` triangle.
+
+- **One fit** (no ``vmap``): one LAPACK call each (``geqrf``, ``gesdd``). On a CPU a call costs a
+  few microseconds, where the same factorisation written as vector operations runs as ~50 small
+  XLA kernels (~50 us for a 40 x 3 QR, measured with jaxlib 0.10.2).
+- **Under ``vmap``** (``fit_batch``, profile likelihood, multi-start): Householder reflections (a
+  static loop over the ``p`` columns) and a one-sided Jacobi SVD, ordinary vector operations, so
+  the whole batch is factorised at once instead of one LAPACK call per member, and no call into
+  the intra-op thread pool is made. The latter matters: jaxlib's batched LAPACK kernels
+  (``svd``, ``gesdd`` via ``lstsq``) split their batch over that pool and wait for it, and two of
+  them running concurrently inside a vmapped ``while_loop`` on a 2-thread pool deadlock (observed
+  with jaxlib 0.10.2 on a 2-core CPU: both pool threads wait in ``jax::ParallelBatchMap``, the
+  process sits at 0 % CPU forever).
+
+The switch is ``jax.custom_batching.custom_vmap``: the plain rule calls LAPACK, the batching rule
+the vectorised version. Neither is differentiated (the fit engine never differentiates through
+its own solver).
 
 Accuracy: Householder QR is backward stable (the same algorithm as LAPACK ``geqrf``) and the
 one-sided (Hestenes) Jacobi SVD computes singular values to high relative accuracy, so the NIST
-StRD tests hold at the same digits as with LAPACK.
+StRD tests hold at the same digits on either path (both are tested against NumPy).
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -24,17 +35,29 @@ _JACOBI_SWEEPS = 30  # a bound only: sweeps stop once none rotates (3-6 for p <=
 
 
 def qr_r(a, b=None):
-    r"""Householder QR of ``a`` (n x p, n >= p): returns ``R`` (p x p, upper triangular) and,
-    if ``b`` (n,) or (n, k) is given, the first p rows of :math:`Q^T b`.
+    r"""QR of ``a`` (n x p, n >= p): returns ``R`` (p x p, upper triangular) and, if ``b`` (n,)
+    or (n, k) is given, the first p rows of :math:`Q^T b`.
 
-    ``b`` rides along as extra columns of ``a``, so Q is never formed. A zero column is left as it
-    is (its diagonal entry of R is 0).
+    ``b`` rides along as extra columns of ``a``, so Q is never formed: the first p rows of the
+    triangular factor of ``[a, b]`` are ``[R, Q^T b]``. A zero column gives a zero diagonal entry.
     """
     n, p = a.shape
     vec = b is not None and b.ndim == 1
     work = a if b is None else jnp.concatenate([a, b[:, None] if vec else b], axis=1)
+    top = _qr_top(p)(work)
+    r = jnp.triu(top[:, :p])
+    if b is None:
+        return r
+    qtb = top[:, p:]
+    return r, (qtb[:, 0] if vec else qtb)
+
+
+def _householder_top(work, p):
+    """The first ``p`` rows of the triangular factor of ``work`` after Householder reflections
+    of its first ``p`` columns (the later columns ride along)."""
+    n = work.shape[0]
     rows = jnp.arange(n)
-    tiny = jnp.finfo(a.dtype).tiny
+    tiny = jnp.finfo(work.dtype).tiny
     for k in range(p):
         col = jnp.where(rows >= k, work[:, k], 0.0)
         norm = jnp.sqrt(jnp.sum(jnp.square(col)))
@@ -44,11 +67,22 @@ def qr_r(a, b=None):
         vv = jnp.sum(jnp.square(v))
         beta = jnp.where(vv > tiny, 2.0 / jnp.where(vv > tiny, vv, 1.0), 0.0)
         work = work - (beta * v)[:, None] * (v @ work)[None, :]
-    r = jnp.triu(work[:p, :p])
-    if b is None:
-        return r
-    qtb = work[:p, p:]
-    return r, (qtb[:, 0] if vec else qtb)
+    return work[:p]
+
+
+@functools.lru_cache(maxsize=None)
+def _qr_top(p):
+    """``work -> first p rows of R``: LAPACK ``geqrf`` for one matrix, Householder under vmap."""
+
+    @jax.custom_batching.custom_vmap
+    def top(work):
+        return jnp.linalg.qr(work, mode="r")[:p]
+
+    @top.def_vmap
+    def _batched(axis_size, in_batched, work):
+        return jax.vmap(functools.partial(_householder_top, p=p))(work), True
+
+    return top
 
 
 def solve_upper(r, y):
@@ -98,6 +132,24 @@ def _rotate(u, v, i, j):
 
 
 def svd_small(a):
+    r"""SVD of a small square matrix: returns ``(s, vt)`` with the singular values in decreasing
+    order and :math:`A = U \operatorname{diag}(s) V^T`. LAPACK ``gesdd`` for one matrix,
+    :func:`jacobi_svd` under vmap."""
+    return _svd_small(a)
+
+
+@jax.custom_batching.custom_vmap
+def _svd_small(a):
+    _, s, vt = jnp.linalg.svd(a)
+    return s, vt
+
+
+@_svd_small.def_vmap
+def _svd_small_batched(axis_size, in_batched, a):
+    return jax.vmap(jacobi_svd)(a), (True, True)
+
+
+def jacobi_svd(a):
     r"""SVD of a small square matrix by one-sided (Hestenes) Jacobi: returns ``(s, vt)`` with the
     singular values in decreasing order and :math:`A = U \operatorname{diag}(s) V^T`.
 

@@ -22,16 +22,22 @@ def _on(path, fn, *args):
     out = jax.jit(jax.vmap(fn))(*(x[None] for x in args))
     return jax.tree.map(lambda x: x[0], out)
 
-RNG = np.random.default_rng(7)
+
+
+def _rng(name="") -> np.random.Generator:
+    """A generator per test case (not one shared by the module: the draws would then depend on
+    which tests ran before, which differs under pytest-xdist)."""
+    return np.random.default_rng([7, *name.encode()])
 
 
 def _cases():
-    a = RNG.normal(size=(43, 3))
+    rng = _rng()
+    a = rng.normal(size=(43, 3))
     scaled = a * np.array([1e-6, 1.0, 1e6])  # badly scaled columns
     ill = np.column_stack([a[:, 0], a[:, 0] + 1e-9 * a[:, 1], a[:, 2]])  # cond ~ 1e9
     zero_col = a.copy()
     zero_col[:, 1] = 0.0
-    tall = RNG.normal(size=(200, 7))
+    tall = rng.normal(size=(200, 7))
     return {"random": a, "scaled": scaled, "ill": ill, "zero_col": zero_col, "7 params": tall}
 
 
@@ -39,7 +45,7 @@ def _cases():
 @pytest.mark.parametrize("name", list(_cases()))
 def test_qr_matches_lapack(name, path):
     a = _cases()[name]
-    b = RNG.normal(size=a.shape[0])
+    b = _rng(name).normal(size=a.shape[0])
     r, qtb = (np.asarray(x) for x in _on(path, qr_r, jnp.asarray(a), jnp.asarray(b)))
     assert np.allclose(np.tril(r, -1), 0.0)
     # invariants of any QR (backward stability): R^T R = A^T A and R^T Q^T b = A^T b
@@ -58,7 +64,7 @@ def test_qr_matches_lapack(name, path):
 @pytest.mark.parametrize("lam", [0.0, 1e-8, 1e-3, 1.0, 1e6])
 def test_damped_step_matches_augmented_lstsq(lam, path):
     a = _cases()["scaled"]
-    res = RNG.normal(size=a.shape[0])
+    res = _rng(f"{lam}").normal(size=a.shape[0])
     d = np.linalg.norm(a, axis=0)
 
     def step(a, res, lam, d):
@@ -67,9 +73,12 @@ def test_damped_step_matches_augmented_lstsq(lam, path):
 
     h = np.asarray(_on(path, step, jnp.asarray(a), jnp.asarray(res), jnp.asarray(lam),
                        jnp.asarray(d)))
-    aug = np.vstack([a, np.sqrt(lam) * np.diag(d)])
-    h_ref = np.linalg.lstsq(aug, -np.concatenate([res, np.zeros(3)]), rcond=None)[0]
-    np.testing.assert_allclose(h * d, h_ref * d, rtol=1e-9, atol=1e-12 * np.abs(h_ref * d).max())
+    # the reference solves the same problem in the scaled unknowns z = D h, where the matrix
+    # [A D^-1; sqrt(lam) I] has unit columns and is well conditioned (lstsq on the unscaled
+    # [A; sqrt(lam) D], cond ~ 1e12 here, is itself only good to ~1e-4 in the small column)
+    aug = np.vstack([a / d, np.sqrt(lam) * np.eye(3)])
+    z_ref = np.linalg.lstsq(aug, -np.concatenate([res, np.zeros(3)]), rcond=None)[0]
+    np.testing.assert_allclose(h * d, z_ref, rtol=1e-9, atol=1e-12 * np.abs(z_ref).max())
 
 
 def test_solve_upper_singular_gives_basic_solution():
@@ -99,7 +108,7 @@ def test_svd_small_matches_lapack(name, path):
 @pytest.mark.parametrize("path", PATHS)
 def test_float32(path):
     a = np.stack([_cases()["random"] for _ in range(5)]).astype(np.float32)
-    b = RNG.normal(size=(5, 43)).astype(np.float32)
+    b = _rng("float32").normal(size=(5, 43)).astype(np.float32)
     if path == "lapack":
         r, qtb = zip(*(qr_r(jnp.asarray(x), jnp.asarray(y)) for x, y in zip(a, b)))
         r = jnp.stack(r)

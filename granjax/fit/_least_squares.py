@@ -165,19 +165,16 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         active = (norms > 0) & ~pinned(u, r, jac)
         return jnp.max(jnp.where(active, jnp.abs(jac.T @ r) / denom, 0.0))
 
-    def gradient_small(u, r, jac):
-        return cosine(u, r, jac) <= atol
-
     def value_and_jac(u):
         return _value_and_jac(lambda v: _twice(fn(v)), u)
 
     def step_(c, identity):
-        u, r, jac, rr, qtr, d, lam, nu, step, _ = c
+        u, r, jac, rr, qtr, d, lam, nu, f, cos, step, _ = c  # f, cos: cost and cosine at u
         d = jnp.where(identity, d, jnp.maximum(d, jnp.linalg.norm(jac, axis=0)))
         h = damped_step(rr, qtr, lam, d)
         u_new = u + h
         r_new, jac_trial = value_and_jac(u_new)
-        f, f_new = cost(r), cost(r_new)
+        f_new = cost(r_new)
         jh = jac @ h
         predicted = -(r @ jh) - 0.5 * (jh @ jh)  # no cancellation against f
         rho = (f - f_new) / jnp.where(predicted > 0, predicted, 1.0)
@@ -195,8 +192,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         # (Without this the run stopped up to ~2e-10 relative short of the minimum, depending on
         # rounding in the last accepted step.)
         cos_new = cosine(u_new, r_new, jac_trial)
-        polish = at_floor & jnp.isfinite(f_new) & (f_new - f <= 1e3 * floor) & (
-            cos_new < cosine(u, r, jac))
+        polish = at_floor & jnp.isfinite(f_new) & (f_new - f <= 1e3 * floor) & (cos_new < cos)
         take = ok | polish
         jac_new = jnp.where(take, jac_trial, jac)
         done = (ok & ((cos_new <= atol) | (small_step & flat) | (f_new == 0))) | at_floor
@@ -215,8 +211,8 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         settled = stuck & (jnp.max(g_rel) <= jnp.sqrt(atol))
         flag = jnp.where(settled | done, 1, jnp.where(stuck, 2, 0))
         return (jnp.where(take, u_new, u), jnp.where(take, r_new, r), jac_new,
-                jnp.where(take, rr_new, rr), jnp.where(take, qtr_new, qtr), d, lam, nu, step + 1,
-                flag)
+                jnp.where(take, rr_new, rr), jnp.where(take, qtr_new, qtr), d, lam, nu,
+                jnp.where(take, f_new, f), jnp.where(take, cos_new, cos), step + 1, flag)
 
     r0, jac0 = value_and_jac(u0)
     rr0, qtr0 = qr_r(jac0, r0)
@@ -224,8 +220,10 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     def start(identity):
         d0 = jnp.linalg.norm(jac0, axis=0)
         d0 = jnp.where(identity, jnp.max(d0), d0)
+        cos0 = cosine(u0, r0, jac0)
         return (u0, r0, jac0, rr0, qtr0, d0, jnp.asarray(1e-3, r0.dtype),
-                jnp.asarray(2.0, r0.dtype), jnp.asarray(0), gradient_small(u0, r0, jac0).astype(int))
+                jnp.asarray(2.0, r0.dtype), cost(r0), cos0, jnp.asarray(0),
+                (cos0 <= atol).astype(int))
 
     def select(which, a, b):
         return jax.tree_util.tree_map(lambda x, y: jnp.where(which, x, y), a, b)
@@ -245,15 +243,19 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         kept = select(keep, this, best)
         kept = kept[:2] + (jnp.where(phase == 0, step, best[2] + step),) + kept[3:]
         best = select(ended, kept, best)
-        run = select(retry, start(True), run)
+        run = select(retry, retry_start, run)
         phase = jnp.where(ended, jnp.where(retry, 1, 2), phase)
         return run, phase, best
 
     def body(c):
         run, phase, best = c
-        return advance(step_(run, phase == 1), phase, best)
+        run = step_(run, phase == 1)
+        # the bookkeeping of a run's end only in the pass where it ends (a select under vmap)
+        step, flag = run[-2:]
+        ended = (flag != 0) | (step >= opts.max_steps)
+        return jax.lax.cond(ended, advance, lambda *c: c, run, phase, best)
 
-    first = start(False)
+    first, retry_start = start(False), start(True)
     best0 = (u0, r0, jnp.asarray(0), jnp.asarray(0), jac0)
     # twice: a start that already satisfies the tolerances ends both runs without a step
     init = advance(*advance(first, jnp.asarray(0), best0))
@@ -404,8 +406,10 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     free = jnp.asarray(layout.free)
     scale = scales(layout, x0_all)
 
+    every = layout.free == tuple(range(len(layout.names)))
+
     def values_of(x_free):
-        return as_dict(layout.names, x0_all.at[free].set(x_free))
+        return as_dict(layout.names, x_free if every else x0_all.at[free].set(x_free))
 
     def raw(x_free):
         r = jnp.asarray(residuals(values_of(x_free), *args))

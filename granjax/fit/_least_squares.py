@@ -108,6 +108,11 @@ def _float_result(dtypes, canonical_float):
 # snapped onto a bound and is to be kept only if it is no worse (see ``_fit``).
 
 
+def _cost(r):
+    """The least-squares cost ``0.5 * sum(r**2)``."""
+    return 0.5 * jnp.sum(jnp.square(r))
+
+
 def _twice(r):
     return r, r
 
@@ -151,8 +156,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     """
     eps = jnp.finfo(u0.dtype).eps
 
-    def cost(r):
-        return 0.5 * jnp.sum(jnp.square(r))
+    cost = _cost
 
     def pinned(u, r, jac):
         near, ue = edge_fn(u)
@@ -288,7 +292,7 @@ def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
     """
 
     def cost(u):
-        return 0.5 * jnp.sum(jnp.square(fn(u)))
+        return _cost(fn(u))
 
     if opts.method == "adam":
         opt = optax.adam(opts.learning_rate)
@@ -441,13 +445,13 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
         # A point snapped onto a bound is kept if its cost is finite and no higher than where
         # the solver stopped; else that point is evaluated instead. One loop of at most two
         # passes, so the model is compiled once here (XLA:CPU's launch cost grows with the
-        # size of the program) and the second pass runs only where a member needs it.
+        # size of the program) and the second pass runs only when a member needs it.
         u_plain, f_plain, snapped = fallback
 
         def once(c):
             k, u_eval, *_ = c
             x, resid, jac = final(u_eval)
-            f = 0.5 * jnp.sum(jnp.square(robust_residuals(resid, opts.loss, opts.f_scale)))
+            f = _cost(robust_residuals(resid, opts.loss, opts.f_scale))
             worse = (k == 0) & snapped & ~(jnp.isfinite(f) & (f <= f_plain))
             return k + jnp.where(worse, 1, 2), jnp.where(worse, u_plain, u_eval), x, resid, jac
 

@@ -155,8 +155,11 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     under ``vmap`` a member retries as soon as its own first run ends.
     """
     eps = jnp.finfo(u0.dtype).eps
-
     cost = _cost
+
+    def run_ended(run):
+        step, flag = run[-2:]
+        return (flag != 0) | (step >= opts.max_steps)
 
     def pinned(u, r, jac):
         near, ue = edge_fn(u)
@@ -236,7 +239,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         """After a pass: a run that has ended is kept (``best``: u, r, steps, flag, jac), and
         phase 0 moves on to the retry if it ended degenerate, else to done."""
         u, r, jac, *_, step, flag = run
-        ended = ((flag != 0) | (step >= opts.max_steps)) & (phase < 2)
+        ended = run_ended(run) & (phase < 2)
         this = (u, r, step, flag, jac)
         retry = ended & (phase == 0) & _degenerate(u, jac, flag, edge_fn)
         # the retry's result replaces the first run's if it converged where the first did not,
@@ -255,9 +258,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         run, phase, best = c
         run = step_(run, phase == 1)
         # the bookkeeping of a run's end only in the pass where it ends (a select under vmap)
-        step, flag = run[-2:]
-        ended = (flag != 0) | (step >= opts.max_steps)
-        return jax.lax.cond(ended, advance, lambda *c: c, run, phase, best)
+        return jax.lax.cond(run_ended(run), advance, lambda *c: c, run, phase, best)
 
     first, retry_start = start(False), start(True)
     best0 = (u0, r0, jnp.asarray(0), jnp.asarray(0), jac0)
@@ -277,7 +278,8 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
 def _degenerate(u, jac, flag, edge_fn):
     """Not converged, or stopped where some parameter has no resolvable effect (a plateau).
 
-    A parameter snapped onto a bound has no effect by construction and does not count."""
+    A parameter at a bound (about to be snapped onto it) has no effect by construction and does
+    not count."""
     sensitivity = jnp.linalg.norm(jac, axis=0) * jnp.maximum(jnp.abs(u), 1.0)
     eps = jnp.finfo(u.dtype).eps
     on_bound = edge_fn(u)[0]

@@ -131,20 +131,16 @@ def _rotate(u, v, i, j):
     return apply(u), apply(v), live
 
 
+@jax.custom_batching.custom_vmap
 def svd_small(a):
     r"""SVD of a small square matrix: returns ``(s, vt)`` with the singular values in decreasing
     order and :math:`A = U \operatorname{diag}(s) V^T`. LAPACK ``gesdd`` for one matrix,
     :func:`jacobi_svd` under vmap."""
-    return _svd_small(a)
-
-
-@jax.custom_batching.custom_vmap
-def _svd_small(a):
     _, s, vt = jnp.linalg.svd(a)
     return s, vt
 
 
-@_svd_small.def_vmap
+@svd_small.def_vmap
 def _svd_small_batched(axis_size, in_batched, a):
     return jax.vmap(jacobi_svd)(a), (True, True)
 

@@ -71,7 +71,7 @@ def machine() -> dict:
         "python": sys.version.split()[0],
         "jax_backend": jax.default_backend(),
         "devices": ", ".join(str(d) for d in jax.devices()),
-        **{pkg: _version(pkg) for pkg in ("jax", "jaxlib", "numpy", "scipy", "lmfit", "optimistix", "optax")},
+        **{pkg: _version(pkg) for pkg in ("jax", "jaxlib", "numpy", "scipy", "lmfit", "optax")},
     }
 
 
@@ -94,6 +94,14 @@ class Section:
     def text(self, s: str) -> None:
         self.lines.append(s)
         self.lines.append("")
+
+    def figure(self, fig, fig_dir: Path, name: str, dpi: int = 90) -> None:
+        """Write the matplotlib figure ``fig`` as ``fig_dir/name``, close it, list it here."""
+        import matplotlib.pyplot as plt
+
+        fig.savefig(Path(fig_dir) / name, dpi=dpi)
+        plt.close(fig)
+        self.figures.append(name)
 
 
 def fmt(x) -> str:

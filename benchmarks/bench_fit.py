@@ -1,5 +1,5 @@
-"""Fit benchmarks: single fits against scipy and lmfit (section 2), batches (3), start-up of the
-command line (5) and statistical accuracy against the Cramér-Rao bound (6).
+"""Fit benchmarks: single fits against scipy and lmfit (section 2), batches (3) and statistical
+accuracy against the Cramér-Rao bound (6); start-up (5) is in ``bench_startup``.
 
 The problems are in ``_fit_problems`` (each written for granjax and in NumPy); every timing of a
 comparison is taken in the same run as what it is compared with.
@@ -7,13 +7,8 @@ comparison is taken in the same run as what it is compared with.
 
 from __future__ import annotations
 
-import json
-import os
 import resource
 import statistics as _stats
-import subprocess
-import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -614,141 +609,6 @@ def batches(quick: bool, fig_dir) -> Section:
     return sec
 
 
-# =========================================================================== 5. start-up
-
-_SCENE = """\
-# start-up benchmark: synthetic Couette profile ({n} layers, symmetric), errors given
-scene = "couette"
-title = "start-up benchmark"
-fidelity = "symmetric"
-
-[units]
-length = "d"
-
-[data.velocity]
-path = "velocity.csv"
-
-[parameters]
-lam = {{ value = {lam}, min = 0.05, max = 200 }}
-lam_star = {{ value = {lam_star}, min = 0.05, max = 200 }}
-"""
-
-
-def _write_scene(folder: Path) -> Path:
-    n, v, sv = (a[0] for a in P.couette_batch(1, seed=11))
-    lines = ["n,v,v_err"] + [f"{int(a)},{b:.17g},{c:.17g}" for a, b, c in zip(n, v, sv)]
-    (folder / "velocity.csv").write_text("\n".join(lines) + "\n")
-    scene = folder / "scene.toml"
-    scene.write_text(_SCENE.format(n=P.N_LAYERS, lam=P.COUETTE_START["lam"],
-                                   lam_star=P.COUETTE_START["lam_star"]))
-    return scene
-
-
-def _wall(cmd, env) -> tuple[float, int, str]:
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
-    return time.perf_counter() - t0, p.returncode, (p.stderr or p.stdout)[-400:]
-
-
-def startup(quick: bool, fig_dir) -> Section:
-    plt = _plt()
-    sec = Section("5. Start-up: `granjax fit` cold, warm, and a plain scipy script")
-    reps = 1 if quick else 3
-    exe = Path(sys.executable).parent / "granjax"
-    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "granjax.cli"]
-    times = {"cold": [], "warm": [], "scipy": [], "import": []}
-    fails = []
-    with tempfile.TemporaryDirectory(prefix="granjax_startup_") as tmp:
-        tmp = Path(tmp)
-        scene = _write_scene(tmp)
-        base = {k: v for k, v in os.environ.items() if k != "GRANJAX_CACHE_DIR"}
-        base["PYTHONPATH"] = str(ROOT) + os.pathsep + base.get("PYTHONPATH", "")
-        for i in range(reps):
-            env = dict(base, GRANJAX_CACHE_DIR=str(tmp / f"cache{i}"))
-            cmd = cli + ["fit", str(scene), "--out", str(tmp / f"out{i}"), "--no-plots",
-                         "--no-progress", "-q"]
-            for kind in (("cold",) if quick else ("cold", "warm")):
-                t, rc, err = _wall(cmd, env)
-                times[kind].append(t)
-                if rc != 0:
-                    fails.append(f"{kind} CLI exit {rc}: {err}")
-            t, rc, err = _wall([sys.executable, str(HERE / "scipy_fit_script.py"),
-                                str(tmp / "velocity.csv"), "--out", str(tmp / f"scipy{i}")], base)
-            times["scipy"].append(t)
-            if rc != 0:
-                fails.append(f"scipy script exit {rc}: {err}")
-            if not quick:
-                t, rc, _ = _wall([sys.executable, "-c", "import granjax.fit, granjax.couette"], base)
-                times["import"].append(t)
-        agree = None
-        try:
-            g = json.loads((tmp / "out0" / "result.json").read_text())
-            s = json.loads((tmp / "scipy0" / "result.json").read_text())
-            gv = _find_values(g)
-            agree = max(abs(gv[k] - s["values"][k]) / max(abs(s["values"][k]), 1.0)
-                        for k in ("log_v0", "lam", "lam_star"))
-        except Exception as exc:  # noqa: BLE001 - reported, not fatal
-            fails.append(f"could not compare the results: {type(exc).__name__}: {exc}")
-    med = {k: _stats.median(v) for k, v in times.items() if v}
-    sec.text(
-        f"Wall time of whole processes (subprocess, median of {reps}) fitting the Couette "
-        f"3-parameter profile of section 2 ({P.N_LAYERS} layers, symmetric, errors in the table) "
-        "from a scene file written to a temporary folder: `granjax fit scene.toml --out DIR "
-        "--no-plots -q` with an empty compilation cache (`GRANJAX_CACHE_DIR` a fresh folder: "
-        "cold), the same command again with that cache (warm), and `benchmarks/scipy_fit_script.py`, "
-        "a plain numpy/scipy script reading the same CSV and doing the same fit (symmetric "
-        "recursion, trf with the same bounds, the same 10 starts as granjax's Couette scenes, "
-        "result.json written). Both skip plots."
-        + ("" if quick else " `import` is `python -c 'import granjax.fit, granjax.couette'`, the "
-           "floor that JAX's import sets for any granjax process.")
-    )
-    rows = [["granjax fit, cold cache", fmt_time(med["cold"])]]
-    if "warm" in med:
-        rows.append(["granjax fit, warm cache", fmt_time(med["warm"])])
-    rows.append(["plain scipy script", fmt_time(med["scipy"])])
-    if "import" in med:
-        rows.append(["import granjax (no fit)", fmt_time(med["import"])])
-    sec.table(["run", "wall time"], rows)
-    if agree is not None:
-        sec.text(f"The CLI's and the script's best-fit values agree to {agree:.1e} (relative; "
-                 "scipy stops at its default tolerances).")
-    if fails:
-        sec.text("Problems: " + "; ".join(fails))
-    if "warm" not in med:
-        sec.text("Quick mode: the warm-cache run is measured only by the full benchmark.")
-    else:
-        sec.text(
-        f"The warm cache saves {fmt_time(med['cold'] - med['warm'])} of compilation; what is left "
-        f"of the warm run ({med['warm'] / med['scipy']:.1f}x the scipy script) is importing JAX and "
-        "granjax, loading the cached programs and the CLI's fixed work (scene and table checks, "
-        "the derived quantities and model curves for every fidelity, result files). For one "
-        "small fit a plain scipy script starts faster; granjax's start-up is paid once per "
-        "process, not per fit."
-        )
-    sec.headline.update({f"{k}_s": v for k, v in med.items()})
-    fig, ax = plt.subplots(figsize=(6, 3), constrained_layout=True)
-    labels = [r[0] for r in rows]
-    vals = [med[k] for k in ("cold", "warm", "scipy", "import") if k in med]
-    ax.barh(labels[::-1], vals[::-1], color="tab:blue")
-    ax.set_xlabel("wall time of the whole process (s)")
-    path = fig_dir / "startup.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    sec.figures.append(path.name)
-    return sec
-
-
-def _find_values(result: dict) -> dict:
-    """The fitted values from granjax's result.json (schema granjax/schemas/result.json)."""
-    names = ("log_v0", "lam", "lam_star")
-    params = result.get("parameters", result.get("values", {}))
-    out = {}
-    for k in names:
-        p = params[k]
-        out[k] = float(p["value"] if isinstance(p, dict) else p)
-    return out
-
-
 # =========================================================================== 6. statistics
 
 
@@ -806,7 +666,7 @@ def statistics(quick: bool, fig_dir) -> Section:
     cov_worst = max(abs(h["coverage"] - 0.683) for h in head.values())
     verdict = ("within" if worst <= 0.10 else "**outside**")
     sec.text(
-        f"**Headline:** spread / Cramér-Rao = "
+        "**Headline:** spread / Cramér-Rao = "
         + ", ".join(f"{k} {h['ratio']:.3f}" for k, h in head.items())
         + f" (largest deviation {100 * worst:.1f} %: {verdict} the 10 % target); coverage "
         + ", ".join(f"{k} {100 * h['coverage']:.1f} %" for k, h in head.items())

@@ -17,22 +17,24 @@ from pathlib import Path
 
 import granjax  # noqa: F401  (x64)
 
-from . import bench_couette
+from . import bench_couette, bench_startup
 from ._common import machine
 
 HERE = Path(__file__).resolve().parent
 
 
 def sections():
-    from . import bench_fit
+    from . import bench_fit, bench_posterior, bench_scale
 
     return [
         ("fidelity", bench_couette.fidelity),
         ("fitting", bench_fit.fitting),
         ("batches", bench_fit.batches),
         ("scaling", bench_couette.scaling),
-        ("startup", bench_fit.startup),
+        ("startup", bench_startup.startup),
         ("statistics", bench_fit.statistics),
+        ("posterior", bench_posterior.posterior),
+        ("scale-out", bench_scale.scale),
     ]
 
 

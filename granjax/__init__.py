@@ -1,38 +1,39 @@
 """granjax: a differentiable JAX implementation of the Tkachenko-Putkaradze mesoscopic model of
 granular flows (Couette shear cells and inclined planes).
 
-Importing granjax enables float64 in JAX (see ``granjax._config``).
+Submodules are imported on first use (``granjax.couette``, ``granjax.incline``, ``granjax.fit``,
+``granjax.scene``, ``granjax.plot``), so that ``import granjax`` and the command line's help,
+argument and schema errors start without JAX. Importing granjax makes JAX compute in float64
+(``jax_enable_x64``; see ``granjax._config``).
 """
 
-from . import _config  # noqa: F401  (enables x64 first)
-from ._errors import DataError, FitError, GranjaxError, NoSolutionError, ParameterError
-from . import couette, incline  # noqa: E402  (one module per physical scene)
-from . import fit  # noqa: E402
-from .scene import (  # noqa: E402
-    SceneResult,
-    compare_scene,
-    fit_scene,
-    load_scene,
-    simulate_scene,
-    validate_scene,
-)
+from __future__ import annotations
+
+import importlib
+
+from . import _config  # noqa: F401  (float64 before any array is made)
+from ._errors import DataError, FitError, GranjaxError, NoSolutionError, OutputError, ParameterError
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "DataError",
-    "FitError",
-    "GranjaxError",
-    "NoSolutionError",
-    "ParameterError",
-    "SceneResult",
-    "compare_scene",
-    "couette",
-    "fit",
-    "fit_scene",
-    "load_scene",
-    "simulate_scene",
-    "validate_scene",
-    "incline",
-    "__version__",
-]
+_SUBMODULES = ("couette", "incline", "fit", "scene", "plot")
+_FROM_SCENE = ("SceneResult", "compare_scene", "fit_scene", "load_scene", "simulate_scene", "validate_scene")
+
+__all__ = ["DataError", "FitError", "GranjaxError", "NoSolutionError", "OutputError", "ParameterError",
+           "enable_compilation_cache", "__version__", *_SUBMODULES, *_FROM_SCENE]
+
+
+def __getattr__(name):
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    if name in _FROM_SCENE:
+        return getattr(importlib.import_module(".scene", __name__), name)
+    if name == "enable_compilation_cache":
+        from ._cache import enable_compilation_cache
+
+        return enable_compilation_cache
+    raise AttributeError(f"module 'granjax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

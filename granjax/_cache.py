@@ -1,50 +1,77 @@
-"""Persistent JAX compilation cache for granjax's command line and demo.
+"""Compiled programs kept on disk, so that a later process starts warm.
 
-JAX compiles every fit (the jitted Levenberg-Marquardt core with the scene's residuals) the first
-time a process meets it; that costs seconds. With the persistent cache the compiled programs are
-written to disk and a later process with the same scene kind and table sizes loads them instead.
+JAX compiles every fit the first time a process meets it; for the Levenberg-Marquardt core with
+a scene's model that is seconds of tracing, lowering and XLA compilation. Two caches avoid it:
 
-Where: ``$GRANJAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/granjax/jax`` (default
-``~/.cache/granjax/jax``). Set ``GRANJAX_CACHE_DIR=off`` (or ``0``/``none``/empty) to disable it.
-The cache is safe to delete at any time.
+* granjax's own **program cache** (:class:`Program`): the scene layer's few jitted programs are
+  compiled ahead of time (``jax.jit(...).lower(...).compile()``) and the executables serialised
+  (``jax.experimental.serialize_executable``) under ``<cache dir>/programs``, keyed by the
+  program, its static configuration, the argument shapes and dtypes, the versions of granjax,
+  JAX and jaxlib, a fingerprint of granjax's source files and the processor. A later process
+  loads the executable directly: no tracing, no lowering, no compilation. It is on by default
+  (it changes no JAX setting).
+* JAX's **persistent compilation cache** for everything else (``granjax.fit.least_squares``
+  called from your own code): :func:`enable_compilation_cache` switches it on in the same
+  folder; the ``granjax`` command line and ``python -m granjax.demo`` do.
 
-The ``granjax`` CLI and ``python -m granjax.demo`` enable it; from Python call
-:func:`enable_compilation_cache` yourself (granjax never changes JAX's global configuration on
-import).
+Where: ``$GRANJAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/granjax`` (default
+``~/.cache/granjax``). ``GRANJAX_CACHE_DIR=off`` (or ``0``/``none``/empty) disables both. The
+cache is safe to delete at any time; an entry that cannot be read is compiled again.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import pickle
+import platform
+import tempfile
+import threading
 from pathlib import Path
 
-__all__ = ["cache_dir", "enable_compilation_cache"]
+__all__ = ["Program", "cache_dir", "enable_compilation_cache", "compile_stats"]
 
 _OFF = {"", "0", "off", "none", "false", "no"}
 _enabled: Path | None = None
+_lock = threading.Lock()
+_memory: dict = {}
+#: counts of program loads: ``compiled`` in this process, ``loaded`` from disk, ``reused`` in memory;
+#: ``programs``: name, compile seconds (trace, lowering, XLA) and executable bytes of each compiled
+#: one. With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
+compile_stats = {"compiled": 0, "loaded": 0, "reused": 0, "compile_s": 0.0, "programs": []}
+
+
+#: ids of the executables loaded from disk (kept alive by ``_memory``)
+_from_disk: set = set()
+
+
+def _missing_kernel(exc) -> bool:
+    text = str(exc)
+    return "NOT_FOUND" in text and "not found" in text
 
 
 def cache_dir() -> Path | None:
-    """The cache directory that :func:`enable_compilation_cache` uses (None: disabled)."""
+    """The cache folder (None: disabled)."""
     env = os.environ.get("GRANJAX_CACHE_DIR")
     if env is not None:
         return None if env.strip().lower() in _OFF else Path(env).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "granjax" / "jax"
+    return Path(base) / "granjax"
 
 
 def enable_compilation_cache() -> Path | None:
-    """Turn on JAX's persistent compilation cache in :func:`cache_dir`; return it (or None).
+    """Turn on JAX's persistent compilation cache in ``cache_dir()/jax``; return it (or None).
 
     Every compiled program is cached (no minimum compile time or size). Failures to create the
-    directory leave the cache off silently: caching is an optimisation, never an error.
+    folder leave the cache off silently: caching is an optimisation, never an error.
     """
     global _enabled
     if _enabled is not None:
         return _enabled
-    path = cache_dir()
-    if path is None:
+    base = cache_dir()
+    if base is None:
         return None
+    path = base / "jax"
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:
@@ -55,11 +82,195 @@ def enable_compilation_cache() -> Path | None:
         jax.config.update("jax_compilation_cache_dir", str(path))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-        try:
-            jax.config.update("jax_persistent_cache_enable_xla_caches", "all")
-        except (AttributeError, ValueError, KeyError):  # older jax
-            pass
     except (AttributeError, ValueError):
         return None
     _enabled = path
     return path
+
+
+#: The sources traced into the compiled programs (the fit engine, the models, the scene kinds'
+#: model classes and the driver): a changed line in any of them invalidates every program.
+TRACED_SOURCES = ("fit/*.py", "couette.py", "incline.py", "_config.py", "_cache.py", "scene/_driver.py",
+                  "scene/_couette.py", "scene/_incline.py", "scene/_spec.py", "scene/_shared_lambda.py")
+
+
+def _source_fingerprint() -> str:
+    """A hash of the granjax sources that end up in the compiled programs."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(q for pattern in TRACED_SOURCES for q in root.glob(pattern)):
+        try:
+            h.update(p.relative_to(root).as_posix().encode())
+            h.update(p.read_bytes())
+        except OSError:
+            pass
+    return h.hexdigest()
+
+
+def _cpu() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        model = next((ln for ln in text.splitlines() if ln.startswith("model name")), "")
+        flags = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+        return model + hashlib.sha256(flags.encode()).hexdigest()
+    except OSError:
+        return platform.processor()
+
+
+_ENV: str | None = None
+
+
+def _environment() -> str:
+    global _ENV
+    if _ENV is None:
+        import jax
+        import jaxlib
+
+        from . import __version__
+
+        _ENV = "|".join([__version__, jax.__version__, jaxlib.__version__, platform.machine(),
+                         _cpu(), jax.default_backend(), str(jax.devices()[0].device_kind),
+                         str(jax.config.jax_enable_x64), _source_fingerprint()])
+    return _ENV
+
+
+def _signature(args) -> str:
+    import jax
+
+    leaves, treedef = jax.tree.flatten(args)
+    return str(treedef) + ";" + ",".join(f"{getattr(x, 'dtype', type(x).__name__)}{getattr(x, 'shape', ())}"
+                                        for x in leaves)
+
+
+class Program:
+    """A function jitted and compiled once per argument signature, with the executable kept in
+    memory and (where the cache is on) on disk.
+
+    ``fn(*args)`` must be a pure function of its array arguments; ``key`` (hashable, with a
+    stable ``repr``) names everything static that it closes over. Calls with arrays of the same
+    shapes and dtypes reuse one executable; ``is_ready(*args)`` says whether a call would run
+    without compiling (for progress messages)."""
+
+    def __init__(self, name: str, fn, key):
+        self.name = name
+        self.fn = fn
+        self.key = key
+
+    def _id(self, args) -> str:
+        text = f"{self.name}|{self.key!r}|{_signature(args)}|{_environment()}"
+        return hashlib.sha256(text.encode()).hexdigest()[:40]
+
+    def _path(self, ident) -> Path | None:
+        base = cache_dir()
+        return None if base is None else base / "programs" / f"{self.name}-{ident}.bin"
+
+    def is_ready(self, *args) -> bool:
+        ident = self._id(args)
+        if ident in _memory:
+            return True
+        path = self._path(ident)
+        return path is not None and path.is_file()
+
+    def executable(self, *args):
+        ident = self._id(args)
+        with _lock:
+            exe = _memory.get(ident)
+            if exe is not None:
+                compile_stats["reused"] += 1
+                return exe
+            path = self._path(ident)
+            exe = self._load(path)
+            if exe is None:
+                exe = self._compile(args, path)
+            _memory[ident] = exe
+            return exe
+
+    def __call__(self, *args):
+        exe = self.executable(*args)
+        if id(exe) not in _from_disk:
+            return exe(*args)
+        try:
+            # a loaded program's call is waited for: its failure (below) surfaces only when the
+            # result is read, which is outside this method under asynchronous dispatch
+            import jax
+
+            return jax.block_until_ready(exe(*args))  # every call: a kernel may sit in a branch
+        except Exception as exc:  # noqa: BLE001 - only a loaded program's missing kernel is handled
+            if not _missing_kernel(exc):
+                raise
+        # jaxlib 0.10's CPU executables are serialised without the kernels they share with
+        # programs compiled earlier in the writing process, now and then: calling such an entry
+        # fails with NOT_FOUND "Function <kernel> not found" (the call did nothing). The entry is
+        # dropped and the program compiled here (the functions are pure: calling again is safe).
+        ident = self._id(args)
+        path = self._path(ident)
+        with _lock:
+            _memory.pop(ident, None)
+            if path is not None:
+                try:
+                    path.unlink()
+                except OSError:
+                    pass
+            compile_stats["broken"] = compile_stats.get("broken", 0) + 1
+            exe = _memory[ident] = self._compile(args, path)
+        return exe(*args)
+
+    @staticmethod
+    def _load(path):
+        if path is None or not path.is_file():
+            return None
+        try:
+            from jax.experimental import serialize_executable
+
+            with open(path, "rb") as f:
+                blob, in_tree, out_tree, needs_lapack = pickle.load(f)
+            if needs_lapack:  # LAPACK kernels find their routines only once initialised
+                from jax._src.lax.linalg import initialize_lapack
+
+                initialize_lapack()
+            exe = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
+        except Exception:  # noqa: BLE001 - a stale or corrupt entry is compiled again
+            return None
+        compile_stats["loaded"] += 1
+        _from_disk.add(id(exe))
+        return exe
+
+    def _compile(self, args, path):
+        import time
+
+        import jax
+
+        t = time.perf_counter()
+        lowered = jax.jit(self.fn).lower(*args)
+        # (XLA's CPU option xla_cpu_use_fusion_emitters=False compiles these programs a quarter
+        # faster, but jaxlib 0.10.2 then serialises executables that miss kernels: "Function
+        # iota.231_kernel not found" when a later process calls one. Not used.)
+        exe = lowered.compile()
+        dt = time.perf_counter() - t
+        compile_stats["compiled"] += 1
+        compile_stats["compile_s"] += dt
+        size = 0
+        if path is not None:
+            try:
+                from jax.experimental import serialize_executable
+
+                needs_lapack = "lapack_" in lowered.as_text()
+                payload = pickle.dumps((*serialize_executable.serialize(exe), needs_lapack))
+                size = len(payload)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+                with os.fdopen(fd, "wb") as f:
+                    f.write(payload)
+                os.replace(tmp, path)
+            except Exception:  # noqa: BLE001 - caching is an optimisation, never an error
+                pass
+        compile_stats["programs"].append({"name": self.name, "compile_s": dt, "bytes": size})
+        report = os.environ.get("GRANJAX_COMPILE_STATS")
+        if report:
+            import json
+
+            try:
+                Path(report).write_text(json.dumps(compile_stats, indent=1))
+            except OSError:
+                pass
+        return exe

@@ -1,17 +1,21 @@
 """The ``granjax`` command line: fit, simulate, validate and compare scenes.
 
-Exit codes: 0 success; 2 bad input (scene file, tables, units, parameters: one paragraph naming
-file, row and column, no traceback, no output files); 1 the fit or model failed (no solution,
-no convergence possible); 3 an internal error (a bug: set GRANJAX_DEBUG=1 for the traceback).
+Exit codes: 0 success; 2 bad input (scene file, tables, units, parameters, an unusable --out:
+one paragraph naming file, row and column, no traceback, nothing written); 1 the fit failed
+(did not converge, or the model has no solution for the data: the result is written and says
+so); 3 an internal error (a bug: set GRANJAX_DEBUG=1 for the traceback); 128 + N on signal N
+(130 for Ctrl-C), with one line and no partial output.
+
+Start-up: ``--help``, ``validate`` and every argument, schema or table error import neither
+JAX nor matplotlib; the signal handling is installed before anything else is imported.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
-import textwrap
-from pathlib import Path
+
+from . import _signals  # stdlib only: installed by main() before anything heavy is imported
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_BUG = 0, 1, 2, 3
 
@@ -22,12 +26,14 @@ A scene file (TOML) names the scene kind, the data tables, their units, the mode
 the parameters. Couette scenes take tables `velocity` (n or y, v, optional v_err) and `density`
 (n or y, rho, optional rho_err); incline scenes take `flow` (theta_deg, h, u, optional u_err),
 `h_stop` (theta_deg, h_stop), `h_start` (theta_deg, h_start) and `profile` (theta_deg, h, z, v;
-many profiles with a profile_id column or several files). Tables are CSV or Parquet.
+many profiles with a profile_id column or several files). Tables are CSV or Parquet. The order
+of the rows never matters.
 
 Example scene (couette):
 
     scene = "couette"
-    fidelity = "auto"          # one_sided | symmetric | coupled | auto
+    fidelity = "auto"          # one_sided | symmetric | coupled | auto (each fitted, chosen by AIC)
+    lam_link = "shared"        # joint tables: one lam (shared) or lam_v, lam_rho (separate)
     [units]
     length = "d"               # d | um | mm | cm | m (with bead_diameter for y columns)
     [data.velocity]
@@ -45,6 +51,9 @@ Example scene (incline):
     scene = "incline"
     xi_family = "rational"     # rational (mu_1, mu_2, L) | exponential (mu_1, mu_2, A) | power (mu_0, xi_0, nu)
     froude = "gh_cos"          # gh: u/sqrt(g h) | gh_cos: u/sqrt(g h cos theta)
+    flow_rule = "proportional" # proportional: Fr = beta h/h_stop | offset: beta h/h_stop - Gamma
+    h_start_law = "free"       # free: own parameters | tied: h_stop shifted by mu_3 - mu_1
+    profile_xi = "per_angle"   # per_angle: one xi per angle | tied: xi from the flow rule
     [units]
     length = "mm"
     velocity = "m/s"
@@ -62,23 +71,30 @@ Table options: path (file, list or glob), format (csv|parquet), columns (aliases
 keep (row filter), y (Couette: y = scale*|wall_at - column|), error_model (relative, floor).
 The tables present decide the parameters; a parameter no table constrains is an error.
 Without an error column the errors follow a documented rule (see result.json: tables.*.errors).
+Limits: 10^7 rows per table, 1 GiB per file, layer indices up to 10^6; only regular files are read.
 
-Results: result.json (schema granjax/schemas/result.json), the data with model values and
-residuals as CSV, model curves as CSV, one row per profile in profiles.csv, and PNG plots when
-granjax.plot is available. Output is written atomically: all files or none.
+Results: result.json (schema granjax/schemas/result.json), the data with model values, bands and
+residuals as CSV, model curves as CSV, one row per profile in profiles.csv, and PNG figures, each
+with a CSV of the same name holding exactly what is plotted (columns panel, series, x, y, y_err).
+--out may be a new folder, an empty one, or one holding an earlier granjax result (replaced
+whole); granjax never deletes or overwrites a file it did not write. Output is atomic: all files
+or none.
 
-JAX compilation is cached in $GRANJAX_CACHE_DIR (default $XDG_CACHE_HOME/granjax/jax or
-~/.cache/granjax/jax; GRANJAX_CACHE_DIR=off disables it), so later runs start faster.
+Compiled programs are cached in $GRANJAX_CACHE_DIR (default $XDG_CACHE_HOME/granjax or
+~/.cache/granjax; GRANJAX_CACHE_DIR=off disables it), so later runs start faster.
 
-Exit codes: 0 ok, 2 bad input, 1 fit/model failure, 3 internal error.
+Exit codes: 0 ok, 2 bad input, 1 fit failed (not converged or no model solution; the result is
+written), 3 internal error, 130 interrupted.
 """
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="granjax", description=DESCRIPTION,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def _parser():
+    import argparse
+
     from . import __version__
 
+    p = argparse.ArgumentParser(prog="granjax", description=DESCRIPTION,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"granjax {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -86,123 +102,191 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("scene", metavar="SCENE", help="scene file (TOML)")
         if out:
             sp.add_argument("--out", metavar="DIR", default=None,
-                            help="output folder (default: out/ beside the scene file); replaced atomically")
+                            help="output folder (default: out/ beside the scene file): new, empty, or "
+                            "holding an earlier granjax result")
         sp.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
 
-    f = sub.add_parser("fit", help="fit the scene and write result.json, CSV curves and plots",
+    f = sub.add_parser("fit", help="fit the scene and write result.json, CSV tables and figures",
                        description="Fit the scene's model to its tables. Writes DIR/result.json "
-                       "(values, errors, statistics, options, chosen fidelity, versions), "
-                       "DIR/<table>.csv (data, model, residuals), DIR/model.csv, DIR/profiles.csv "
-                       "for multi-profile tables, and PNG plots if granjax.plot is installed.")
+                       "(values, errors, statistics, status, options, chosen fidelity, versions), "
+                       "DIR/<table>.csv (data, model, band, residuals), DIR/model.csv, DIR/profiles.csv "
+                       "for multi-profile tables, and PNG figures with their source CSV. Exit 1 if "
+                       "the fit did not converge or the model has no solution (the result is written).")
     common(f)
     f.add_argument("--fidelity", choices=["one_sided", "symmetric", "coupled", "auto"],
                    help="override the scene's fidelity (Couette)")
-    f.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    f.add_argument("--no-plots", action="store_true", help="do not write figures")
     f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    f.add_argument("--posterior", action="store_true",
+                   help="also sample the posterior (NUTS): posterior.csv (the draws), its summary in "
+                   "result.json, a corner plot posterior.png")
+    f.add_argument("--posterior-samples", type=int, default=1000, metavar="N",
+                   help="draws per chain after as many warmup steps (default 1000, 4 chains)")
     s = sub.add_parser("simulate", help="write model curves for the scene's parameter values",
                        description="Evaluate the model at the scene's parameter values (their "
                        "`value`s; no fit) and write DIR/result.json (status simulate) and CSV curves.")
     common(s)
     s.add_argument("--fidelity", choices=["one_sided", "symmetric", "coupled"],
                    help="fidelity of the Couette model (default: the scene's; auto -> one_sided)")
-    s.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    s.add_argument("--no-plots", action="store_true", help="do not write figures")
     v = sub.add_parser("validate", help="check the scene file and its tables, fit nothing",
                        description="Check the scene against granjax/schemas/scene.json, every "
-                       "table against its schema (columns, numbers, NaN, error bars, duplicate "
-                       "layers, table size), the units and the parameters (names, bounds). Exit 0 "
-                       "if valid, 2 otherwise.")
+                       "table (columns, numbers, NaN, error bars, duplicate layers, limits, units, "
+                       "plausibility) and the parameters (names, bounds), exactly as `fit` does, "
+                       "without fitting. Exit 0 if valid, 2 otherwise.")
     common(v, out=False)
-    c = sub.add_parser("compare", help="rank the scene model against baselines by AIC/BIC",
-                       description="Couette: the scene model vs a pure exponential and a Gaussian "
-                       "(velocity table, same error bars). Incline: the three xi families "
-                       "(rational, exponential, power) on flow/h_stop/h_start tables, and the "
-                       "Bagnold vs a linear profile on profile tables. Prints the table ranked by "
+    c = sub.add_parser("compare", help="rank the scene's candidate models by AIC/BIC",
+                       description="Couette: every fidelity against a pure exponential and a Gaussian "
+                       "(velocity table, same error bars). Incline: the three xi families (rational, "
+                       "exponential, power), the proportional and offset flow rules, per_angle and tied "
+                       "profile xi, and Bagnold against a linear profile. Prints the table ranked by "
                        "AIC; --out DIR also writes DIR/compare.csv.")
     common(c)
     c.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from ._many import add_parser as add_fit_many
+
+    add_fit_many(sub)
     return p
-
-
-def _default_out(scene: str) -> Path:
-    return Path(scene).resolve().parent / "out"
 
 
 def _say(args, text):
     if not getattr(args, "quiet", False):
-        print(text)
+        print(text, flush=True)
+
+
+def _default_out(scene: str):
+    from pathlib import Path
+
+    return Path(scene).resolve().parent / "out"
+
+
+def _figures(args):
+    if getattr(args, "no_plots", False):
+        return None
+    from .plot import write_scene_plots
+
+    return write_scene_plots
 
 
 def _run(args) -> int:
-    from ._cache import enable_compilation_cache
-
-    enable_compilation_cache()
-    from .scene import compare_scene, fit_scene, simulate_scene, validate_scene
+    from .scene import _api
+    from .scene._output import check_output_dir
 
     if args.command == "validate":
-        sc = validate_scene(args.scene)
-        tables = ", ".join(f"{k} ({len(t.df)} rows" + (f", {t.n_profiles} profiles" if t.multi else "") + ")"
+        sc = _api.validate_scene(args.scene)
+        tables = ", ".join(f"{k} ({t.n_rows} rows" + (f", {t.n_profiles} profiles" if t.multi else "") + ")"
                            for k, t in sc.tables.items())
         _say(args, f"{args.scene}: valid {sc.kind} scene; tables: {tables}")
         return EXIT_OK
-    out = Path(args.out) if getattr(args, "out", None) else _default_out(args.scene)
+    out = args.out if getattr(args, "out", None) else _default_out(args.scene)
+    if args.command in ("fit", "simulate") or args.out:
+        check_output_dir(out)  # before any work: a wrong --out is reported at once
+    scene = _api.validate_scene(args.scene)  # every input check, before JAX is imported
+    from ._cache import enable_compilation_cache
+
+    enable_compilation_cache()
     if args.command == "fit":
         progress = False if args.no_progress or args.quiet else None
-        res = fit_scene(args.scene, fidelity=args.fidelity, progress=progress)
-        path = res.write(out, plots=not args.no_plots)
+        post = {"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples} if args.posterior else None
+        if post and any(t.multi for t in scene.tables.values()):
+            from ._errors import DataError
+
+            raise DataError(f"--posterior samples one fit; the scene {args.scene} holds several profiles")
+        res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post)
+        path = res.write(out, figures=_figures(args))
         _say(args, res.report())
         _say(args, f"wrote {path}/result.json")
+        if res.failed:
+            print("granjax: failed: " + _message(res.failure() + f" (the result is in {path})"), file=sys.stderr)
+            return EXIT_FAIL
         return EXIT_OK
     if args.command == "simulate":
-        res = simulate_scene(args.scene, fidelity=args.fidelity)
-        path = res.write(out, plots=not args.no_plots)
-        _say(args, f"wrote {path}/result.json and {len(res.curves)} curve file(s)")
+        res = _api.simulate_scene(scene, fidelity=args.fidelity)
+        path = res.write(out, figures=_figures(args))
+        _say(args, f"wrote {path}/result.json and {len(res.curves)} table(s)")
         return EXIT_OK
     if args.command == "compare":
-        import pandas as pd
-
-        progress = False if args.no_progress or args.quiet else None
-        df = compare_scene(args.scene, progress=progress)
+        table = _api.compare_scene(scene)
         if args.out:
-            from .scene._result import write_atomically
+            from .scene._output import write_output_dir
 
-            write_atomically(out, lambda tmp: df.to_csv(Path(tmp) / "compare.csv", index=False))
-        cols = ["data", "rank", "model", "k", "n", "chi2", "aic", "delta_aic", "bic", "delta_bic", "converged"]
-        with pd.option_context("display.width", 160, "display.max_columns", 20):
-            _say(args, df[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
-            _say(args, "\nparameters:\n" + "\n".join(f"  {r.data} / {r.model}: {r.parameters}"
-                                                     for r in df.itertuples()))
+            write_output_dir(out, lambda tmp: table.to_csv(tmp / "compare.csv"))
+        _say(args, _compare_text(table))
         return EXIT_OK
     raise AssertionError(args.command)
 
 
-def _paragraph(text: str) -> str:
-    return textwrap.fill(" ".join(str(text).split()), width=100)
+def _compare_text(table) -> str:
+    cols = ["data", "rank", "model", "k", "n", "chi2", "aic", "delta_aic", "bic", "status"]
+
+    def cell(x):
+        if isinstance(x, float):
+            return "n/a" if x != x else f"{x:.4g}"
+        return "" if x is None else str(x)
+
+    rows = [[cell(table[c][i]) for c in cols] for i in range(len(table))]
+    widths = [max(len(c), *(len(r[j]) for r in rows)) if rows else len(c) for j, c in enumerate(cols)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(cols, widths))]
+    lines += ["  ".join(x.rjust(w) for x, w in zip(r, widths)) for r in rows]
+    lines.append("\nparameters:")
+    lines += [f"  {table['data'][i]} / {table['model'][i]}: {table['parameters'][i]}" for i in range(len(table))]
+    return "\n".join(lines)
+
+
+def _message(text) -> str:
+    import textwrap
+
+    from ._text import safe_message
+
+    return textwrap.fill(safe_message(text), width=100, break_long_words=False, break_on_hyphens=False)
 
 
 def main(argv=None) -> int:
-    """Console entry point ``granjax`` (returns the exit code)."""
+    """Console entry point ``granjax`` (returns the exit code).
+
+    Called without ``argv`` (the console script, ``python -m granjax.cli``) it first routes
+    SIGINT/SIGTERM/SIGHUP to the clean-exit thread of :mod:`granjax._signals` (not for
+    ``fit-many``: its worker processes would inherit the blocked signals, and it stops them
+    itself, see :mod:`granjax._many`)."""
+    if argv is None:
+        if sys.argv[1:2] != ["fit-many"]:  # fit-many stops its cluster itself on Ctrl-C
+            _signals.install()
+        code = _main(None)
+        # every file is written and closed: skip the interpreter's teardown (and JAX's, which
+        # frees compiled programs one by one) and end the process now
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return _main(argv)
+
+
+def _main(argv) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return EXIT_INPUT
-    from ._errors import DataError, GranjaxError, ParameterError
+    from ._errors import DataError, GranjaxError, OutputError, ParameterError
 
     try:
+        if args.command == "fit-many":  # granjax/_many.py: its own exit codes and Ctrl-C line
+            from ._many import main as fit_many
+
+            return fit_many(args)
         return _run(args)
-    except (DataError, ParameterError) as exc:
-        print("granjax: error: " + _paragraph(exc), file=sys.stderr)
+    except (DataError, ParameterError, OutputError) as exc:
+        print("granjax: error: " + _message(exc), file=sys.stderr)
         return EXIT_INPUT
     except GranjaxError as exc:
-        print("granjax: failed: " + _paragraph(exc), file=sys.stderr)
+        print("granjax: failed: " + _message(exc), file=sys.stderr)
         return EXIT_FAIL
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # only where the signal thread is not installed (non-POSIX)
         print("granjax: interrupted (no output written)", file=sys.stderr)
         return 130
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: a bug, said as one
         if os.environ.get("GRANJAX_DEBUG"):
             raise
-        print(f"granjax: internal error ({type(exc).__name__}: {_paragraph(exc)}); this is a bug, "
+        print(f"granjax: internal error ({type(exc).__name__}: {_message(exc)}); this is a bug, "
               "rerun with GRANJAX_DEBUG=1 for the traceback", file=sys.stderr)
         return EXIT_BUG
 

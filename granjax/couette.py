@@ -62,8 +62,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _config  # noqa: F401
+from . import _config
 from ._errors import NoSolutionError, ParameterError
+
+_config.ensure()
 
 __all__ = [
     "CouetteProfile",

@@ -1,4 +1,5 @@
-"""The granjax CLI on good input: fit/simulate/validate/compare, help, atomic output."""
+"""The granjax CLI on good input: fit/simulate/validate/compare, help, exit codes, figures with
+their data, start-up without JAX."""
 
 import json
 import shutil
@@ -20,7 +21,7 @@ def couette_scene(tmp_path_factory):
     for f in ("velocity.csv", "density.csv"):
         shutil.copy(GOOD / f, d / f)
     (d / "scene.toml").write_text(
-        'scene = "couette"\nfidelity = "auto"\n[data.velocity]\npath = "velocity.csv"\n'
+        'scene = "couette"\nfidelity = "one_sided"\n[data.velocity]\npath = "velocity.csv"\n'
         '[data.density]\npath = "density.csv"\ncolumns = { rho = "solid_fraction" }\n')
     return d / "scene.toml"
 
@@ -31,32 +32,43 @@ def test_help_documents_everything(capsys):
     assert e.value.code == 0
     text = capsys.readouterr().out
     for word in ("fit", "simulate", "validate", "compare", "result.json", "GRANJAX_CACHE_DIR",
-                 "Exit codes", "profile_id", "error_model", "fidelity"):
-        assert word in text
+                 "Exit codes", "profile_id", "error_model", "fidelity", "flow_rule", "h_start_law",
+                 "profile_xi", "lam_link", "never deletes"):
+        assert word in text, word
 
 
 def test_no_command_is_usage_error(capsys):
     assert main([]) == 2
 
 
-def test_fit_writes_result(couette_scene, tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path / "cache"))
-    out = tmp_path / "res"
-    assert main(["fit", str(couette_scene), "--out", str(out), "--no-plots"]) == 0
-    d = json.loads((out / "result.json").read_text())
+def test_fit_writes_result_and_figures_with_their_data(couette_scene, tmp_path, capsys):
     import jsonschema
+    import numpy as np
 
+    out = tmp_path / "res"
+    assert main(["fit", str(couette_scene), "--out", str(out)]) == 0
+    d = json.loads((out / "result.json").read_text())
     jsonschema.validate(d, schema("result"))
-    assert d["options"]["fidelity"] in ("one_sided", "symmetric", "coupled")
-    assert d["options"]["fidelity_reason"]
+    assert d["options"]["fidelity"] == "one_sided"
     assert set(d["parameters"]) == {"log_v0", "lam", "lam_star", "rho_cp", "a"}
-    assert "sigma" in d["derived"]
+    assert "sigma" in d["derived"] and "depth_half" in d["observables"]
     for f in ("velocity.csv", "density.csv", "model.csv"):
         assert (out / f).exists()
-    # second fit replaces the folder atomically, leaving no temporary folders behind
-    assert main(["fit", str(couette_scene), "--out", str(out), "--no-plots", "-q"]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "res"]
-    assert any((tmp_path / "cache").iterdir())  # persistent compilation cache was used
+    pngs = sorted(out.glob("*.png"))
+    assert {p.stem for p in pngs} >= {"couette_velocity", "couette_regime", "couette_density", "correlation"}
+    for png in pngs:  # every figure has its data, in long form
+        rows = (png.with_suffix(".csv")).read_text().splitlines()
+        assert rows[0] == "panel,series,x,y,y_err" and len(rows) > 2
+    # the figure's data points are the table's
+    import csv
+
+    vel = list(csv.DictReader(open(out / "velocity.csv")))
+    fig = [r for r in csv.DictReader(open(out / "couette_velocity.csv")) if r["series"] == "data"]
+    assert [float(r["y"]) for r in fig] == [float(r["v"]) for r in vel]
+    assert [float(r["y_err"]) for r in fig] == [float(r["v_err_used"]) for r in vel]
+    band = [r for r in csv.DictReader(open(out / "couette_velocity.csv")) if r["series"].startswith("model")]
+    assert band and all(r["y_err"] != "" for r in band)
+    assert np.isfinite([float(r["y"]) for r in band]).all()
 
 
 def test_validate_and_simulate(couette_scene, tmp_path, capsys):
@@ -73,10 +85,35 @@ def test_compare_ranks(couette_scene, tmp_path, capsys):
     out = tmp_path / "cmp"
     assert main(["compare", str(couette_scene), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "exponential" in text and "gaussian" in text and "granjax" in text
+    assert "exponential" in text and "gaussian" in text and "granjax one_sided" in text
     assert (out / "compare.csv").exists()
+
+
+def test_failed_fit_exits_1_and_says_why(tmp_path, capsys):
+    for f in ("velocity.csv",):
+        shutil.copy(GOOD / f, tmp_path / f)
+    (tmp_path / "scene.toml").write_text('scene = "couette"\nfidelity = "symmetric"\n[options]\nmax_steps = 1\n'
+                                         '[data.velocity]\npath = "velocity.csv"\n')
+    out = tmp_path / "out"
+    rc = main(["fit", str(tmp_path / "scene.toml"), "--out", str(out), "--no-plots", "-q"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "did not converge" in err and "Traceback" not in err
+    d = json.loads((out / "result.json").read_text())
+    assert d["statistics"]["converged"] is False and d["statistics"]["status"] == "not_converged"
 
 
 def test_console_script_module_runs():
     r = subprocess.run([sys.executable, "-m", "granjax.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and "granjax" in r.stdout
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["validate", "SCENE"], ["fit", "missing.toml"], ["bogus"]])
+def test_no_jax_for_what_needs_none(argv, couette_scene):
+    """--help, validate, argument and schema errors import neither JAX nor matplotlib."""
+    argv = [str(couette_scene) if a == "SCENE" else a for a in argv]
+    code = ("import sys\nfrom granjax.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+            "bad = [m for m in ('jax', 'jaxlib', 'matplotlib', 'pandas', 'scipy') if m in sys.modules]\n"
+            "sys.stderr.write('HEAVY=' + ','.join(bad) + '\\n')\n")
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    assert "HEAVY=\n" in r.stderr, r.stderr

@@ -7,7 +7,7 @@ import pytest
 import granjax
 from granjax import couette
 
-from ._couette_ref import coupling, symmetric_log_v, to_float
+from ._couette_ref import symmetric_log_v, to_float
 
 
 def rel_err_log(got, ref):

@@ -1,6 +1,5 @@
 """granjax.plot: figures hold the data they were given, use the passed axes, survive NaN."""
 
-import json
 
 import matplotlib
 
@@ -253,41 +252,41 @@ def test_speed_vs_error_zero_error_and_log_axes():
     assert any("(error 0)" in ln.get_label() for ln in ax.get_lines())
 
 
-def test_write_scene_plots_couette_frames(tmp_path):
-    n = np.arange(0.0, 8)
-    v = np.exp(-n / 0.8)
-    model = pd.DataFrame({"n": n, "v_one_sided": v, "v_symmetric": v * 1.01, "v_coupled": v * 1.02,
-                          "v_model": v, "phi_model": np.exp(-n / 2), "rho_model": 0.6 * (1 - 0.2 * np.exp(-n / 2))})
-    frames = {"velocity": pd.DataFrame({"n": n, "v": v, "v_err_used": 0.1 * v}),
-              "density": pd.DataFrame({"n": n[1:], "rho": model["rho_model"][1:], "rho_err_used": 0.01}),
-              "model": model}
-    result = {"scene": "couette", "options": {"fidelity": "one_sided"},
-              "parameters": {k: {"value": val, "stderr": 0.1, "vary": True}
-                             for k, val in dict(log_v0=0.0, lam=2.0, lam_star=0.8, rho_cp=0.6, a=0.2).items()},
-              "correlation": {"lam": {"lam": 1.0, "a": 0.5}, "a": {"lam": 0.5, "a": 1.0}}}
-    for name, df in frames.items():  # result.json style: curves are CSV files next to it
-        df.to_csv(tmp_path / f"{name}.csv", index=False)
-    result["curves"] = {name: f"{name}.csv" for name in frames}
-    json.dumps(result)
-    paths = gp.write_scene_plots(result, tmp_path)
-    names = sorted(p.name for p in paths)
-    assert names == ["correlation.png", "couette_density.png", "couette_regime.png",
-                     "couette_velocity.png"]
-    assert all(p.stat().st_size > 1000 for p in paths)
+def test_render_draws_exactly_the_figure_data(tmp_path):
+    """The generic renderer draws the series it is given (points, band) and the CSV holds them."""
+    from granjax.plot import FigureData, Panel, render
+
+    x = np.arange(5.0)
+    fd = FigureData("demo", "a title", [Panel("p", "x (u)", "y (v)", yscale="log")])
+    fd.add("p", "data", x, np.exp(-x), 0.1 * np.exp(-x))
+    fd.add("p", "model", x, np.exp(-x), 0.05 * np.exp(-x), "band")
+    fig = render(fd)
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log" and ax.get_xlabel() == "x (u)"
+    line = [c for c in ax.containers if c.get_label() == "data"][0].lines[0]
+    np.testing.assert_array_equal(line.get_ydata(), np.exp(-x))
+    fd.to_csv(tmp_path / "demo.csv")
+    df = pd.read_csv(tmp_path / "demo.csv")
+    assert list(df.columns) == ["panel", "series", "x", "y", "y_err"]
+    assert len(df) == 10 and set(df["series"]) == {"data", "model"}
+    np.testing.assert_allclose(df[df.series == "model"]["y_err"], 0.05 * np.exp(-x))
 
 
-def test_write_scene_plots_incline_explicit(tmp_path):
-    theta_deg = np.array([22.0, 25.0, 28.0])
-    h = np.array([3.0, 3.0, 3.0])
-    hs = np.asarray(incline.h_stop(np.radians(theta_deg), family="rational", **PARAMS))
-    u = 0.136 * h / hs * np.sqrt(h)
-    fit = _Fit({**PARAMS, "beta": 0.136}, ("mu_1", "mu_2", "L"), np.diag([1e-6, 4e-6, 1e-3]))
-    paths = gp.write_scene_plots(None, tmp_path, kind="incline", fit=fit,
-                                 frames={"flows": pd.DataFrame({"theta_deg": theta_deg, "h": h, "u": u})})
-    assert sorted(p.name for p in paths) == ["correlation.png", "incline_collapse.png",
-                                             "incline_h_stop.png"]
+def test_write_scene_plots_every_png_has_its_csv(tmp_path):
+    from granjax.scene import fit_scene
 
+    n = np.arange(12)
+    v = np.exp(-n / 1.2 - n * (n + 1) / 12.0)
+    df = pd.DataFrame({"n": n, "v": v * (1 + 0.02 * np.cos(n)), "v_err": 0.02 * v + 1e-6})
+    res = fit_scene({"scene": "couette", "fidelity": "one_sided", "units": {"velocity": "mm/s"},
+                     "data": {"velocity": {}}}, data={"velocity": df})
+    paths = gp.write_scene_plots(res, tmp_path)
+    assert {p.stem for p in paths} == {"couette_velocity", "couette_regime", "correlation"}
+    for p in paths:
+        assert p.stat().st_size > 1000 and p.with_suffix(".csv").exists()
+    fig = pd.read_csv(tmp_path / "couette_velocity.csv")
+    assert set(fig["panel"]) == {"velocity", "residual"}
+    from granjax.plot._scene import scene_figures
 
-def test_write_scene_plots_rejects_unknown_kind(tmp_path):
-    with pytest.raises(ValueError, match="unknown scene kind"):
-        gp.write_scene_plots({"scene": "pipe"}, tmp_path)
+    vel = {f.stem: f for f in scene_figures(res)}["couette_velocity"]
+    assert "mm/s" in vel.panels[0].ylabel  # the scene's unit, not "data units"

@@ -1,4 +1,5 @@
-"""Couette scenes with a profile_id column: every profile fitted in one batch, one table back."""
+"""Couette scenes with a profile_id column: every profile fitted in vmapped batches, one table back,
+the fidelity chosen per profile, a status per profile."""
 
 import json
 
@@ -13,15 +14,14 @@ from granjax.cli import main as cli_main
 TRUTH = {"p1": (2.0, 0.8), "p2": (4.0, 1.5), "p3": (1.0, 3.0)}
 
 
-def _table(seed=3):
+def _table(seed=3, truth=TRUTH, fidelity="one_sided", n=20, rel=0.02):
     rng = np.random.default_rng(seed)
     frames = []
-    for pid, (lam, ls) in TRUTH.items():
-        n = np.arange(20)
-        v = np.exp(couette.profile(n, lam=lam, lam_star=ls).log_v)
-        err = 0.02 * v + 1e-4
-        frames.append(pd.DataFrame({"profile_id": pid, "n": n, "v": v + err * rng.normal(size=n.size),
-                                    "v_err": err}))
+    for pid, (lam, ls) in truth.items():
+        nn = np.arange(n)
+        v = np.exp(np.asarray(couette.profile(nn, lam=lam, lam_star=ls, fidelity=fidelity).log_v))
+        err = rel * v + 1e-4
+        frames.append(pd.DataFrame({"profile_id": pid, "n": nn, "v": v + err * rng.normal(size=n), "v_err": err}))
     return pd.concat(frames, ignore_index=True)
 
 
@@ -36,10 +36,10 @@ def batch_result():
 def test_batch_table_one_row_per_profile(batch_result):
     b = batch_result.batch
     assert list(b["profile_id"]) == list(TRUTH)
-    assert bool(b["converged"].all())
-    for col in ("lam", "lam_err", "lam_star", "lam_star_err", "log_v0", "chi2", "aic", "bic"):
+    assert bool(b["converged"].all()) and set(b["status"]) <= {"converged", "at_bound"}
+    for col in ("lam", "lam_err", "lam_star", "lam_star_err", "log_v0", "chi2", "aic", "bic", "fidelity",
+                "depth_half", "depth_half_err"):
         assert col in b.columns
-    # each profile's estimate is within 4 sigma of its truth
     for _, row in b.iterrows():
         lam, ls = TRUTH[row["profile_id"]]
         assert abs(row["lam"] - lam) < 4 * row["lam_err"]
@@ -56,7 +56,15 @@ def test_batch_equals_single_profile_fits(batch_result):
             assert row[k + "_err"] == pytest.approx(single.stderr[k], rel=1e-4)
 
 
-def test_batch_result_json_and_cli(tmp_path):
+def test_shuffled_batch_gives_identical_results(batch_result):
+    df = _table().sample(frac=1.0, random_state=11)
+    other = granjax.fit_scene(SCENE, data={"velocity": df})
+    a, b = batch_result.profiles, other.profiles
+    for c in a.names:
+        assert np.array_equal(a[c], b[c]), c
+
+
+def test_batch_result_json_cli_and_summary_figure(tmp_path):
     _table().to_csv(tmp_path / "velocity.csv", index=False)
     (tmp_path / "scene.toml").write_text(
         'scene = "couette"\nfidelity = "one_sided"\n[data.velocity]\npath = "velocity.csv"\n')
@@ -67,7 +75,30 @@ def test_batch_result_json_and_cli(tmp_path):
     assert len(res["batch"]) == 3 and res["options"]["n_profiles"] == 3
     prof = pd.read_csv(out / "profiles.csv")
     assert list(prof["profile_id"]) == list(TRUTH)
-    assert (out / "couette_velocity_p1.png").exists()
+    assert (out / "couette_profiles.png").exists()
+    shown = pd.read_csv(out / "couette_profiles.csv")
+    vel = pd.read_csv(out / "velocity.csv")
+    for pid in TRUTH:  # every profile's panel holds its data points as velocity.csv has them
+        pts = shown[(shown["panel"] == f"profile {pid}") & (shown["series"] == "data")]
+        mine = vel[vel["profile_id"].astype(str) == str(pid)]
+        np.testing.assert_array_equal(pts["y"].to_numpy(), mine["v"].to_numpy())
+    summary = pd.read_csv(out / "profiles_summary.csv")
+    lam = summary[summary["series"] == "lam"]
+    np.testing.assert_array_equal(lam["y"], prof["lam"])
+    np.testing.assert_array_equal(lam["y_err"], prof["lam_err"])
+
+
+def test_fidelity_is_chosen_per_profile():
+    """One profile without a symmetric solution must not force one_sided on the others."""
+    truth = {"strong": (3.0, 3.0), "weak": (5.0, 0.3)}
+    df = _table(seed=4, truth=truth, fidelity="symmetric", n=14, rel=0.01)
+    r = granjax.fit_scene({"scene": "couette", "fidelity": "auto", "data": {"velocity": {}}}, data={"velocity": df},
+                          progress=False)
+    b = r.batch.set_index("profile_id")
+    assert set(b["fidelity"]) <= {"one_sided", "symmetric", "coupled"}
+    assert b.loc["strong", "fidelity"] != "one_sided"  # strong coupling: the recursion matters
+    assert b.loc["weak", "fidelity"] == "one_sided"  # weak coupling: the fidelities agree, the cheapest stays
+    assert r.options["fidelity_counts"] and sum(r.options["fidelity_counts"].values()) == 2
 
 
 def test_batch_missing_profile_in_second_table():

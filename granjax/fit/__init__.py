@@ -5,14 +5,26 @@
   returning a ``FitResult`` (values, stderr, covariance, chi2, AIC/BIC, convergence, reasons).
 - ``fit_batch`` / ``fit_ragged``: many data sets in one compiled, vmapped call.
 - ``profile_ci``: profile-likelihood confidence intervals; ``multistart``: many starts at once.
+- ``sample(residuals, params, *, args=(), num_warmup, num_samples, num_chains, key, priors)``:
+  posterior draws by NUTS (blackjax) under the same residuals' Gaussian likelihood, returning a
+  ``Posterior`` (draws, ``summary()``, divergences, ``to_arviz()``).
+
+``least_squares`` (and ``fit_batch``) are differentiable: ``jax.grad``/``jacrev``/``jacfwd`` of
+any function of the results with respect to the array leaves of ``args`` and to fixed parameters'
+values are exact (implicit differentiation at the optimum, ``_implicit``).
 """
 
-from ._batch import fit_batch, fit_ragged
+from .. import _config
+
+_config.ensure()
+
+from ._batch import fit_batch, fit_ragged  # noqa: E402
 from ._least_squares import least_squares
 from ._nist import NIST_MODELS, NistProblem, load_nist
 from ._params import Param
 from ._profile import MultistartResult, ProfileCI, multistart, profile_ci
 from ._result import FitResult
+from ._sample import Posterior, sample
 
 __all__ = [
     "NIST_MODELS",
@@ -20,6 +32,7 @@ __all__ = [
     "MultistartResult",
     "NistProblem",
     "Param",
+    "Posterior",
     "ProfileCI",
     "fit_batch",
     "fit_ragged",
@@ -27,4 +40,5 @@ __all__ = [
     "load_nist",
     "multistart",
     "profile_ci",
+    "sample",
 ]

@@ -15,9 +15,10 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optax
+import numpy as np
 
 from .._errors import FitError, ParameterError
+from ._implicit import Optimum, at_optimum, twice, value_and_jac
 from ._linalg import damped_step, qr_r, svd_small
 from ._losses import check_loss, robust_residuals
 from ._params import (
@@ -113,23 +114,6 @@ def _cost(r):
     return 0.5 * jnp.sum(jnp.square(r))
 
 
-def _twice(r):
-    return r, r
-
-
-def _value_and_jac(pair_fn, u):
-    """``(a, J_b)`` for ``pair_fn(u) = (a, b)`` in one forward-mode pass: ``jax.jacfwd``'s own
-    construction (a vmapped JVP over the unit basis) keeping the primal ``a`` and the Jacobian of
-    ``b`` only (the tangents of ``a`` are never used and are not computed)."""
-    basis = jnp.eye(u.shape[0], dtype=u.dtype)
-
-    def one(t):
-        (a, _), (_, db) = jax.jvp(pair_fn, (u,), (t,))
-        return a, db
-
-    return jax.vmap(one, out_axes=(None, -1))(basis)
-
-
 def _lm(fn, u0, opts, rtol, atol, edge_fn):
     """Levenberg-Marquardt with Nielsen's damping update; a run that ends degenerate is retried
     once with the other damping, and the better of the two runs (converged first, then lower
@@ -172,15 +156,15 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
         active = (norms > 0) & ~pinned(u, r, jac)
         return jnp.max(jnp.where(active, jnp.abs(jac.T @ r) / denom, 0.0))
 
-    def value_and_jac(u):
-        return _value_and_jac(lambda v: _twice(fn(v)), u)
+    def evaluate(u):
+        return value_and_jac(lambda v: twice(fn(v)), u)
 
     def step_(c, identity):
         u, r, jac, rr, qtr, d, lam, nu, f, cos, step, _ = c  # f, cos: cost and cosine at u
         d = jnp.where(identity, d, jnp.maximum(d, jnp.linalg.norm(jac, axis=0)))
         h = damped_step(rr, qtr, lam, d)
         u_new = u + h
-        r_new, jac_trial = value_and_jac(u_new)
+        r_new, jac_trial = evaluate(u_new)
         f_new = cost(r_new)
         jh = jac @ h
         predicted = -(r @ jh) - 0.5 * (jh @ jh)  # no cancellation against f
@@ -221,7 +205,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
                 jnp.where(take, rr_new, rr), jnp.where(take, qtr_new, qtr), d, lam, nu,
                 jnp.where(take, f_new, f), jnp.where(take, cos_new, cos), step + 1, flag)
 
-    r0, jac0 = value_and_jac(u0)
+    r0, jac0 = evaluate(u0)
     rr0, qtr0 = qr_r(jac0, r0)
 
     def start(identity):
@@ -293,6 +277,8 @@ def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
     Converged when ``max|grad| <= rtol * max(cost, 1) + atol``.
     """
 
+    import optax  # only the gradient methods need it (its import is a measurable start-up cost)
+
     def cost(u):
         return _cost(fn(u))
 
@@ -326,41 +312,85 @@ def _gradient(fn, u0, opts, rtol, atol, edge_fn=None):
 # Covariance with the reasons an error bar is missing or unreliable.
 
 
-def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
-    """Covariance of the varying parameters from the Jacobian in user coordinates.
-
-    Columns are scaled to unit norm (scale-invariant conditioning). A parameter at (or within a
-    hundredth of its error bar of) a bound is held there: its row and column are NaN and the
-    others are conditional on it. Returns ``(cov, flags, cond)`` with ``flags`` a bitmask per
-    varying parameter and ``cond`` the condition number of the scaled ``J^T J``.
-    """
+def _cov_parts(jac, keep):
+    """The covariance of the ``keep`` columns of ``jac`` (see :func:`_scaled_cov`) with the
+    pieces its derivative needs: ``(cov, full_rank, cond), (sv, vt, js, norms, safe)``."""
     n, p = jac.shape
     dtype = jac.dtype
     eps = jnp.finfo(dtype).eps
     norms = jnp.linalg.norm(jac, axis=0)
     safe = jnp.where(norms > 0, norms, 1.0)
+    js = jnp.where(keep, jac / safe, 0.0)
+    aug = jnp.concatenate([js, jnp.diag((~keep).astype(dtype))], axis=0)
+    sv, vt = svd_small(qr_r(aug))  # the singular values of aug are those of its R
+    rank_ok = sv[-1] > sv[0] * eps * max(n, p)
+    inv = jnp.where(sv > 0, 1.0 / jnp.where(sv > 0, sv, 1.0) ** 2, 0.0)
+    cov = (vt.T * inv) @ vt / jnp.outer(safe, safe)
+    return (cov, rank_ok & jnp.all(norms > 0), (sv[0] / sv[-1]) ** 2), (sv, vt, js, norms, safe)
 
-    def scaled_cov(keep):
-        js = jnp.where(keep, jac / safe, 0.0)
-        aug = jnp.concatenate([js, jnp.diag((~keep).astype(dtype))], axis=0)
-        sv, vt = svd_small(qr_r(aug))  # the singular values of aug are those of its R
-        rank_ok = sv[-1] > sv[0] * eps * max(n, p)
-        inv = jnp.where(sv > 0, 1.0 / jnp.where(sv > 0, sv, 1.0) ** 2, 0.0)
-        cov = (vt.T * inv) @ vt / jnp.outer(safe, safe)
-        return cov, rank_ok & jnp.all(norms > 0), (sv[0] / sv[-1]) ** 2
 
+@jax.custom_jvp
+def _scaled_cov(jac, keep):
+    r"""``(J_k^T J_k)^{-1}`` over the columns ``keep`` of ``jac`` (the others get the diagonal
+    ``1 / |J_j|^2`` and no correlation), whether that is full rank, and the condition number of
+    the column-scaled :math:`J_k^T J_k`.
+
+    Columns are scaled to unit norm (scale-invariant conditioning) and the inverse is taken from
+    the SVD of the triangle of ``[J_s; diag(~keep)]``. ``_linalg``'s factorisations have no
+    derivative rules; this function's own: for :math:`C = (J^T J)^{-1}`,
+    :math:`\dot C = -C (\dot J^T J + J^T \dot J) C` on the kept block, and for the condition
+    number :math:`\kappa = s_1^2 / s_p^2` of the scaled matrix
+    :math:`\dot{(s_i^2)} = 2 (J_s v_i) \cdot (\dot J_s v_i)` (first-order perturbation of a
+    simple eigenvalue of :math:`J_s^T J_s`)."""
+    return _cov_parts(jac, keep)[0]
+
+
+@_scaled_cov.defjvp
+def _scaled_cov_jvp(primals, tangents):
+    jac, keep = primals
+    djac = tangents[0]
+    (cov, full_rank, cond), (sv, vt, js, norms, safe) = _cov_parts(jac, keep)
+    jk, djk = jnp.where(keep, jac, 0.0), jnp.where(keep, djac, 0.0)
+    ck = jnp.where(keep[:, None] & keep[None, :], cov, 0.0)
+    m = djk.T @ jk
+    dsafe = jnp.where(norms > 0, jnp.sum(jac * djac, axis=0) / safe, 0.0)
+    dcov = -ck @ (m + m.T) @ ck + jnp.diag(jnp.where(keep, 0.0, -2 * dsafe / safe**3))
+    djs = jnp.where(keep, djac / safe - jac * dsafe / safe**2, 0.0)
+    v = vt.T
+    ds2 = 2 * jnp.sum((js @ v) * (djs @ v), axis=0)
+    dcond = cond * (ds2[0] / sv[0] ** 2 - ds2[-1] / sv[-1] ** 2)
+    return (cov, full_rank, cond), (dcov, np.zeros((), jax.dtypes.float0), dcond)
+
+
+def _held_at_bound(jac, dist, x_free, chi2, dof, opts):
+    """Which varying parameters are held at a bound: at (or within a hundredth of its error bar
+    of) it, and close to it in absolute terms too (a parameter running off towards an open side
+    has a huge error bar, but it is not at a bound). Also returns the factorisation with every
+    parameter (:func:`_scaled_cov`) and the covariance's scale (1, or the reduced chi2)."""
+    p = jac.shape[1]
     scale = 1.0
     if not opts.absolute_sigma:
         scale = jnp.where(dof > 0, chi2 / jnp.maximum(dof, 1), jnp.nan)
-    first = scaled_cov(jnp.ones(p, bool))
+    first = _scaled_cov(jac, jnp.ones(p, bool))
     sigma_all = jnp.sqrt(jnp.abs(jnp.diag(first[0]) * scale))
-    # near a bound in units of its error bar, and close to it in absolute terms too (a parameter
-    # running off towards an open side has a huge error bar, but it is not at a bound)
     near_abs = dist <= 1e-3 * jnp.maximum(jnp.abs(x_free), 1.0)
     at_bound = (dist <= 1e-2 * jnp.nan_to_num(sigma_all, nan=0.0, posinf=0.0)) & near_abs
+    return at_bound, first, scale
+
+
+def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
+    """Covariance of the varying parameters from the Jacobian in user coordinates.
+
+    A parameter at a bound (:func:`_held_at_bound`) is held there: its row and column are NaN
+    and the others are conditional on it. Returns ``(cov, flags, cond)`` with ``flags`` a bitmask
+    per varying parameter and ``cond`` the condition number of the scaled ``J^T J``.
+    Differentiable in ``jac`` and ``chi2`` (:func:`_scaled_cov`).
+    """
+    eps = jnp.finfo(jac.dtype).eps
+    at_bound, first, scale = _held_at_bound(jac, dist, x_free, chi2, dof, opts)
     # held parameters: factorise again without them (with none held that is the first result,
     # bit for bit; under vmap the cond is a select of both)
-    cov, full_rank, cond = jax.lax.cond(jnp.any(at_bound), lambda: scaled_cov(~at_bound),
+    cov, full_rank, cond = jax.lax.cond(jnp.any(at_bound), lambda: _scaled_cov(jac, ~at_bound),
                                         lambda: first)
     cov = cov * scale
     held = at_bound[:, None] | at_bound[None, :]
@@ -383,15 +413,27 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     """The jitted fit: ``residuals``, ``layout``, ``opts`` and the non-array leaves of ``args``
     are static, the start values, the array leaves of ``args`` and ``mask`` traced.
 
-    Like ``equinox.filter_jit``, but the compiled function for one set of static inputs is kept
-    (:func:`_jitted_core`) and called through ``jax.jit``'s C++ dispatch: a single fit of a small
-    model spends less time in Python than in XLA."""
-    leaves, treedef = jax.tree.flatten(args)
-    arrays = [eqx.is_array(x) for x in leaves]
-    dynamic = [x if a else None for x, a in zip(leaves, arrays)]
-    static = tuple(None if a else x for x, a in zip(leaves, arrays))
+    Like ``equinox.filter_jit`` (arrays traced, everything else static), but the compiled function
+    for one set of static inputs is kept (:func:`_jitted_core`) and called through ``jax.jit``'s C++
+    dispatch: a single fit of a small model spends less time in Python than in XLA."""
+    dynamic, treedef, static = split_args(args)
     fn = _jitted_core(residuals, layout, opts, treedef, static)
     return fn(x0_all, dynamic, mask)
+
+
+def split_args(args):
+    """``(dynamic, treedef, static)``: the leaves of ``args`` that are arrays (``None`` at the
+    others), its tree structure, and the other leaves (``None`` at the arrays: a pytree leaf is
+    never ``None``), hashable where they are."""
+    leaves, treedef = jax.tree.flatten(args)
+    arrays = [eqx.is_array(x) for x in leaves]
+    return ([x if a else None for x, a in zip(leaves, arrays)], treedef,
+            tuple(None if a else x for x, a in zip(leaves, arrays)))
+
+
+def join_args(dynamic, treedef, static):
+    """The inverse of :func:`split_args`."""
+    return jax.tree.unflatten(treedef, [s if d is None else d for d, s in zip(dynamic, static)])
 
 
 @functools.lru_cache(maxsize=256)
@@ -400,29 +442,41 @@ def _jitted_core(residuals, layout, opts, treedef, static):
     ``args`` (``None`` where the leaf is an array: a pytree leaf is never ``None``)."""
 
     def run(x0_all, dynamic, mask):
-        leaves = [s if d is None else d for d, s in zip(dynamic, static)]
-        return _fit(residuals, layout, opts, x0_all, jax.tree.unflatten(treedef, leaves), mask)
+        return _fit(residuals, layout, opts, x0_all, join_args(dynamic, treedef, static), mask)
 
     return jax.jit(run)
+
+
+def _counts(resid, mask, n_free):
+    """``(n_data, dof)``: the residuals counted as data (those in ``mask``) and the degrees of
+    freedom left by ``n_free`` varying parameters."""
+    n_data = jnp.asarray(resid.shape[0] if mask is None else jnp.sum(mask))
+    return n_data, n_data - n_free
 
 
 def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     dtype = x0_all.dtype
     rtol, atol = opts.tolerances(dtype)
     free = jnp.asarray(layout.free)
-    scale = scales(layout, x0_all)
-
     every = layout.free == tuple(range(len(layout.names)))
+    dynamic, static = eqx.partition(args, eqx.is_array)
 
-    def values_of(x_free):
-        return as_dict(layout.names, x_free if every else x0_all.at[free].set(x_free))
-
-    def raw(x_free):
-        r = jnp.asarray(residuals(values_of(x_free), *args))
+    def model(x_all, dynamic, mask):
+        """The raw residuals at all parameter values ``x_all`` (masked entries 0)."""
+        r = jnp.asarray(residuals(as_dict(layout.names, x_all), *eqx.combine(dynamic, static)))
         if r.ndim != 1:
             raise FitError(f"residuals must return a 1-D array, got shape {r.shape}")
         r = r.astype(dtype)
         return r if mask is None else jnp.where(mask, r, 0.0)
+
+    # The solver and the final evaluation see the start values and data through stop_gradient:
+    # they are never differentiated (their loops have no reverse rule); ``at_optimum`` below puts
+    # the dependence back by implicit differentiation at the optimum (``_implicit``).
+    x0_solve, dynamic_solve = jax.lax.stop_gradient((x0_all, dynamic))
+    scale = scales(layout, x0_solve)
+
+    def raw(x_free):
+        return model(x_free if every else x0_solve.at[free].set(x_free), dynamic_solve, mask)
 
     def effective(x_free):
         return robust_residuals(raw(x_free), opts.loss, opts.f_scale)
@@ -430,14 +484,14 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     def fn(u):
         return effective(to_user(layout, u, scale))
 
-    u0 = to_internal(layout, x0_all, scale)
+    u0 = to_internal(layout, x0_solve, scale)
     minimise = _lm if opts.method == "lm" else _gradient
     u, n_steps, status, fallback = minimise(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
 
     def final(u):
         """The raw residuals and the Jacobian of the effective ones in user coordinates."""
         x = to_user(layout, u, scale)
-        resid, jac = _value_and_jac(
+        resid, jac = value_and_jac(
             lambda x: (lambda r: (r, robust_residuals(r, opts.loss, opts.f_scale)))(raw(x)), x)
         return x, resid, jac
 
@@ -460,13 +514,19 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
         shapes = jax.eval_shape(final, u)
         init = (jnp.asarray(0), u, *(jnp.zeros(a.shape, a.dtype) for a in shapes))
         _, _, x_free, resid, jac = jax.lax.while_loop(lambda c: c[0] < 2, once, init)
+
+    def held(x, resid, jac, mask):
+        dof = _counts(resid, mask, len(layout.free))[1]
+        return _held_at_bound(jac, distance_to_bounds(layout, x), x, jnp.sum(jnp.square(resid)),
+                              dof, opts)[0]
+
+    problem = Optimum(model, layout.free, opts.loss, opts.f_scale, held)
+    x_free, resid, jac = at_optimum(problem, x_free, resid, jac, x0_all, dynamic, mask)
     chi2 = jnp.sum(jnp.square(resid))
     status = jnp.where(jnp.isfinite(chi2) & jnp.all(jnp.isfinite(x_free)), status,
                        STATUS_NONFINITE)
     converged = status == STATUS_CONVERGED
-    n_data = resid.shape[0] if mask is None else jnp.sum(mask)
-    n_data = jnp.asarray(n_data)
-    dof = n_data - len(layout.free)
+    n_data, dof = _counts(resid, mask, len(layout.free))
     cov, flags, cond = _covariance(jac, distance_to_bounds(layout, x_free), x_free, converged, chi2,
                                    dof, opts)
     x_all = x0_all.at[free].set(x_free)
@@ -536,7 +596,7 @@ def least_squares(
     atol: float | None = None,
     learning_rate: float = 1e-2,
 ) -> FitResult:
-    """Fit ``params`` so that ``residuals(values, *args)`` is least squares.
+    r"""Fit ``params`` so that ``residuals(values, *args)`` is least squares.
 
     ``residuals(values: dict[str, Array], *args) -> Array`` returns a 1-D array of residuals
     already divided by their measurement errors; ``params`` is a dict name -> ``Param`` (or a
@@ -549,6 +609,29 @@ def least_squares(
     solver's steps (default 1000 for lm, 2000 lbfgs, 20000 adam); ``rtol``/``atol`` its
     tolerances (defaults follow the working precision). Works under ``jax.jit`` and ``jax.vmap``
     over ``args``.
+
+    **Derivatives.** ``jax.grad``, ``jax.jacrev`` and ``jax.jacfwd`` of any function of the result
+    with respect to the array leaves of ``args`` (data, error bars, ...) and to the values of
+    fixed parameters (``Param(v, vary=False)`` with ``v`` traced) are exact derivatives of the
+    optimum, by implicit differentiation rather than through the solver's iterations (which are
+    never differentiated; start values have derivative 0). With :math:`e` the residuals the
+    solver minimises (robust ones where ``loss`` is not linear), :math:`C = \tfrac12 \sum e_i^2`
+    and :math:`g = \nabla_x C = J^T e` in the user coordinates of the varying parameters
+    :math:`x`, the optimum's tangent along a change :math:`\dot\theta` of the data or fixed
+    parameters solves
+
+    .. math:: H \dot x^* = -\partial_\theta g\,\dot\theta, \qquad
+              H = J^T J + \sum_i e_i \nabla^2 e_i
+
+    (the full Hessian); a parameter held at a bound (``stderr_reason`` "at bound") has derivative
+    0 and the others are conditional on it. ``chi2`` and ``residual`` at the optimum then carry
+    their full derivatives, and ``covariance``/``stderr`` too (:math:`\dot C = -C(\dot J^T J +
+    J^T \dot J) C` with :math:`J` moving through :math:`x^*` and :math:`\theta`, times the
+    reduced chi-square's own derivative where ``absolute_sigma=False``). Also under ``jit`` and
+    ``vmap`` (``fit_batch``). Derivatives in the parameters are taken in forward mode at the
+    optimum, so reverse mode needs ``residuals`` reverse-differentiable in ``args`` only. The
+    formula assumes the fit converged to a minimum (else it is applied where the solver stopped).
+    When nothing is differentiated none of this is compiled (``jax.custom_jvp`` rules).
     """
     _, args, layout, opts, x0 = prepare(
         params, args, **fit_options(dict(

@@ -17,7 +17,9 @@ Incline (physics.md §2)
 Fit diagnostics
     :func:`correlation_matrix`, :func:`profile_likelihood`, :func:`speed_vs_error`.
 Scenes
-    :func:`write_scene_plots` (called by the CLI: PNGs next to ``result.json``).
+    :func:`write_scene_plots` (called by the CLI: PNGs next to ``result.json``, each with a CSV
+    of exactly what it draws), :func:`scene_figures` (the same as :class:`FigureData`, before
+    drawing), :func:`render`.
 
 ``python -m granjax.plot --readme-figures docs/figures`` regenerates the README figures from
 the example data in ``fits/``.
@@ -35,7 +37,7 @@ from ._incline import (
     incline_hysteresis,
     incline_profile,
 )
-from ._scene import write_scene_plots
+from ._scene import FigureData, Panel, Series, render, scene_figures, write_scene_plots
 
 __all__ = [
     "correlation_matrix",
@@ -54,4 +56,9 @@ __all__ = [
     "profile_likelihood",
     "speed_vs_error",
     "write_scene_plots",
+    "FigureData",
+    "Panel",
+    "Series",
+    "render",
+    "scene_figures",
 ]

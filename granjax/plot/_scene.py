@@ -1,220 +1,543 @@
-r"""``write_scene_plots``: the PNGs the CLI writes next to ``result.json``.
+r"""``write_scene_plots``: the figures the CLI writes next to ``result.json``, each with its data.
 
-What the hook reads (the scene result's shape is duck-typed, so it works with the scene
-engine's result object and with a ``result.json`` dict alike):
+Every figure is first built as a :class:`FigureData`: panels (axes labels with units, scales) and
+series (points with error bars, lines, 1-sigma bands), and only then drawn. The same object is
+written as ``<stem>.csv`` in long form, columns ``panel, series, x, y, y_err`` (``y_err`` empty
+where there is none; for a band it is the half-width): exactly what is plotted, the source data
+journals ask for, and what the tests read back.
 
-* the scene kind: ``kind=`` or ``result.kind`` / ``result.scene`` (a string, or an object with
-  ``.kind``) / ``result["scene"]``;
-* the data and model tables: ``frames=`` or ``result.curves`` / ``result.tables`` /
-  ``result.frames`` (``{name: DataFrame}``), or for a ``result.json`` dict its ``curves``
-  entry ``{name: file}`` with CSV files relative to ``out_dir``;
-* the fit: ``fit=`` or ``result.fit`` / the result itself (anything
-  :func:`granjax.plot.fit_parts` reads); ``family=`` or the result's ``options["family"]``
-  (incline), else inferred from the parameter names.
-
-Couette tables (as produced by the scene engine's ``curves``): ``velocity`` (n, v,
-v_err_used, v_model), ``density`` (n, rho, rho_err_used, rho_model), ``model`` (n, v_model,
-v_one_sided, v_symmetric, v_coupled, rho_model). Incline tables: ``flows`` (theta_deg, h, u,
-u_err), ``h_stop`` (theta_deg, h_stop, h_stop_err), ``profile`` (z, v, h[, profile_id]).
-Missing tables or columns skip the figure that needs them.
+Figures (Couette): ``couette_velocity`` (log profile with error bars, fitted model with its band,
+residuals), ``couette_regime`` (ln v against n and n^2, the fitted fidelity's model),
+``couette_density``; a batch draws them for the first profiles and ``profiles_summary`` (every
+parameter against the profile, with error bars). Incline: ``incline_collapse`` (every table on
+the master curve Fr against h/h_stop, with the flow rule and its band), ``incline_h_stop``
+(h_stop(theta) with its band, data, runs, h_start), ``incline_profile`` (v(z) with the model's
+band), ``incline_xi`` (xi(tan theta) per angle against the family's law). Both:
+``correlation``.
 """
 
 from __future__ import annotations
 
-import warnings
+import csv
+import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from .. import incline
-from ._couette import couette_density, couette_regime, couette_velocity
-from ._diagnostics import correlation_matrix
-from ._fitparts import fit_parts
-from ._incline import incline_collapse, incline_h_stop, incline_profile
+from ..scene import _columns as C
 
-__all__ = ["write_scene_plots"]
+__all__ = ["FigureData", "Panel", "Series", "scene_figures", "write_scene_plots", "render"]
 
 DPI = 110
+MAX_BATCH_FIGURES = 6
+MAX_PROFILES_DRAWN = 8
 
 
-def _get(obj, *keys, default=None):
-    for k in keys:
-        if isinstance(obj, dict) and k in obj:
-            return obj[k]
-        if not isinstance(obj, dict) and getattr(obj, k, None) is not None:
-            return getattr(obj, k)
-    return default
+@dataclasses.dataclass
+class Series:
+    panel: str
+    name: str
+    x: np.ndarray
+    y: np.ndarray
+    y_err: np.ndarray | None = None
+    style: str = "points"  # points | open | line | band | dashed
+    color: str | None = None
 
 
-def _kind(result, kind):
-    k = kind or _get(result, "kind", "scene")
-    k = getattr(k, "kind", k)
-    if k not in ("couette", "incline"):
-        raise ValueError(f"write_scene_plots: unknown scene kind {k!r} (need 'couette' or 'incline')")
-    return k
+@dataclasses.dataclass
+class Panel:
+    name: str
+    xlabel: str
+    ylabel: str
+    yscale: str = "linear"
+    xscale: str = "linear"
+    tan_axis: bool = False
+    ylim_data: bool = True  # limits follow the data points, not a model that plunges below them
+    ymin_zero: bool = False
+    fit_lines: bool = True  # the y range takes in the curves too (not for a diverging h_stop)
 
 
-def _frames(result, frames, out_dir):
-    if frames is not None:
-        return dict(frames)
-    got = _get(result, "curves", "tables", "frames", default={}) or {}
-    out = {}
-    for name, f in dict(got).items():
-        if isinstance(f, pd.DataFrame):
-            out[name] = f
-        elif isinstance(f, (str, Path)) and Path(out_dir, f).suffix == ".csv" and Path(out_dir, f).exists():
-            out[name] = pd.read_csv(Path(out_dir, f))
-        elif hasattr(f, "df") and isinstance(f.df, pd.DataFrame):  # a scene Table
-            out[name] = f.df
+@dataclasses.dataclass
+class FigureData:
+    stem: str
+    title: str
+    panels: list
+    series: list = dataclasses.field(default_factory=list)
+    grid: tuple = (1, 1)
+    heights: tuple | None = None
+    size: tuple = (5.6, 4.2)
+
+    def add(self, *args, **kw):
+        self.series.append(Series(*args, **kw))
+
+    def rows(self):
+        for s in self.series:
+            x = np.asarray(s.x, float)
+            y = np.asarray(s.y, float)
+            e = None if s.y_err is None else np.asarray(s.y_err, float)
+            for i in range(len(x)):
+                yield s.panel, s.name, x[i], y[i], (None if e is None else e[i])
+
+    def to_csv(self, path) -> None:
+        def cell(v):
+            return "" if v is None or not math.isfinite(v) else repr(float(v))
+
+        with open(path, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["panel", "series", "x", "y", "y_err"])
+            for panel, name, x, y, e in self.rows():
+                w.writerow([panel, name, cell(x), cell(y), cell(e)])
+
+
+# --------------------------------------------------------------------------------------------
+# drawing
+
+
+def _new_figure(fd: FigureData):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=fd.size, layout="constrained")
+    rows, cols = fd.grid
+    kw = {"height_ratios": fd.heights} if fd.heights else {}
+    axes = fig.subplots(rows, cols, squeeze=False, gridspec_kw=kw)
+    return fig, {p.name: ax for p, ax in zip(fd.panels, axes.ravel())}
+
+
+def render(fd: FigureData):
+    """Draw a :class:`FigureData` on a new matplotlib Figure (never registered with pyplot)."""
+    from ._common import mark_off_axis
+
+    fig, axes = _new_figure(fd)
+    colors = {}
+    for i, s in enumerate(fd.series):
+        colors.setdefault((s.panel, s.name), s.color or f"C{len([k for k in colors if k[0] == s.panel]) % 10}")
+    for p in fd.panels:
+        ax = axes[p.name]
+        ax.set_yscale(p.yscale)
+        ax.set_xscale(p.xscale)
+        data_y, line_y = [], []
+        for s in (s for s in fd.series if s.panel == p.name):
+            col = colors[(s.panel, s.name)]
+            x, y = np.asarray(s.x, float), np.asarray(s.y, float)
+            e = None if s.y_err is None else np.nan_to_num(np.asarray(s.y_err, float))
+            ok = np.isfinite(x) & np.isfinite(y)
+            if p.yscale == "log":
+                off = ok & ~(y > 0)
+                if off.any() and s.style in ("points", "open"):
+                    mark_off_axis(ax, x[off], label=f"{s.name}: {int(off.sum())} at v <= 0 (off the log axis)",
+                                  color=col)
+                ok &= y > 0
+            if not ok.any():
+                continue
+            if s.style in ("points", "open"):
+                mfc = "none" if s.style == "open" else None
+                if e is not None:
+                    err = e[ok]
+                    if p.yscale == "log":
+                        err = np.vstack([np.minimum(err, y[ok] * (1 - 1e-3)), err])
+                    ax.errorbar(x[ok], y[ok], yerr=err, fmt="o", ms=4.5, capsize=2, color=col, mfc=mfc,
+                                elinewidth=0.9, label=s.name, zorder=3)
+                else:
+                    ax.plot(x[ok], y[ok], "o", ms=5, color=col, mfc=mfc, label=s.name, zorder=3)
+                data_y.append(y[ok] + (0 if e is None else e[ok]))
+                data_y.append(y[ok] - (0 if e is None else e[ok]))
+            elif s.style == "band":
+                ax.plot(x[ok], y[ok], "-", color=col, lw=1.6, label=s.name, zorder=2)
+                if e is not None:
+                    lo, hi = y[ok] - e[ok], y[ok] + e[ok]
+                    if p.yscale == "log":
+                        lo = np.where(lo > 0, lo, y[ok] * 1e-3)
+                    ax.fill_between(x[ok], lo, hi, color=col, alpha=0.35, lw=0.6, edgecolor=col,
+                                    label=f"{s.name}: ±1σ")
+                line_y.append((x[ok], y[ok]))
+            else:
+                ax.plot(x[ok], y[ok], "--" if s.style == "dashed" else "-", color=col, lw=1.3, label=s.name,
+                        zorder=2)
+        ax.set_xlabel(p.xlabel)
+        ax.set_ylabel(p.ylabel)
+        if p.ylim_data and data_y:
+            _limits(ax, p, data_y, line_y)
+        elif p.ymin_zero:
+            ax.set_ylim(bottom=0)
+        if p.tan_axis:
+            sec = ax.secondary_xaxis("top", functions=(lambda d: np.tan(np.radians(d)),
+                                                       lambda t: np.degrees(np.arctan(t))))
+            sec.set_xlabel("tan θ", fontsize="small")
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize="x-small", loc="best")
+    if fd.title:
+        import textwrap
+
+        fig.suptitle("\n".join(textwrap.wrap(fd.title, 70)), fontsize="small")
+    return fig
+
+
+def _limits(ax, p, data_y, line_y):
+    """y limits from the data points with their error bars (and, from 0, the curves over the data's
+    x range), so that a model plunging decades below the data does not squash them."""
+    ys = np.concatenate(data_y)
+    ys = ys[np.isfinite(ys)]
+    if p.yscale == "log":
+        ys = ys[ys > 0]
+        if ys.size:
+            ax.set_ylim(ys.min() / 3, ys.max() * 3)
+        return
+    if not ys.size:
+        return
+    lo, hi = float(ys.min()), float(ys.max())
+    if p.ymin_zero:
+        lo = 0.0
+        for x, y in (line_y if p.fit_lines else ()):
+            fin = y[np.isfinite(y)]
+            if fin.size:
+                hi = max(hi, min(float(fin.max()), 3 * hi if hi > 0 else float(fin.max())))
+    span = hi - lo if hi > lo else max(abs(hi), 1e-12)
+    ax.set_ylim(lo if p.ymin_zero else lo - 0.1 * span, hi + 0.25 * span)
+
+
+# --------------------------------------------------------------------------------------------
+# Couette figures
+
+
+def _vunit(result) -> str:
+    u = result.options.get("units", {}).get("velocity")
+    return "" if u in (None, "", "arbitrary") else u
+
+
+def _stopped(result) -> list:
+    return result.tables.get("flow", {}).get("stopped_runs", [])
+
+
+def _with_unit(name, unit):
+    return f"{name} ({unit})" if unit else f"{name} (arbitrary units)"
+
+
+def _couette_figures(result, frames, suffix="", label=""):
+    out = []
+    vel, den, mod = frames.get("velocity"), frames.get("density"), frames.get("model")
+    vunit = _vunit(result)
+    fid = result.options.get("fidelity")
+    title = f"{result.title or 'Couette'}{label}"
+    layer = "layer n (from the moving wall)"
+    if vel is not None:
+        fd = FigureData("couette_velocity" + suffix, title,
+                        [Panel("velocity", "", _with_unit("velocity v", vunit), yscale="log"),
+                         Panel("residual", layer, "(v − model)/σ", ylim_data=False)],
+                        grid=(2, 1), heights=(3, 1.2), size=(5.8, 5.0))
+        fd.add("velocity", "data", vel[C.N], vel[C.V], vel[C.V_ERR_USED])
+        if mod is not None and C.V_MODEL in mod:
+            fd.add("velocity", f"model ({fid})", mod[C.N], mod[C.V_MODEL], mod[C.V_MODEL_ERR], "band", "C1")
+        fd.add("residual", "residual", vel[C.N], vel[C.RESIDUAL])
+        fd.add("residual", "zero", [float(np.min(vel[C.N])), float(np.max(vel[C.N]))], [0.0, 0.0], style="dashed",
+               color="0.4")
+        out.append(fd)
+        pos = vel[C.V] > 0
+        fd = FigureData("couette_regime" + suffix, title + ": exponential or Gaussian?",
+                        [Panel("ln v against n", "n (layers)", "ln v"),
+                         Panel("ln v against n^2", "n² (layers²)", "ln v")], grid=(1, 2), size=(9.0, 3.8))
+        for panel, power in (("ln v against n", 1), ("ln v against n^2", 2)):
+            fd.add(panel, "data (v > 0)", vel[C.N][pos] ** power, np.log(vel[C.V][pos]))
+            if mod is not None and C.V_MODEL in mod:
+                ok = mod[C.V_MODEL] > 0
+                n = mod[C.N][ok]
+                fd.add(panel, f"model ({fid})", n ** power, np.log(mod[C.V_MODEL][ok]), style="line", color="C1")
+            if pos.sum() >= 2:
+                x = vel[C.N][pos] ** power
+                coef = np.polyfit(x, np.log(vel[C.V][pos]), 1)
+                g = np.linspace(0, x.max(), 50)
+                fd.add(panel, "straight line", g, np.polyval(coef, g), style="dashed", color="C3")
+        out.append(fd)
+    prof = frames.get("shared_lambda_profile")
+    test = (result.tests or {}).get("shared_lambda")
+    if prof is not None and test is not None:
+        lv = float(prof["lam_v"][0])
+        lr, m2 = np.asarray(prof["lam_rho"], float), np.asarray(prof["delta_m2lnL"], float)
+        at_lv = np.isclose(lr, lv, rtol=1e-12, atol=0.0)
+        grid = ~at_lv
+        # the grid spans lam_rho +/- 4 sigma; lam_v may lie decades away: a log axis, and the
+        # value at lam_rho = lam_v as a point of its own (no line drawn across the gap)
+        far = grid.any() and (lv > 3 * lr[grid].max() or lv < lr[grid].min() / 3)
+        fd = FigureData("couette_shared_lambda" + suffix, title + ": one lambda for velocity and density?",
+                        [Panel("profile likelihood", "λ_ρ (layers), λ_v held at its separate fit",
+                               "−2 Δln L (profile)", ylim_data=False, ymin_zero=True,
+                               xscale="log" if far and lr.min() > 0 else "linear")])
+        if far:
+            fd.add("profile likelihood", "profile of λ_ρ", lr[grid], m2[grid], style="line", color="C0")
+            fd.add("profile likelihood", "at λ_ρ = λ_v", lr[at_lv], m2[at_lv], style="points", color="C3")
+        else:
+            fd.add("profile likelihood", "profile of λ_ρ", lr, m2, style="line", color="C0")
+        top = float(np.nanmax(prof["delta_m2lnL"])) if len(prof) else 1.0
+        fd.add("profile likelihood", f"shared hypothesis λ_ρ = λ_v = {lv:.3g}", [lv, lv], [0.0, max(top, 4.0)],
+               style="dashed", color="C3")
+        for level, name in ((1.0, "1σ (Δ = 1)"), (3.84, "95 % (Δ = 3.84)")):
+            fd.add("profile likelihood", name, [float(np.min(prof["lam_rho"])), float(np.max(prof["lam_rho"]))],
+                   [level, level], style="dashed", color="0.5")
+        fd.title += f" p = {test['p_value']:.3g} ({test['method']})"
+        out.append(fd)
+    if den is not None:
+        fd = FigureData("couette_density" + suffix, title,
+                        [Panel("density", layer, "density ρ (solid fraction or data units)")])
+        fd.add("density", "data", den[C.N], den[C.RHO], den[C.RHO_ERR_USED])
+        if mod is not None and C.RHO_MODEL in mod:
+            fd.add("density", "model ρ_cp (1 − a e^(−n/λ))", mod[C.N], mod[C.RHO_MODEL], mod[C.RHO_MODEL_ERR],
+                   "band", "C1")
+        out.append(fd)
     return out
 
 
-def _col(df, *names):
+def _couette_examples(result, frames):
+    """A batch's first :data:`MAX_BATCH_FIGURES` profiles, one panel each: data, the fitted
+    model with its 1-sigma band (one figure: a PNG per profile cost half a second each)."""
+    ids = list(result.profiles[C.PROFILE_ID])[:MAX_BATCH_FIGURES]
+    fids = dict(zip(result.profiles[C.PROFILE_ID], result.profiles["fidelity"])) \
+        if "fidelity" in result.profiles.names else {}
+    vunit = _vunit(result)
+    cols = min(3, len(ids))
+    rows = -(-len(ids) // cols)
+    n_all = len(result.profiles)
+    title = (f"{result.title or 'Couette'}: the first {len(ids)} of {n_all} profiles"
+             if n_all > len(ids) else f"{result.title or 'Couette'}: {n_all} profiles")
+    fd = FigureData("couette_profiles", title,
+                    [Panel(f"profile {pid}", "layer n (from the moving wall)",
+                           _with_unit("velocity v", vunit), yscale="log") for pid in ids],
+                    grid=(rows, cols), size=(3.4 * cols + 0.4, 2.9 * rows + 0.6))
+    for pid in ids:
+        part = _split(frames, pid)
+        vel, mod = part.get("velocity"), part.get("model")
+        panel = f"profile {pid}"
+        fd.add(panel, "data", vel[C.N], vel[C.V], vel[C.V_ERR_USED])
+        if mod is not None and C.V_MODEL in mod:
+            fd.add(panel, f"model ({fids.get(pid, result.options.get('fidelity'))})", mod[C.N],
+                   mod[C.V_MODEL], mod[C.V_MODEL_ERR], "band", "C1")
+    return fd
+
+
+def _split(frames, pid):
+    return {k: _select(f, f[C.PROFILE_ID] == pid) for k, f in frames.items() if C.PROFILE_ID in f}
+
+
+def _select(frame, mask):
+    from ..scene._result import Frame
+
+    return Frame({k: v[mask] for k, v in frame.columns.items()})
+
+
+def _summary(result):
+    prof = result.profiles
+    names = [c for c in prof.names if c + "_err" in prof.names and c not in ("v0", "s")]
+    names = names[:6]
+    rows = len(names)
+    fd = FigureData("profiles_summary", f"{result.title or result.scene}: {len(prof)} profiles",
+                    [Panel(n, "profile (row of profiles.csv)", n, ylim_data=False) for n in names],
+                    grid=(rows, 1), size=(6.0, 1.9 * rows + 0.6))
+    idx = np.arange(len(prof), dtype=float)
     for n in names:
-        if df is not None and n in df.columns:
-            return df[n].to_numpy(float)
-    return None
+        fd.add(n, n, idx, prof[n], prof[n + "_err"])
+    return fd
 
 
-def _save(fig, path, written):
-    fig.savefig(path, dpi=DPI)
-    written.append(Path(path))
+# --------------------------------------------------------------------------------------------
+# incline figures
 
 
-MAX_BATCH_FIGURES = 6
+def _incline_figures(result, fr):
+    out = []
+    units = result.options.get("units", {})
+    L = units.get("length", "d")
+    V = units.get("velocity", "")
+    title = result.title or "incline"
+    conv = result.options.get("froude", "gh")
+    fr_label = "Froude number u/√(g h)" if conv == "gh" else "Froude number u/√(g h cos θ)"
+    flow, hst, hsa, prof, model = (fr.get(k) for k in ("flow", "h_stop", "h_start", "profile", "model"))
+    profiles = result.profiles
+    if (flow is not None or (profiles is not None and C.H_OVER_H_STOP in profiles)) and result.parameters.get("beta"):
+        fd = FigureData("incline_collapse", title + ": master curve",
+                        [Panel("master curve", "h / h_stop(θ)", fr_label, ymin_zero=True)])
+        xmax = 0.0
+        if flow is not None:
+            for th in np.unique(flow[C.THETA_DEG]):
+                sel = flow[C.THETA_DEG] == th
+                fd.add("master curve", f"flow runs θ = {th:g}°", flow[C.H_OVER_H_STOP][sel], flow[C.FR][sel],
+                       flow[C.FR_ERR_USED][sel])
+            xmax = max(xmax, float(np.nanmax(flow[C.H_OVER_H_STOP][np.isfinite(flow[C.H_OVER_H_STOP])], initial=0)))
+            stopped = _stopped(result)
+            if stopped:
+                fd.add("master curve", "stopped runs (u = 0)", [s["h_over_h_stop"] for s in stopped],
+                       [0.0] * len(stopped), style="open", color="0.3")
+        if profiles is not None and C.H_OVER_H_STOP in profiles:
+            fd.add("master curve", "profiles (depth average)", profiles[C.H_OVER_H_STOP], profiles[C.FR],
+                   profiles[C.FR_ERR_USED], color="C4")
+            xmax = max(xmax, float(np.nanmax(profiles[C.H_OVER_H_STOP])))
+        line = fr.get("master")
+        if line is not None:
+            fd.add("master curve", "flow rule", line[C.X_GRID], line[C.FR_LINE], line[C.FR_LINE_ERR], "band", "0.2")
+        out.append(fd)
+    if model is not None and C.H_STOP_MODEL in model:
+        fd = FigureData("incline_h_stop", title + ": h_stop(θ)",
+                        [Panel("h_stop", "", f"thickness h ({L})", tan_axis=True, ymin_zero=True, fit_lines=False),
+                         Panel("relative error", "inclination θ (degrees)", "1σ of the curve (%)",
+                               ylim_data=False, ymin_zero=True)],
+                        grid=(2, 1), heights=(3, 1.1), size=(5.8, 5.2))
+        fd.add("h_stop", "h_stop(θ) fit", model[C.THETA_DEG], model[C.H_STOP_MODEL], model[C.H_STOP_MODEL_ERR],
+               "band", "C1")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel = 100 * model[C.H_STOP_MODEL_ERR] / model[C.H_STOP_MODEL]
+        ok = np.isfinite(rel) & (rel < 100) & np.isfinite(model[C.H_STOP_MODEL]) & (model[C.H_STOP_MODEL] > 0)
+        fd.add("relative error", "h_stop(θ)", model[C.THETA_DEG][ok], rel[ok], style="line", color="C1")
+        if C.H_START_MODEL in model:
+            fd.add("h_stop", "h_start(θ) fit", model[C.THETA_DEG], model[C.H_START_MODEL],
+                   model[C.H_START_MODEL_ERR], "band", "C3")
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rel = 100 * model[C.H_START_MODEL_ERR] / model[C.H_START_MODEL]
+            ok = np.isfinite(rel) & (rel < 100) & np.isfinite(model[C.H_START_MODEL]) & (model[C.H_START_MODEL] > 0)
+            fd.add("relative error", "h_start(θ)", model[C.THETA_DEG][ok], rel[ok], style="line", color="C3")
+        if hst is not None:
+            fd.add("h_stop", "h_stop data", hst[C.THETA_DEG], hst[C.H_STOP], hst[C.H_STOP_ERR_USED], color="C0")
+        if hsa is not None:
+            fd.add("h_stop", "h_start data", hsa[C.THETA_DEG], hsa[C.H_START], hsa[C.H_START_ERR_USED], color="C5")
+        if flow is not None:
+            fd.add("h_stop", "runs that kept flowing", flow[C.THETA_DEG], flow[C.H], color="C2")
+        stopped = _stopped(result)
+        if stopped:
+            fd.add("h_stop", "runs that stopped", [s["theta_deg"] for s in stopped], [s["h"] for s in stopped],
+                   style="open", color="C3")
+        out.append(fd)
+    if prof is not None:
+        pm = fr.get("profile_model")
+        fd = FigureData("incline_profile", title + ": velocity profiles",
+                        [Panel("profiles", f"height above the base z ({L})", f"velocity v ({V})", ylim_data=False)])
+        for pid in list(dict.fromkeys(prof[C.PROFILE_ID].tolist()))[:MAX_PROFILES_DRAWN]:
+            sel = prof[C.PROFILE_ID] == pid
+            name = str(pid) if pid != "all" else "data"
+            fd.add("profiles", name, prof[C.Z][sel], prof[C.V][sel], prof[C.V_ERR_USED][sel])
+            if pm is not None:
+                s2 = pm[C.PROFILE_ID] == pid
+                fd.add("profiles", f"{name}: model", pm[C.Z][s2], pm[C.V_MODEL][s2], pm[C.V_MODEL_ERR][s2], "band")
+        out.append(fd)
+    xi = fr.get("xi_by_angle")
+    if xi is not None and len(xi):
+        fd = FigureData("incline_xi", title + ": coherence length ξ(tan θ)",
+                        [Panel("xi", "tan θ", f"ξ ({L})", ymin_zero=True)])
+        fd.add("xi", f"ξ per angle ({result.options.get('profile_xi')})", xi[C.TAN_THETA], xi[C.XI], xi[C.XI_ERR])
+        if model is not None and C.XI_LAW in model:
+            t = np.tan(np.radians(model[C.THETA_DEG]))
+            ok = np.isfinite(model[C.XI_LAW])
+            if ok.any():
+                top = 3 * float(np.nanmax(xi[C.XI])) if np.isfinite(xi[C.XI]).any() else np.inf
+                ok &= model[C.XI_LAW] < top
+                fd.add("xi", "family law 0.4 F h_stop/(β √c)", t[ok], model[C.XI_LAW][ok], model[C.XI_LAW + "_err"][ok],
+                       "band", "C1")
+        out.append(fd)
+    return out
 
 
-def _safe_name(pid) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(pid))[:40]
+def _correlation(result):
+    corr = result.correlation
+    if not corr or len(corr) < 2:
+        return None
+    names = list(corr)
+    fd = FigureData("correlation", "parameter correlation", [Panel("correlation", "parameter", "correlation")])
+    for a in names:
+        fd.add("correlation", a, np.arange(len(names), dtype=float),
+               [np.nan if corr[a][b] is None else corr[a][b] for b in names])
+    fd.names = names
+    return fd
 
 
-def _couette(fr, fit, out, written, opts, suffix=""):
-    vel, den, mod = fr.get("velocity"), fr.get("density"), fr.get("model")
-    multi = [df for df in (vel, den) if df is not None and "profile_id" in df.columns]
-    if multi:  # a batch: one set of figures per profile, for the first few
-        ids = list(dict.fromkeys(pd.concat([df["profile_id"] for df in multi]).astype(str)))
-        for pid in ids[:MAX_BATCH_FIGURES]:
-            sub = {k: (df[df["profile_id"].astype(str) == pid].drop(columns="profile_id")
-                       if "profile_id" in df.columns else df)
-                   for k, df in fr.items() if df is not None}
-            _couette(sub, None, out, written, opts, suffix=f"_{_safe_name(pid)}")
-        return
-    values, free, cov = fit_parts(fit) if fit is not None else ({}, [], None)
-    sd = {k: float(np.sqrt(cov[i, i])) for i, k in enumerate(free)} if cov is not None and len(free) else {}
-    fidelity = _get(opts, "fidelity", default=None)
-    if vel is not None:
-        model = None
-        if mod is not None:
-            cols = [c for c in ("v_one_sided", "v_symmetric", "v_coupled") if c in mod]
-            first = (f"v_{fidelity}" if fidelity and f"v_{fidelity}" in mod
-                     else "v_model" if "v_model" in mod else (cols[0] if cols else None))
-            n_m = mod["n"].to_numpy(float)
-            model = {}
-            if first is not None:
-                model["fit" if first == "v_model" else f"fit ({first[2:].replace('_', '-')})"] = (
-                    n_m, mod[first].to_numpy(float))
-            for c in cols:
-                if c != first:
-                    model[c[2:].replace("_", "-")] = (n_m, mod[c].to_numpy(float))
-            model = model or None
-        fig = couette_velocity(_col(vel, "n"), _col(vel, "v"), v_err=_col(vel, "v_err_used", "v_err"),
-                               model=model)
-        _save(fig, out / f"couette_velocity{suffix}.png", written)
-        fig = couette_regime(_col(vel, "n"), _col(vel, "v"), lam=values.get("lam"),
-                             lam_star=values.get("lam_star"), log_v0=values.get("log_v0"))
-        _save(fig, out / f"couette_regime{suffix}.png", written)
-    if den is not None:
-        model = None
-        if mod is not None and "rho_model" in mod:
-            model = (mod["n"].to_numpy(float), mod["rho_model"].to_numpy(float))
-        fig = couette_density(_col(den, "n"), _col(den, "rho"), rho_err=_col(den, "rho_err_used", "rho_err"),
-                              model=model, rho_cp=values.get("rho_cp"), lam=values.get("lam"),
-                              lam_err=sd.get("lam"), shared=vel is not None)
-        _save(fig, out / f"couette_density{suffix}.png", written)
+def _posterior(result):
+    """The corner plot of the posterior draws (the draws file posterior.csv is its data)."""
+    d = result.curves.get("posterior")
+    if d is None:
+        return None
+    names = list(dict.fromkeys(d["panel"].tolist()))
+    fd = FigureData("posterior", f"{result.title or result.scene}: posterior (NUTS) and the least-squares fit",
+                    [Panel(n, n, "") for n in names], grid=(len(names), len(names)),
+                    size=(2.3 * len(names) + 1.0, 2.3 * len(names) + 0.6))
+    for n in names:
+        sel = d["panel"] == n
+        fd.add(n, "draws", d["x"][sel], d["y"][sel], style="line")
+    fd.names = names
+    fd.best = {n: result.parameters[n].value for n in names if n in result.parameters}
+    fd.source = "posterior.csv"  # the draws file written with the result is this figure's data
+    return fd
 
 
-def _family_of(values, opts, family):
-    fam = family or _get(opts, "family", default=None)
-    if fam:
-        return fam
-    for name, names in incline.FAMILY_PARAMETERS.items():
-        if set(names) <= set(values):
-            return name
-    return None
+def _render_corner(fd):
+    from matplotlib.figure import Figure
+
+    names = fd.names
+    k = len(names)
+    draws = {n: np.asarray(next(s.y for s in fd.series if s.panel == n), float) for n in names}
+    fig = Figure(figsize=fd.size, layout="constrained")
+    axes = fig.subplots(k, k, squeeze=False)
+    for i, a in enumerate(names):
+        for j, b in enumerate(names):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_visible(False)
+                continue
+            if i == j:
+                ax.hist(draws[a], bins=40, color="C0", alpha=0.8)
+                if a in fd.best:
+                    ax.axvline(fd.best[a], color="C3", lw=1.2, label="least-squares fit")
+                ax.set_yticks([])
+            else:
+                step = max(1, len(draws[a]) // 3000)
+                ax.plot(draws[b][::step], draws[a][::step], ".", ms=1.5, alpha=0.3, color="C0")
+                if a in fd.best and b in fd.best:
+                    ax.plot([fd.best[b]], [fd.best[a]], "+", color="C3", ms=10, mew=1.5)
+            if i == k - 1:
+                ax.set_xlabel(b)
+            if j == 0 and i > 0:
+                ax.set_ylabel(a)
+    if k:
+        axes[0, 0].legend(fontsize="x-small")
+    fig.suptitle(fd.title, fontsize="small")
+    return fig
 
 
-def _incline(fr, fit, out, written, opts, family):
-    values = fit_parts(fit)[0] if fit is not None else {}
-    fam = _family_of(values, opts, family)
-    flows = fr.get("flows", fr.get("flow"))
-    hs = fr.get("h_stop")
-    prof = fr.get("profile", fr.get("profiles"))
-    g = float(_get(opts, "g", default=1.0))
-    conv = _get(opts, "froude", "convention", default="gh")
-    if flows is not None and fam is not None:
-        th = np.radians(_col(flows, "theta_deg"))
-        fig = incline_collapse(th, _col(flows, "h"), _col(flows, "u"), family=fam, params=values,
-                               beta=values.get("beta"), g=g, convention=conv,
-                               u_err=_col(flows, "u_err"))
-        _save(fig, out / "incline_collapse.png", written)
-    if fam is not None and (flows is not None or hs is not None):
-        data = None
-        if hs is not None:
-            data = (np.radians(_col(hs, "theta_deg")), _col(hs, "h_stop"), _col(hs, "h_stop_err"))
-        kw = {}
-        if flows is not None:
-            u = _col(flows, "u")
-            th = np.radians(_col(flows, "theta_deg"))
-            kw = {"flowing": (th[u > 0], _col(flows, "h")[u > 0]),
-                  "stopped": (th[~(u > 0)], _col(flows, "h")[~(u > 0)]) if (~(u > 0)).any() else None}
-        fig = incline_h_stop(fit, family=fam, data=data, **kw)
-        _save(fig, out / "incline_h_stop.png", written)
-    if prof is not None and _col(prof, "z") is not None:
-        from ._common import new_figure
+def _render_correlation(fd):
+    from ._diagnostics import correlation_matrix
 
-        fig, ax = new_figure()
-        ids = prof["profile_id"] if "profile_id" in prof else pd.Series(["all"] * len(prof))
-        for pid in list(dict.fromkeys(ids))[:8]:
-            sub = prof[ids.to_numpy() == pid]
-            incline_profile(_col(sub, "z"), _col(sub, "v"), h=float(_col(sub, "h")[0]),
-                            v_err=_col(sub, "v_err"), label=str(pid), ax=ax)
-        _save(fig, out / "incline_profile.png", written)
+    names = fd.names
+    m = np.array([np.asarray(s.y, float) for s in fd.series])
+    return correlation_matrix(m, names)
 
 
-def write_scene_plots(result, out_dir, *, kind=None, frames=None, fit=None, family=None) -> list[Path]:
-    """Write the figures of a fitted scene as PNG files in ``out_dir``; return their paths.
+def scene_figures(result) -> list:
+    """The :class:`FigureData` of every figure of a scene result."""
+    frames = dict(result.curves)
+    out = []
+    if result.scene == "couette":
+        if result.profiles is None:
+            out += _couette_figures(result, frames)
+        else:
+            out.append(_couette_examples(result, frames))
+            out.append(_summary(result))
+    else:
+        out += _incline_figures(result, frames)
+    corr = _correlation(result)
+    if corr is not None:
+        out.append(corr)
+    post = _posterior(result)
+    if post is not None:
+        out.append(post)
+    return out
 
-    Couette: ``couette_velocity.png`` (log profile, fit, residuals), ``couette_regime.png``
-    (exponential/Gaussian diagnostic), ``couette_density.png``; for a multi-profile table the
-    same per profile (``couette_velocity_<profile_id>.png``, ...) for the first
-    ``MAX_BATCH_FIGURES`` profiles. Incline:
-    ``incline_collapse.png``, ``incline_h_stop.png`` (with 1-sigma band), ``incline_profile.png``.
-    Both: ``correlation.png``. See the module docstring for what ``result`` may be. A figure
-    that cannot be drawn is skipped with a warning (the fit results are never lost to a plot).
-    """
+
+def write_scene_plots(result, out_dir) -> list:
+    """Write every figure of a scene result as ``<stem>.png`` with ``<stem>.csv`` beside it
+    (long form: panel, series, x, y, y_err); returns the PNG paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    k = _kind(result, kind)
-    fr = _frames(result, frames, out)
-    if fit is None:
-        fit = _get(result, "fit", default=None)
-        if fit is None and _get(result, "values", "parameters") is not None:
-            fit = result
-    opts = _get(result, "options", default={}) or {}
-    written: list[Path] = []
-    try:
-        if k == "couette":
-            _couette(fr, fit, out, written, opts)
-        else:
-            _incline(fr, fit, out, written, opts, family)
-    except Exception as exc:  # noqa: BLE001 - a plot must never cost the user the fit
-        warnings.warn(f"write_scene_plots: a {k} figure could not be drawn: {exc!r}", stacklevel=2)
-    if fit is not None:
-        try:
-            _, free, _ = fit_parts(fit)
-            if len(free) >= 2:
-                _save(correlation_matrix(fit), out / "correlation.png", written)
-        except Exception as exc:  # noqa: BLE001
-            warnings.warn(f"write_scene_plots: correlation figure skipped: {exc!r}", stacklevel=2)
+    written = []
+    special = {"correlation": _render_correlation, "posterior": _render_corner}
+    for fd in scene_figures(result):
+        fig = special.get(fd.stem, render)(fd)
+        fig.savefig(out / f"{fd.stem}.png", dpi=DPI, metadata={"Software": None})
+        if getattr(fd, "source", None) is None:  # else its data file is written with the result
+            fd.to_csv(out / f"{fd.stem}.csv")
+        written.append(out / f"{fd.stem}.png")
     return written

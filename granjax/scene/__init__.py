@@ -13,20 +13,26 @@ A minimal Couette scene::
     lam = { value = 2.0, min = 0.02, max = 200 }
 
 Entry points: :func:`fit_scene`, :func:`simulate_scene`, :func:`compare_scene`,
-:func:`validate_scene`, :func:`load_scene`; the CLI ``granjax`` wraps them. Schemas of the
-tables, of the scene file and of result.json: ``granjax/schemas/*.json`` (see
-:mod:`granjax.scene._schemas`).
+:func:`validate_scene`, :func:`load_scene`; the CLI ``granjax`` wraps them. One pipeline for every
+scene kind: the kinds are declarative specs (``_couette.py``, ``_incline.py``: parameters,
+data blocks, a pure JAX model, derived quantities, curves), one driver (``_driver.py``) fits them
+with :mod:`granjax.fit`, and the result is typed (``_result.py``). Schemas of the tables, of the
+scene file and of result.json: ``granjax/schemas/*.json``.
 """
 
 from ._api import compare_scene, fit_scene, simulate_scene, validate_scene
 from ._load import Scene, Table, load_scene
-from ._result import SceneResult
+from ._result import Estimate, Frame, Quantity, SceneResult, Statistics
 from ._schemas import SCHEMA_NAMES, schema
 
 __all__ = [
     "SCHEMA_NAMES",
+    "Estimate",
+    "Frame",
+    "Quantity",
     "Scene",
     "SceneResult",
+    "Statistics",
     "Table",
     "compare_scene",
     "fit_scene",

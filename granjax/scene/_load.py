@@ -2,31 +2,60 @@
 
 Everything a user can get wrong is collected as a *problem* (file, row, column, message) and
 reported together as one :class:`~granjax.DataError` whose message is a single paragraph. Rows
-are counted from 1 after the header line (row 1 is line 2 of a CSV file).
+are counted from 1 after the header line (row 1 is line 2 of a CSV file without comments).
+
+Canonical form: column aliases applied, constants added, distances turned into layers, rows
+filtered, numbers checked, and the rows of every table **sorted into a canonical order**
+(profile, then the table's own key columns, then every other column), so that the order of
+the rows in a file never changes a result: every per-row quantity computed later (error bars,
+automatic noise floors, masks) is computed on the canonical rows.
+
+No JAX and no pandas here: ``granjax validate`` runs this module alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import glob as _glob
 import math
 import os
+import re
 import tomllib
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from .._errors import DataError
-from ._schemas import TABLE_KINDS, validator
+from .._text import safe
+from ._schemas import TABLE_KINDS, schema, validator
+from ._tables import LIMITS, RawTable, check_readable_file, from_frame, read_table, to_float
 
-__all__ = ["Scene", "Table", "load_scene", "Problems"]
+__all__ = ["Problems", "Scene", "Table", "load_scene", "TABLE_COLUMNS"]
 
 LENGTH_UNITS_M = {"um": 1e-6, "mm": 1e-3, "cm": 1e-2, "m": 1.0}
 VELOCITY_UNITS_MS = {"mm/s": 1e-3, "cm/s": 1e-2, "m/s": 1.0}
 _MAX_LISTED = 12
+
+#: Scene-level keys that belong to one scene kind only.
+KIND_KEYS = {"couette": ("fidelity", "lam_link"),
+             "incline": ("xi_family", "froude", "angle_factor", "flow_rule", "h_start_law",
+                         "profile_xi")}
+KIND_OPTIONS = {"couette": ("wall_at", "n_layers"), "incline": ("base_slip", "solid_fraction")}
+
+#: Sort keys of each table kind (after profile_id), in order; every other column follows.
+SORT_KEYS = {"couette_velocity": ("n",), "couette_density": ("n",),
+             "incline_flow": ("theta_deg", "h", "u"), "h_stop": ("theta_deg",),
+             "h_start": ("theta_deg",), "profile": ("theta_deg", "h", "z")}
+
+
+def _table_columns(kind: str) -> tuple[str, ...]:
+    return tuple(k for k in schema(kind)["properties"] if k != "profile_id")
+
+
+#: Canonical columns of every table kind (the row schema's properties).
+TABLE_COLUMNS = {kind: _table_columns(kind) for kinds in TABLE_KINDS.values() for kind in kinds.values()}
 
 
 class Problems:
@@ -36,15 +65,14 @@ class Problems:
         self.context = context
         self.items: list[str] = []
 
-    def add(self, message: str, *, file: str | None = None, row: int | None = None,
-            column: str | None = None) -> None:
+    def add(self, message: str, *, file=None, row: int | None = None, column: str | None = None) -> None:
         where = []
-        if file:
-            where.append(str(file))
+        if file is not None:
+            where.append(safe(file, 160))
         if row is not None:
             where.append(f"row {row}")
         if column is not None:
-            where.append(f"column {column!r}")
+            where.append(f"column {safe(column)!r}")
         self.items.append((", ".join(where) + ": " if where else "") + message)
 
     def __bool__(self) -> bool:
@@ -63,28 +91,77 @@ class Problems:
         )
 
 
+def did_you_mean(name: str, known) -> str:
+    close = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def natural_key(text: str):
+    """Sort key that orders ``p2`` before ``p10`` and numbers numerically."""
+    return tuple((0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", str(text)) if t)
+
+
 @dataclasses.dataclass
 class Table:
-    """One checked data table in canonical column names.
+    """One checked data table in canonical column names and canonical row order.
 
-    ``df`` holds the canonical numeric columns, ``profile_id`` (always present: ``"all"`` for a
-    single profile), ``_file`` (source file name) and ``_row`` (source row, from 1).
+    ``columns`` maps canonical names to float arrays; ``profile_id`` holds the profile of every
+    row (``"all"`` for a table of one profile); ``file_index``/``row`` say where each row came
+    from (``files[file_index]``, row counted from 1 after the header).
     """
 
     name: str
     kind: str
-    df: pd.DataFrame
-    files: list[str]
-    notes: list[str] = dataclasses.field(default_factory=list)
-    error_model: dict | None = None
+    columns: dict
+    profile_id: np.ndarray
+    files: list
+    file_index: np.ndarray
+    row: np.ndarray
+    notes: list = dataclasses.field(default_factory=list)
+    error_model: dict = dataclasses.field(default_factory=dict)
+    has_ids: bool = False
+
+    @property
+    def n_rows(self) -> int:
+        return int(len(self.row))
+
+    @functools.cached_property
+    def ids(self) -> list:
+        return sorted(set(self.profile_id.tolist()), key=natural_key)
 
     @property
     def n_profiles(self) -> int:
-        return int(self.df["profile_id"].nunique())
+        return len(self.ids)
 
     @property
     def multi(self) -> bool:
         return self.n_profiles > 1
+
+    def __getitem__(self, column: str) -> np.ndarray:
+        return self.columns[column]
+
+    def __contains__(self, column: str) -> bool:
+        return column in self.columns
+
+    def where(self, i: int) -> tuple[str, int]:
+        """``(file, row)`` of canonical row ``i``."""
+        return self.files[int(self.file_index[i])], int(self.row[i])
+
+    def subset(self, mask) -> "Table":
+        mask = np.asarray(mask)
+        return dataclasses.replace(self, columns={k: v[mask] for k, v in self.columns.items()},
+                                   profile_id=self.profile_id[mask], file_index=self.file_index[mask],
+                                   row=self.row[mask])
+
+    def profile(self, pid) -> "Table":
+        return self.subset(self.profile_id == pid)
+
+    def to_pandas(self):
+        """The canonical rows as a pandas DataFrame (with ``profile_id``, ``_file``, ``_row``)."""
+        import pandas as pd
+
+        return pd.DataFrame({**self.columns, "profile_id": self.profile_id,
+                             "_file": [self.files[i] for i in self.file_index], "_row": self.row})
 
 
 @dataclasses.dataclass
@@ -93,20 +170,21 @@ class Scene:
     path: Path | None
     base_dir: Path
     raw: dict
-    tables: dict[str, Table]
+    tables: dict
     units: dict
     options: dict
     parameters: dict
     title: str | None = None
+    #: checked plans of the scene's kind, by their settings (a fit after ``validate`` reuses them)
+    plans: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def label(self) -> str:
-        return str(self.path) if self.path is not None else "<scene dict>"
+        return safe(self.path, 200) if self.path is not None else "<scene dict>"
 
-    def option(self, key, default=None):
-        if key in self.raw:
-            return self.raw[key]
-        return self.options.get(key, default)
+    def setting(self, key, default=None):
+        """A scene-level key (``fidelity``, ``xi_family``, ...) or its default."""
+        return self.raw.get(key, default)
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,40 +192,41 @@ class Scene:
 
 
 def _read_toml(path: Path) -> dict:
+    probs = Problems(f"scene {safe(path, 200)}")
+    if check_readable_file(path, probs, what="scene file", max_bytes=LIMITS.scene_bytes) is None:
+        msg = probs.items[0]
+        raise DataError(f"Scene file {msg}.")
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
-    except FileNotFoundError:
-        raise DataError(f"Scene file {path} does not exist.") from None
-    except IsADirectoryError:
-        raise DataError(f"Scene path {path} is a directory; give the scene .toml file.") from None
     except tomllib.TOMLDecodeError as exc:
-        raise DataError(f"Scene file {path} is not valid TOML: {exc}.") from None
+        raise DataError(f"Scene file {safe(path, 200)} is not valid TOML: {safe(exc, 200)}.") from None
+    except UnicodeDecodeError:
+        raise DataError(f"Scene file {safe(path, 200)} is not UTF-8 text.") from None
     except OSError as exc:
-        raise DataError(f"Scene file {path} cannot be read: {exc.strerror}.") from None
+        raise DataError(f"Scene file {safe(path, 200)} cannot be read: {safe(exc.strerror)}.") from None
 
 
 def _schema_problems(raw: dict, label: str) -> Problems:
     probs = Problems(f"scene {label}")
     for err in sorted(validator("scene").iter_errors(raw), key=lambda e: list(map(str, e.path))):
-        key = ".".join(str(p) for p in err.absolute_path) or "(top level)"
-        msg = err.message
+        key = ".".join(safe(p) for p in err.absolute_path) or "(top level)"
+        msg = safe(err.message, 300)
         if err.validator == "enum":
             allowed = ", ".join(repr(x) for x in err.validator_value)
-            msg = f"{err.instance!r} is not allowed (allowed: {allowed})"
+            msg = f"{safe(err.instance)!r} is not allowed (allowed: {allowed})"
             if key.startswith("units."):
-                msg = f"unknown unit {err.instance!r} (known: {allowed})"
+                msg = f"unknown unit {safe(err.instance)!r} (known: {allowed})"
         elif err.validator == "additionalProperties":
             known = list(err.schema.get("properties", {}))
             extra = [k for k in err.instance if k not in known]
-            hints = []
-            for k in extra:
-                close = difflib.get_close_matches(k, known, n=1)
-                hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            hints = [f"{safe(k)!r}{did_you_mean(k, known)}" for k in extra]
             msg = f"unknown key(s) {', '.join(hints)}; known keys: {', '.join(known)}"
         elif err.validator == "oneOf" and key.startswith("parameters."):
             msg = ("a parameter is a number or a table { value = ..., min = ..., max = ..., "
-                   f"vary = true|false }}, got {err.instance!r}")
+                   f"vary = true|false }}, got {safe(err.instance)!r}")
+        elif err.validator == "type":
+            msg = f"{safe(err.instance)!r} is not of type {err.validator_value!r}"
         probs.add(f"key {key}: {msg}")
     return probs
 
@@ -155,9 +234,9 @@ def _schema_problems(raw: dict, label: str) -> Problems:
 def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
     """Read and check a scene: a path to a TOML file, or the same content as a dict.
 
-    ``data`` maps table names (``"velocity"``, ``"flow"``, ...) to pandas DataFrames (or paths)
-    that replace, or supply, the tables' ``path``. Relative paths are resolved against the scene
-    file's folder (``base_dir``, or the current directory, for a dict).
+    ``data`` maps table names (``"velocity"``, ``"flow"``, ...) to pandas DataFrames, dicts of
+    columns or paths that replace, or supply, the tables' ``path``. Relative paths are resolved
+    against the scene file's folder (``base_dir``, or the current directory, for a dict).
     """
     if isinstance(scene, Scene):
         return scene
@@ -170,13 +249,13 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
         raw = dict(scene)
         base = Path(base_dir) if base_dir is not None else Path.cwd()
     else:
-        raise DataError(f"A scene is a path to a TOML file or a dict, got {type(scene).__name__}.")
-    label = str(path) if path is not None else "<scene dict>"
+        raise DataError(f"A scene is a path to a TOML file or a dict, got {safe(type(scene).__name__)}.")
+    label = safe(path, 200) if path is not None else "<scene dict>"
     data = dict(data or {})
-    raw_data = dict(raw.get("data", {}) or {})
-    for name in data:
-        raw_data.setdefault(name, {})
-    if raw_data is not raw.get("data"):
+    raw_data = dict(raw.get("data", {}) or {}) if isinstance(raw.get("data", {}), dict) else raw.get("data")
+    if isinstance(raw_data, dict):
+        for name in data:
+            raw_data.setdefault(name, {})
         raw = {**raw, "data": raw_data}
     _schema_problems(raw, label).raise_if_any()
 
@@ -185,26 +264,40 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
     allowed = TABLE_KINDS[kind]
     for name in raw["data"]:
         if name not in allowed:
-            probs.add(f"key data.{name}: a {kind} scene has no table {name!r} "
-                      f"(its tables: {', '.join(allowed)})")
-    if kind == "couette":
-        for key in ("xi_family", "froude", "angle_factor"):
-            if key in raw:
-                probs.add(f"key {key}: is an incline option, not used by a couette scene")
-    else:
-        if "fidelity" in raw:
-            probs.add("key fidelity: is a couette option, not used by an incline scene")
+            probs.add(f"key data.{safe(name)}: a {kind} scene has no table {safe(name)!r}"
+                      f"{did_you_mean(name, allowed)} (its tables: {', '.join(allowed)})")
+    for other, keys in KIND_KEYS.items():
+        if other != kind:
+            for key in keys:
+                if key in raw:
+                    probs.add(f"key {key}: is an option of {other} scenes, not used by a {kind} scene")
+    for other, keys in KIND_OPTIONS.items():
+        if other != kind:
+            for key in keys:
+                if key in raw.get("options", {}):
+                    probs.add(f"key options.{key}: is an option of {other} scenes, not used by a "
+                              f"{kind} scene")
+    for name in data:
+        if name not in raw["data"]:
+            probs.add(f"data[{safe(name)!r}]: no such table in the scene")
     probs.raise_if_any()
 
     units = _check_units(kind, dict(raw.get("units", {})), raw["data"], probs)
+    options = dict(raw.get("options", {}))
+    wall = options.get("wall_at")
+    if wall is not None and wall > LIMITS.layer:
+        probs.add(f"key options.wall_at: {wall} is beyond the largest layer index read "
+                  f"({LIMITS.layer})")
     probs.raise_if_any()
 
     tables: dict[str, Table] = {}
     for name, spec in raw["data"].items():
-        tables[name] = _load_table(name, allowed[name], spec, data.get(name), base, units, kind, probs)
+        t = _load_table(name, allowed[name], spec, data.get(name), base, units, kind, probs)
+        if t is not None:
+            tables[name] = t
     probs.raise_if_any()
     return Scene(kind=kind, path=path, base_dir=base, raw=raw, tables=tables, units=units,
-                 options=dict(raw.get("options", {})), parameters=dict(raw.get("parameters", {})),
+                 options=options, parameters=dict(raw.get("parameters", {})),
                  title=raw.get("title"))
 
 
@@ -213,6 +306,8 @@ def _check_units(kind, units, tables, probs) -> dict:
     units["length"] = length
     if kind == "couette":
         units.setdefault("velocity", "arbitrary")
+        if "g" in units:
+            probs.add("key units.g: gravity does not enter the Couette model")
         return units
     # incline: g in the data's own units, so that Fr = u / sqrt(g_eff h [cos theta])
     if length == "d":
@@ -229,10 +324,7 @@ def _check_units(kind, units, tables, probs) -> dict:
             probs.add(f"key units.velocity: 'sqrt(g d)' goes with lengths in 'd', not {length!r}")
             return units
         g = units.setdefault("g", 9.81)
-        if vel == "arbitrary":
-            units["g_eff"] = None
-        else:
-            units["g_eff"] = g * LENGTH_UNITS_M[length] / VELOCITY_UNITS_MS[vel] ** 2
+        units["g_eff"] = None if vel == "arbitrary" else g * LENGTH_UNITS_M[length] / VELOCITY_UNITS_MS[vel] ** 2
     if units.get("g_eff") is None and "flow" in tables:
         probs.add("key units.velocity: a flow table needs a velocity unit (the Froude number is "
                   "dimensionless), not 'arbitrary'")
@@ -243,311 +335,362 @@ def _check_units(kind, units, tables, probs) -> dict:
 # tables
 
 
-def _read_one(path: Path, fmt: str | None, probs: Problems) -> pd.DataFrame | None:
-    fmt = fmt or ("parquet" if path.suffix.lower() in (".parquet", ".pq") else "csv")
-    try:
-        if fmt == "parquet":
-            return pd.read_parquet(path)
-        return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
-                           comment="#")
-    except FileNotFoundError:
-        probs.add("file does not exist", file=path)
-    except ImportError:
-        probs.add("reading Parquet needs pyarrow (pip install 'granjax[parquet]')", file=path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError,
-            ValueError) as exc:
-        probs.add(f"cannot be read as {fmt}: {str(exc).strip().splitlines()[0]}", file=path)
-    return None
-
-
-def _resolve_paths(spec_path, base: Path) -> list[Path]:
+def _resolve_paths(spec_path, base: Path, name: str, probs) -> list[Path]:
     items = [spec_path] if isinstance(spec_path, str) else list(spec_path)
     out: list[Path] = []
     for item in items:
         p = Path(item)
         p = p if p.is_absolute() else base / p
         if any(ch in item for ch in "*?["):
-            hits = sorted(Path(h) for h in _glob.glob(str(p)))
-            out.extend(hits if hits else [p])
+            hits = sorted((Path(h) for h in _glob.iglob(str(p))), key=lambda q: natural_key(q.name))
+            if not hits:
+                probs.add(f"key data.{name}.path: the pattern matches no file", file=p)
+            out.extend(hits)
         else:
             out.append(p)
+        if len(out) > LIMITS.files:
+            probs.add(f"key data.{name}.path names more than {LIMITS.files} files")
+            return []
     return out
 
 
-def _to_number(series: pd.Series):
-    """(numeric values, mask of non-numeric entries, mask of missing/NaN entries)."""
-    if pd.api.types.is_numeric_dtype(series):
-        vals = series.astype(float)
-        missing = ~np.isfinite(vals.to_numpy()) if len(vals) else np.zeros(0, bool)
-        return vals, np.zeros(len(series), bool), missing
-    text = series.astype(str).str.strip()
-    missing = text.str.lower().isin(["", "nan", "na", "n/a", "null", "none", "inf", "-inf"]).to_numpy()
-    vals = pd.to_numeric(text.where(~missing, None), errors="coerce")
-    bad = vals.isna().to_numpy() & ~missing
-    vals = vals.astype(float)
-    missing = missing | (~bad & ~np.isfinite(vals.to_numpy()))
-    return vals, bad, missing
+def _canonical_id(x) -> str:
+    if isinstance(x, (float, np.floating)) and math.isfinite(x) and float(x).is_integer():
+        return str(int(x))
+    return str(x).strip()
+
+
+def _apply_aliases(raw: RawTable, name, kind, columns, probs) -> dict | None:
+    """``{canonical name: array}`` of the file's columns after ``columns = {canon = "file"}``."""
+    known = TABLE_COLUMNS[kind] + ("profile_id",)
+    cols = dict(raw.columns)
+    ok = True
+    for canon, src in columns.items():
+        if canon not in known:
+            probs.add(f"key data.{name}.columns: {safe(canon)!r} is not a column of a {name} table"
+                      f"{did_you_mean(canon, known)} (its columns: {', '.join(known)}); an alias "
+                      "reads canonical = \"name in the file\"", file=raw.label)
+            ok = False
+            continue
+        if src not in cols:
+            probs.add(f"column {safe(src)!r} named in data.{name}.columns (for {canon!r}) is not in "
+                      f"the file{did_you_mean(src, raw.names)} (columns found: "
+                      f"{', '.join(safe(c) for c in raw.names)})", file=raw.label)
+            ok = False
+            continue
+        if canon in cols and canon != src:
+            probs.add(f"data.{name}.columns maps {safe(src)!r} to {canon!r}, but the file has a "
+                      f"column {canon!r} too; rename one of them", file=raw.label)
+            ok = False
+            continue
+        cols[canon] = cols.pop(src)
+    return cols if ok else None
+
+
+def _missing_required(kind, cols, name, label, probs) -> bool:
+    row_schema = schema(kind)
+    missing = [c for c in row_schema.get("required", []) if c not in cols]
+    either = row_schema.get("x-one-of-columns")
+    if either and not any(c in cols for c in either):
+        missing.append(" or ".join(either))
+    if not missing:
+        return False
+    found = [c for c in cols]
+    hints = []
+    for c in missing:
+        first = c.split(" or ")[0]
+        close = difflib.get_close_matches(first, found, n=1, cutoff=0.4) or [
+            f for f in found if f.lower().startswith(first.lower())][:1]
+        hints.append(f"{c!r}" + (f" (is {safe(close[0])!r} it? map it with data.{name}.columns = "
+                                 f"{{ {first} = \"{safe(close[0])}\" }})" if close else ""))
+    probs.add(f"missing required column(s) {', '.join(hints)}; columns found: "
+              f"{', '.join(safe(c) for c in found) or '(none)'}", file=label)
+    return True
+
+
+def _check_values(kind, name, label, values, keep_mask, rows, probs) -> None:
+    """Range rules of the row schema, vectorised (minimum, exclusive bounds, integers)."""
+    props = schema(kind)["properties"]
+    for col, v in values.items():
+        rule = props.get(col, {})
+        bad = np.zeros(len(v), bool)
+        what = []
+        for key, test, text in (("minimum", lambda x, b: x < b, "must be >= {}"),
+                                ("exclusiveMinimum", lambda x, b: x <= b, "must be > {}"),
+                                ("maximum", lambda x, b: x > b, "must be <= {}"),
+                                ("exclusiveMaximum", lambda x, b: x >= b, "must be < {}")):
+            if key in rule:
+                hit = test(v, rule[key]) & keep_mask
+                if hit.any():
+                    for i in np.flatnonzero(hit)[:5]:
+                        msg = (f"error bar {v[i]:g} must be > 0" if col.endswith("_err")
+                               else f"value {v[i]:g} {text.format(rule[key])}")
+                        probs.add(msg, file=label, row=int(rows[i]), column=col)
+                    bad |= hit
+                    what.append(key)
+        if rule.get("multipleOf") == 1:
+            hit = (v != np.round(v)) & keep_mask
+            for i in np.flatnonzero(hit)[:5]:
+                probs.add(f"layer index {v[i]:g} is not an integer", file=label, row=int(rows[i]), column=col)
+            bad |= hit
+        if bad.sum() > 5:
+            probs.add(f"{int(bad.sum())} rows in all break the rules of column {col!r}", file=label)
 
 
 def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Table | None:
-    row_schema = validator(kind).schema
-    props = row_schema["properties"]
+    n_before = len(probs.items)
     fmt = spec.get("format")
-    frames: list[tuple[str, pd.DataFrame]] = []
+    raws: list[RawTable] = []
     if frame is not None and not isinstance(frame, (str, os.PathLike)):
-        if not isinstance(frame, pd.DataFrame):
-            probs.add(f"data[{name!r}] must be a pandas DataFrame or a path, got {type(frame).__name__}")
-            return None
-        frames.append((f"<DataFrame {name}>", frame.copy()))
+        raw = from_frame(frame, f"<DataFrame {name}>", probs)
+        if raw is not None:
+            raws.append(raw)
     else:
         spec_path = str(frame) if frame is not None else spec.get("path")
         if spec_path is None:
             probs.add(f"key data.{name}: no path and no DataFrame given for table {name!r}")
             return None
-        for p in _resolve_paths(spec_path, base):
-            df = _read_one(p, fmt, probs)
-            if df is not None:
-                frames.append((str(p), df))
-    if not frames:
+        total = 0
+        for p in _resolve_paths(spec_path, base, name, probs):
+            raw = read_table(p, fmt, probs)
+            if raw is not None:
+                total += raw.n_rows
+                if total > LIMITS.rows:
+                    probs.add(f"table {name!r} has more than {LIMITS.rows} rows in its files")
+                    return None
+                raws.append(raw)
+    if len(probs.items) > n_before or not raws:
         return None
-    columns = dict(spec.get("columns") or {})
+    known = TABLE_COLUMNS[kind]
+    aliases = dict(spec.get("columns") or {})
     constants = dict(spec.get("constants") or {})
     keep = dict(spec.get("keep") or {})
     ytr = spec.get("y")
+    for cname in constants:
+        if cname not in known:
+            probs.add(f"key data.{name}.constants: {safe(cname)!r} is not a column of a {name} table"
+                      f"{did_you_mean(cname, known)} (its columns: {', '.join(known)})")
+    if ytr is not None and scene_kind != "couette":
+        probs.add(f"key data.{name}.y: distances from a wall are for Couette tables")
+    if len(probs.items) > n_before:
+        return None
+    multi_file = len(raws) > 1
     parts = []
-    multi_file = len(frames) > 1
-    n_before = len(probs.items)
-    for label, df in frames:
+    files = []
+    notes = []
+    for raw in raws:
+        label = raw.label
         fname = Path(label).name if not label.startswith("<") else label
-        df.columns = [str(c).strip() for c in df.columns]
-        # aliases: canonical = name in the file
-        for canon, src in columns.items():
-            if src not in df.columns:
-                probs.add(f"column {src!r} named in data.{name}.columns (for {canon!r}) is not in "
-                          f"the file (columns found: {', '.join(df.columns)})", file=label)
-                continue
-            if canon in df.columns and canon != src:
-                df = df.drop(columns=[canon])
-            df = df.rename(columns={src: canon})
+        if raw.n_rows == 0:
+            probs.add(f"table {name!r} has a header but no data rows", file=label)
+            continue
+        cols = _apply_aliases(raw, name, kind, aliases, probs)
+        if cols is None:
+            continue
+        n = raw.n_rows
+        rows = np.arange(1, n + 1)
         if ytr is not None:
             src = ytr["column"]
-            if src not in df.columns:
-                probs.add(f"column {src!r} named in data.{name}.y is not in the file (columns found: "
-                          f"{', '.join(df.columns)})", file=label)
-            else:
-                vals, bad, missing = _to_number(df[src])
-                for i in np.flatnonzero(bad | missing):
-                    probs.add(f"value {df[src].iloc[i]!r} is not a number", file=label, row=i + 1, column=src)
-                wall = float(ytr.get("wall_at", 0.0))
-                df["y"] = float(ytr.get("scale", 1.0)) * (wall - vals).abs()
-        for cname, value in constants.items():
-            if cname in df.columns:
-                probs.add(f"column {cname!r} is both in the file and in data.{name}.constants", file=label)
-            df[cname] = value
-        if "profile_id" not in df.columns:
-            df["profile_id"] = Path(label).stem if multi_file else "all"
-        df["_file"] = label
-        df["_row"] = np.arange(1, len(df) + 1)
-        # required columns
-        missing_cols = [c for c in row_schema.get("required", []) if c not in df.columns]
-        either = row_schema.get("x-one-of-columns")
-        if either and not any(c in df.columns for c in either):
-            missing_cols.append(" or ".join(either))
-        if missing_cols:
-            found = [c for c in df.columns if not c.startswith("_") and c != "profile_id"]
-            hints = []
-            for c in missing_cols:
-                base_name = c.split(" or ")[0]
-                close = difflib.get_close_matches(base_name, found, n=1, cutoff=0.4) or [
-                    f for f in found if f.lower().startswith(base_name.lower())][:1]
-                hints.append(f"{c!r}" + (f" (is {close[0]!r} it? map it with data.{name}.columns = "
-                                         f"{{ {c.split(' or ')[0]} = \"{close[0]}\" }})" if close else ""))
-            probs.add(f"missing required column(s) {', '.join(hints)}; columns found: "
-                      f"{', '.join(found) or '(none)'}", file=label)
-            continue
-        # numbers: schema columns and filter columns
-        numeric_cols = [c for c in props if c in df.columns and c != "profile_id"]
-        if either and "n" in df.columns and "y" in df.columns:
-            numeric_cols = [c for c in numeric_cols if c != "y"]
-        keep_mask = np.ones(len(df), bool)
-        for cname, lim in keep.items():
-            if cname not in df.columns:
-                probs.add(f"column {cname!r} named in data.{name}.keep is not in the file", file=label)
+            if src not in cols:
+                probs.add(f"column {safe(src)!r} named in data.{name}.y is not in the file"
+                          f"{did_you_mean(src, cols)} (columns found: {', '.join(safe(c) for c in cols)})",
+                          file=label)
                 continue
-            vals, bad, missing = _to_number(df[cname])
-            for i in np.flatnonzero(bad):
-                probs.add(f"value {df[cname].iloc[i]!r} is not a number", file=label, row=i + 1, column=cname)
-            v = vals.to_numpy()
+            vals, bad, missing = to_float(cols[src])
+            for i in np.flatnonzero(bad | missing)[:5]:
+                probs.add(f"value {safe(cols[src][i])!r} is not a number", file=label, row=i + 1, column=src)
+            if (bad | missing).any():
+                continue
+            if "y" in cols and src != "y":
+                probs.add(f"data.{name}.y computes column 'y' from {safe(src)!r}, but the file has "
+                          "a column 'y' too", file=label)
+                continue
+            cols["y"] = float(ytr.get("scale", 1.0)) * np.abs(float(ytr.get("wall_at", 0.0)) - vals)
+        for cname, value in constants.items():
+            if cname in cols:
+                probs.add(f"column {cname!r} is both in the file and in data.{name}.constants", file=label)
+                continue
+            cols[cname] = np.full(n, float(value))
+        if _missing_required(kind, cols, name, label, probs):
+            continue
+        # row filter
+        keep_mask = np.ones(n, bool)
+        for cname, lim in keep.items():
+            if cname not in cols:
+                probs.add(f"column {safe(cname)!r} named in data.{name}.keep is not in the file"
+                          f"{did_you_mean(cname, cols)}", file=label)
+                continue
+            vals, bad, missing = to_float(cols[cname])
+            for i in np.flatnonzero(bad)[:5]:
+                probs.add(f"value {safe(cols[cname][i])!r} is not a number", file=label, row=i + 1, column=cname)
             with np.errstate(invalid="ignore"):
-                keep_mask &= (v >= lim.get("min", -math.inf)) & (v <= lim.get("max", math.inf))
-        for c in numeric_cols:
-            vals, bad, missing = _to_number(df[c])
-            for i in np.flatnonzero((bad | missing) & keep_mask):
-                raw = df[c].iloc[i]
+                keep_mask &= (vals >= lim.get("min", -math.inf)) & (vals <= lim.get("max", math.inf))
+        # numbers of the canonical columns
+        use = [c for c in known if c in cols]
+        if "n" in cols and "y" in cols and ytr is None:
+            use = [c for c in use if c != "y"]
+        values = {}
+        failed = False
+        for c in use:
+            vals, bad, missing = to_float(cols[c])
+            hits = np.flatnonzero((bad | missing) & keep_mask)
+            for i in hits[:5]:
                 if bad[i]:
-                    probs.add(f"value {raw!r} is not a number", file=label, row=i + 1, column=c)
+                    probs.add(f"value {safe(cols[c][i])!r} is not a number", file=label, row=i + 1, column=c)
                 else:
                     probs.add("value is missing, NaN or infinite", file=label, row=i + 1, column=c)
-            df[c] = vals
+            if len(hits) > 5:
+                probs.add(f"{len(hits)} values in all are missing or not numbers", file=label, column=c)
+            failed |= bool(len(hits))
+            values[c] = vals
+        if failed:
+            continue
+        _check_values(kind, name, label, values, keep_mask, rows, probs)
         dropped = int((~keep_mask).sum())
-        df = df[keep_mask]
-        part_notes = []
+        if dropped == n:
+            rng = "; ".join(f"{safe(c)} spans {np.nanmin(to_float(cols[c])[0]):g}..{np.nanmax(to_float(cols[c])[0]):g}"
+                            for c in keep if c in cols)
+            probs.add(f"data.{name}.keep removes every one of its {n} rows ({rng})", file=label)
+            continue
         if dropped:
-            part_notes.append(f"{fname}: {dropped} row(s) outside data.{name}.keep dropped")
-        df.attrs["notes"] = part_notes
-        parts.append(df)
-    if len(probs.items) > n_before or not parts:
-        return None
-    df = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0].reset_index(drop=True)
-    notes = [n for p in parts for n in p.attrs.get("notes", [])]
-    # row-level schema rules (bounds, integers, positive errors)
-    v = validator(kind)
-    cols = [c for c in props if c in df.columns]
-    for rec in df[cols + ["_file", "_row"]].to_dict("records"):
-        f, r = rec.pop("_file"), rec.pop("_row")
-        if isinstance(rec.get("profile_id"), float) and math.isnan(rec["profile_id"]):
-            rec["profile_id"] = "nan"
-        for err in v.iter_errors(rec):
-            col = err.absolute_path[0] if err.absolute_path else None
-            msg = err.message
-            if col is not None and col.endswith("_err") and err.validator in ("exclusiveMinimum", "minimum"):
-                msg = f"error bar {err.instance!r} must be > 0"
-            elif err.validator == "multipleOf":
-                msg = f"layer index {err.instance!r} is not an integer"
-            elif err.validator in ("minimum", "exclusiveMinimum", "maximum", "exclusiveMaximum"):
-                msg = f"value {err.instance!r} out of range ({err.validator} {err.validator_value})"
-            probs.add(msg, file=f, row=int(r), column=col)
-    if len(probs.items) > n_before:
-        return None
-    # Couette: layers from distances
-    if scene_kind == "couette" and "n" not in df.columns:
-        if units["length"] != "d" and "bead_diameter" not in units:
-            probs.add(f"distances y are in {units['length']!r}: give units.bead_diameter (the layer "
-                      "thickness, in the same unit) to turn them into layers n", file=files_label(df))
-            return None
-        bd = 1.0 if units["length"] == "d" else float(units["bead_diameter"])
-        df["n"] = df["y"] / bd
-        frac = np.abs(df["n"] - np.round(df["n"]))
-        if np.all(frac < 1e-6):
-            df["n"] = np.round(df["n"])
+            notes.append(f"{fname}: {dropped} row(s) outside data.{name}.keep dropped")
+        if "profile_id" in cols:
+            ids = np.array([_canonical_id(x) for x in cols["profile_id"]], dtype=object)
+            has_ids = True
         else:
-            notes.append(f"{name}: distances y are not whole layers; the model is evaluated at "
-                         "fractional layer positions n = y / bead_diameter")
-    # incline profiles: keep 0 <= z <= h
-    if kind == "profile":
-        inside = (df["z"] >= 0) & (df["z"] <= df["h"])
-        if (~inside).any():
-            notes.append(f"{name}: {int((~inside).sum())} row(s) with z < 0 or z > h (outside the "
-                         "flowing layer) dropped")
-        df = df[inside].reset_index(drop=True)
-    # duplicates and table size, per profile
-    uniq = row_schema.get("x-unique", [])
-    min_rows = int(row_schema.get("x-min-rows", 2))
-    for pid, g in df.groupby("profile_id", sort=False):
-        for c in uniq:
-            if c not in g.columns:
-                continue
-            dup = g[g.duplicated(c, keep=False)]
-            for val, gg in dup.groupby(c):
-                rows = ", ".join(str(int(x)) for x in gg["_row"])
-                probs.add(f"duplicate {'layer' if c == 'n' else c} {c} = {val:g} (rows {rows})",
-                          file=gg["_file"].iloc[0], row=int(gg["_row"].iloc[1]), column=c)
-        if len(g) < min_rows:
-            where = g["_file"].iloc[0] if len(g) else name
-            probs.add(f"table {name!r}" + (f" profile {pid!r}" if pid != "all" else "") +
-                      f" has {len(g)} usable row(s); at least {min_rows} are needed", file=where)
+            ids = np.full(n, Path(label).stem if multi_file else "all", dtype=object)
+            has_ids = multi_file
+        files.append(label)
+        parts.append(({c: v[keep_mask] for c, v in values.items()}, ids[keep_mask],
+                      np.full(int(keep_mask.sum()), len(files) - 1), rows[keep_mask], has_ids))
+    if len(probs.items) > n_before or not parts:
+        if not parts and len(probs.items) == n_before:
+            probs.add(f"table {name!r} has no usable rows")
+        return None
+    names = sorted(set().union(*(p[0].keys() for p in parts)), key=lambda c: known.index(c))
+    for c in names:
+        if not all(c in p[0] for p in parts):
+            probs.add(f"column {c!r} is in some of the files of table {name!r} but not in all")
     if len(probs.items) > n_before:
         return None
-    files = sorted({str(x) for x in df["_file"]})
-    table = Table(name=name, kind=kind, df=df, files=files, notes=notes)
-    table.error_model = dict(spec.get("error_model") or {})
+    columns = {c: np.concatenate([p[0][c] for p in parts]) for c in names}
+    table = Table(name=name, kind=kind, columns=columns,
+                  profile_id=np.concatenate([p[1] for p in parts]), files=files,
+                  file_index=np.concatenate([p[2] for p in parts]).astype(int),
+                  row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
+                  error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts))
+    table = _finish(table, units, scene_kind, probs)
+    if table is None or len(probs.items) > n_before:
+        return None
     return table
 
 
-def files_label(df) -> str:
-    return ", ".join(sorted({str(x) for x in df["_file"]}))
+def _sort(table: Table) -> Table:
+    """Canonical row order: profile (natural order), the kind's keys, then every other column."""
+    keys = [c for c in SORT_KEYS[table.kind] if c in table.columns]
+    keys += [c for c in table.columns if c not in keys]
+    ranks = {pid: i for i, pid in enumerate(table.ids)}
+    pid_rank = np.array([ranks[p] for p in table.profile_id], dtype=np.int64)
+    order = np.lexsort([table.columns[c] for c in reversed(keys)] + [pid_rank])
+    return table.subset(order)
 
 
-def table_error_column(table: Table) -> str:
-    return {"couette_velocity": "v_err", "couette_density": "rho_err", "incline_flow": "u_err",
-            "h_stop": "h_stop_err", "h_start": "h_start_err", "profile": "v_err"}[table.kind]
+def _finish(table: Table, units, scene_kind, probs) -> Table | None:
+    name, kind = table.name, table.kind
+    row_schema = schema(kind)
+    label = ", ".join(safe(f, 160) for f in table.files)
+    # Couette: layers from distances
+    if scene_kind == "couette" and "n" not in table.columns:
+        if units["length"] != "d" and "bead_diameter" not in units:
+            probs.add(f"distances y are in {units['length']!r}: give units.bead_diameter (the layer "
+                      "thickness, in the same unit) to turn them into layers n", file=label)
+            return None
+        bd = 1.0 if units["length"] == "d" else float(units["bead_diameter"])
+        y = table.columns["y"]
+        if units["length"] != "d" and np.max(y) < bd:
+            probs.add(f"the bead diameter {bd:g} {units['length']} is larger than the whole profile "
+                      f"(y reaches {np.max(y):g} {units['length']}): check units.bead_diameter and "
+                      "units.length", file=label)
+            return None
+        n = y / bd
+        frac = np.abs(n - np.round(n))
+        if np.all(frac < 1e-6):
+            n = np.round(n)
+        else:
+            table.notes.append(f"{name}: distances y are not whole layers; the model is evaluated at "
+                               "fractional layer positions n = y / bead_diameter")
+        table.columns["n"] = n
+    if "n" in table.columns:
+        big = np.flatnonzero(table.columns["n"] > LIMITS.layer)
+        for i in big[:5]:
+            f, r = table.where(i)
+            probs.add(f"layer index {table.columns['n'][i]:g} is beyond the largest layer read "
+                      f"({LIMITS.layer}); is the column in layers?", file=f, row=r, column="n")
+        if len(big):
+            return None
+    # incline: angles in degrees
+    if "theta_deg" in table.columns:
+        th = table.columns["theta_deg"]
+        if len(th) and np.all(np.abs(th) < 2.0):
+            probs.add(f"every angle in column 'theta_deg' is below 2 degrees (largest {np.max(th):g}): "
+                      "are they in radians? The column is in degrees", file=label, column="theta_deg")
+            return None
+    # incline profiles: keep 0 <= z <= h
+    if kind == "profile":
+        inside = (table.columns["z"] >= 0) & (table.columns["z"] <= table.columns["h"])
+        if not inside.any():
+            probs.add(f"no row of table {name!r} lies inside the flowing layer 0 <= z <= h "
+                      "(check that z is the height above the base, in the unit of h)", file=label)
+            return None
+        if (~inside).any():
+            table.notes.append(f"{name}: {int((~inside).sum())} row(s) with z < 0 or z > h (outside "
+                               "the flowing layer) dropped")
+            table = table.subset(inside)
+    table = _sort(table)
+    # duplicates, table size and plausibility, per profile
+    uniq = [c for c in row_schema.get("x-unique", []) if c in table.columns]
+    min_rows = int(row_schema.get("x-min-rows", 2))
+    for pid in table.ids:
+        idx = np.flatnonzero(table.profile_id == pid)
+        where = f" profile {safe(pid)!r}" if pid != "all" else ""
+        for c in uniq:
+            vals = table.columns[c][idx]
+            # the canonical order sorts by the unique key first (profiles: theta, h, then z)
+            if kind == "profile":
+                key = np.stack([table.columns["theta_deg"][idx], table.columns["h"][idx], vals], 1)
+                same = np.flatnonzero(np.all(np.diff(key, axis=0) == 0, axis=1))
+            else:
+                same = np.flatnonzero(np.diff(vals) == 0)
+            for k in same[:5]:
+                (_, r1), (f2, r2) = table.where(idx[k]), table.where(idx[k + 1])
+                probs.add(f"duplicate {'layer' if c == 'n' else c} {c} = {vals[k]:g}{where} "
+                          f"(rows {min(r1, r2)}, {max(r1, r2)})", file=f2, row=max(r1, r2), column=c)
+        if len(idx) < min_rows:
+            f = table.files[int(table.file_index[idx[0]])] if len(idx) else label
+            probs.add(f"table {name!r}{where} has {len(idx)} usable row(s); at least {min_rows} "
+                      "are needed", file=f)
+        if kind == "profile":
+            for c in ("theta_deg", "h"):
+                if len(np.unique(table.columns[c][idx])) > 1:
+                    probs.add(f"profile {safe(pid)!r}: column {c!r} must be constant within a profile "
+                              f"(found {len(np.unique(table.columns[c][idx]))} values); give each "
+                              "profile its own profile_id", file=label, column=c)
+    _data_the_model_cannot_describe(table, probs)
+    return table
 
 
-def table_value_column(table: Table) -> str:
-    return {"couette_velocity": "v", "couette_density": "rho", "incline_flow": "u",
-            "h_stop": "h_stop", "h_start": "h_start", "profile": "v"}[table.kind]
-
-
-def sigmas(table: Table, values: np.ndarray, group: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """One-sigma errors of a table's values and the rule that produced them.
-
-    With an error column: those errors (``absolute_sigma = True``). Without one, the documented
-    rule ``sigma = sqrt((relative*|value|)^2 + floor^2)`` with the table's ``error_model``
-    (defaults below) and ``absolute_sigma = False``: the errors only weight the points, their
-    common scale is estimated from the scatter (the covariance is multiplied by redchi).
-
-    Defaults: velocity tables (Couette ``v``, incline ``v``, ``u``): ``relative = 0.05``,
-    ``floor = "auto"`` = 1.4826 x median |value| of the deepest quarter of each profile (at
-    least 3 points; Couette: largest n; incline profiles: smallest z), i.e. the deep creeping
-    layers set the noise level. Points at or below zero are therefore weighted by the floor and
-    never take a logarithm. Incline flow ``u``, ``h_stop``, ``h_start``: ``relative = 0.05``,
-    ``floor = 0`` (relative errors). Density: ``relative = 0``, ``floor = 1`` (equal weights,
-    scale from the scatter).
-    """
-    col = table_error_column(table)
-    if col in table.df.columns:
-        return table.df[col].to_numpy(float), {"rule": f"column {col}", "absolute_sigma": True}
-    em = dict(table.error_model or {})
-    d_rel, d_floor = {"couette_velocity": (0.05, "auto"), "profile": (0.05, "auto"),
-                      "incline_flow": (0.05, 0.0), "h_stop": (0.05, 0.0), "h_start": (0.05, 0.0),
-                      "couette_density": (0.0, 1.0)}[table.kind]
-    rel = float(em.get("relative", d_rel))
-    floor = em.get("floor", d_floor)
-    if floor != "auto" and rel == 0 and float(floor) == 0:
-        floor = 1.0
-    vals = np.abs(np.asarray(values, float))
-    if floor == "auto":
-        floors = np.zeros_like(vals)
-        group = np.zeros(len(vals), int) if group is None else group
-        depth = table.df["n"].to_numpy(float) if "n" in table.df.columns else (
-            -table.df["z"].to_numpy(float) if "z" in table.df.columns else None)
-        for gid in np.unique(group):
-            idx = np.flatnonzero(group == gid)
-            if depth is not None:
-                idx = idx[np.argsort(depth[idx])]
-            deep = idx[-max(3, len(idx) // 4):]
-            f = 1.4826 * float(np.median(vals[deep]))
-            if not f > 0:
-                f = 1e-3 * float(np.max(vals[idx])) or 1e-12
-            floors[idx] = f
-        sig = np.sqrt((rel * vals) ** 2 + floors ** 2)
-        floor_desc = sorted(set(float(f"{x:.4g}") for x in floors))
-        floor_desc = floor_desc[0] if len(floor_desc) == 1 else floor_desc
-        rule = (f"no {col} column: sigma = sqrt(({rel:g} |{table_value_column(table)}|)^2 + floor^2), "
-                f"floor = 1.4826 median|{table_value_column(table)}| of the deepest quarter = {floor_desc}")
-    else:
-        sig = np.sqrt((rel * vals) ** 2 + float(floor) ** 2)
-        floor_desc = float(floor)
-        rule = (f"no {col} column: sigma = sqrt(({rel:g} |{table_value_column(table)}|)^2 + "
-                f"{float(floor):g}^2)")
-    return sig, {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False}
-
-
-def as_builtin(x: Any):
-    """numpy scalars/arrays -> JSON-serialisable builtins (NaN/inf -> None)."""
-    if isinstance(x, dict):
-        return {str(k): as_builtin(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [as_builtin(v) for v in x]
-    if isinstance(x, (np.ndarray,)):
-        return as_builtin(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if hasattr(x, "shape") and getattr(x, "shape", None) == ():
-        return as_builtin(np.asarray(x).item())
-    return x
+def _data_the_model_cannot_describe(table: Table, probs) -> None:
+    """Velocity profiles with no positive velocity at all: no flow the models could describe."""
+    col = {"couette_velocity": "v", "profile": "v"}.get(table.kind)
+    if col is None:
+        return
+    for pid in table.ids:
+        idx = np.flatnonzero(table.profile_id == pid)
+        v = table.columns[col][idx]
+        if len(v) and not np.any(v > 0):
+            where = f" profile {safe(pid)!r}" if pid != "all" else ""
+            what = "zero" if np.all(v == 0) else "zero or negative"
+            probs.add(f"table {table.name!r}{where}: every velocity is {what}; the model describes "
+                      "a flowing layer (v > 0 next to the moving wall or at the surface)",
+                      file=", ".join(safe(table.files[i], 160) for i in sorted(set(table.file_index[idx]))),
+                      column=col)

@@ -1,190 +1,332 @@
-"""The result of a scene fit (what ``granjax fit`` serialises) and its atomic writing."""
+"""The typed result of a scene fit (what ``granjax fit`` writes as result.json and CSV tables).
+
+Everything is a frozen dataclass with typed fields or a :class:`Frame` (ordered columns of
+numpy arrays, written as CSV; ``to_pandas()`` for a notebook). Column names are the constants of
+:mod:`granjax.scene._columns`, which the figures read too.
+"""
 
 from __future__ import annotations
 
+import csv
 import dataclasses
-import datetime
 import json
-import os
+import math
 import platform
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from ._load import as_builtin
-from ._schemas import validator
+from ._output import RESULT_FORMAT, write_output_dir
 
-__all__ = ["SceneResult", "write_atomically", "versions"]
+__all__ = ["Estimate", "Quantity", "Statistics", "Frame", "SceneResult", "FORMAT", "versions"]
 
-FORMAT = "granjax-result/1"
+FORMAT = RESULT_FORMAT + "2"
+
+
+def _num(x):
+    """A JSON number (None for NaN/inf/None)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def jsonable(x):
+    """numpy scalars/arrays, dataclasses and Frames -> JSON-ready builtins (NaN/inf -> None)."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return jsonable(x.to_dict() if hasattr(x, "to_dict") else dataclasses.asdict(x))
+    if isinstance(x, Frame):
+        return x.records()
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return _num(x)
+    return x
 
 
 def versions() -> dict:
-    import jax
-    import jaxlib
+    import importlib.metadata as md
 
     from .. import __version__
 
-    return {"granjax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
-            "numpy": np.__version__, "pandas": pd.__version__, "python": platform.python_version()}
+    out = {"granjax": __version__, "python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "numpy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:  # pragma: no cover
+            pass
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """A parameter after the fit: value, one-sigma error (None where there is none), bounds,
+    whether it varied, unit, meaning, and why an error bar is missing or unreliable."""
+
+    name: str
+    value: float
+    stderr: float | None
+    min: float | None
+    max: float | None
+    vary: bool
+    unit: str = ""
+    doc: str = ""
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        d = {"value": _num(self.value), "stderr": _num(self.stderr), "min": _num(self.min),
+             "max": _num(self.max), "vary": self.vary}
+        if self.unit:
+            d["unit"] = self.unit
+        if self.doc:
+            d["doc"] = self.doc
+        if self.reason:
+            d["stderr_reason"] = self.reason
+        return d
+
+
+@dataclasses.dataclass(frozen=True)
+class Quantity:
+    """A derived quantity or observable with its delta-method error; ``value_length`` and
+    ``stderr_length`` in ``length_unit`` where the scene has a physical length unit."""
+
+    name: str
+    value: float | None
+    stderr: float | None
+    unit: str = ""
+    doc: str = ""
+    value_length: float | None = None
+    stderr_length: float | None = None
+    length_unit: str | None = None
+
+    def to_dict(self) -> dict:
+        d = {"value": _num(self.value), "stderr": _num(self.stderr)}
+        if self.unit:
+            d["unit"] = self.unit
+        if self.doc:
+            d["doc"] = self.doc
+        if self.length_unit is not None:
+            d.update({"value_length": _num(self.value_length), "stderr_length": _num(self.stderr_length),
+                      "length_unit": self.length_unit})
+        return d
+
+
+@dataclasses.dataclass(frozen=True)
+class Statistics:
+    """Fit statistics. ``aic``/``bic`` are -2 ln L + 2k (k ln n) of the Gaussian likelihood:
+    chi-square where the error bars are known, n ln(chi2/n) per table whose error scale is
+    estimated from the scatter (profiled out). ``status``: converged, at_bound (converged with a
+    parameter on a bound), not_converged, no_solution."""
+
+    chi2: float | None
+    dof: int | None
+    n_points: int
+    n_free: int
+    redchi: float | None
+    aic: float | None
+    bic: float | None
+    converged: bool | None
+    status: str
+    message: str
+    n_steps: int | None
+    absolute_sigma: bool | None
+
+    def to_dict(self) -> dict:
+        return jsonable(dataclasses.asdict(self))
+
+
+class Frame:
+    """A small column table: ordered columns of equal-length 1-D arrays (numbers or strings)."""
+
+    def __init__(self, columns: dict):
+        self.columns = {str(k): np.asarray(v) for k, v in columns.items()}
+        sizes = {len(v) for v in self.columns.values()}
+        if len(sizes) > 1:
+            raise ValueError(f"Frame columns of different lengths: {sizes}")
+
+    def __len__(self) -> int:
+        return len(next(iter(self.columns.values()))) if self.columns else 0
+
+    def __getitem__(self, name):
+        return self.columns[name]
+
+    def __contains__(self, name) -> bool:
+        return name in self.columns
+
+    @property
+    def names(self) -> list:
+        return list(self.columns)
+
+    def records(self) -> list:
+        cols = [(k, v.tolist()) for k, v in self.columns.items()]
+        return [jsonable({k: v[i] for k, v in cols}) for i in range(len(self))]
+
+    def to_pandas(self):
+        import pandas as pd
+
+        return pd.DataFrame(self.columns)
+
+    def to_csv(self, path) -> None:
+        with open(path, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(self.names)
+            cols = [v.tolist() for v in self.columns.values()]
+            for i in range(len(self)):
+                w.writerow(["" if (isinstance(c[i], float) and not math.isfinite(c[i])) else
+                            (repr(c[i]) if isinstance(c[i], float) else c[i]) for c in cols])
+
+    def __repr__(self) -> str:  # pragma: no cover - display
+        return f"Frame({len(self)} rows: {', '.join(self.names)})"
 
 
 @dataclasses.dataclass
 class SceneResult:
     """Outcome of :func:`granjax.fit_scene` / :func:`granjax.simulate_scene`.
 
-    ``values``/``stderr``: best-fit values and one-sigma errors by name; ``parameters`` holds
-    them with bounds, ``vary`` and the reason where an error bar is missing; ``derived``
-    (e.g. Couette ``sigma``) has propagated errors; ``statistics`` (chi2, dof, redchi, AIC, BIC,
-    convergence); ``options`` (requested and chosen fidelity with the reason, xi family, Froude
-    convention, error rules); ``batch``: one row per profile of a multi-profile table
-    (DataFrame); ``curves``: the data with model values and residuals and the model curves
-    (DataFrames, written as CSV). :meth:`to_dict` is exactly ``result.json``.
+    ``parameters`` maps names to :class:`Estimate`; ``derived`` and ``observables`` to
+    :class:`Quantity`; ``statistics`` (:class:`Statistics`, None for a batch) holds chi2, AIC,
+    BIC and the status; ``options`` the settings used (fidelity chosen and why, conventions);
+    ``profiles``: one row per profile of a multi-profile table; ``curves``: the data with model
+    values and residuals, and the model curves with their 1-sigma bands (:class:`Frame` s,
+    written as CSV); ``fidelities``: every candidate fidelity's fit; ``tests``: model tests
+    (e.g. ``shared_lambda``); ``cutoff``: the flow rule's cutoff constraints. :meth:`to_dict` is
+    exactly ``result.json``.
     """
 
     scene: str
     scene_file: str | None
     title: str | None
-    status: str
+    operation: str
     model: str
     parameters: dict
     derived: dict
+    observables: dict
     correlation: dict | None
-    statistics: dict
+    statistics: Statistics | None
     options: dict
     tables: dict
     notes: list
-    batch: pd.DataFrame | None = None
+    profiles: Frame | None = None
     curves: dict = dataclasses.field(default_factory=dict)
+    fidelities: list | None = None
+    tests: dict = dataclasses.field(default_factory=dict)
+    cutoff: dict | None = None
+    extra: dict = dataclasses.field(default_factory=dict)
     versions: dict = dataclasses.field(default_factory=versions)
-    created: str = dataclasses.field(
-        default_factory=lambda: datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+    #: the driver's outcome of a single-profile fit (not serialised): problem, covariance, ...
+    outcome: object = dataclasses.field(default=None, repr=False, compare=False)
 
+    # -- convenience ------------------------------------------------------------------------
     @property
     def values(self) -> dict:
-        return {k: p["value"] for k, p in self.parameters.items()}
+        return {k: p.value for k, p in self.parameters.items()}
 
     @property
     def stderr(self) -> dict:
-        return {k: p["stderr"] for k, p in self.parameters.items()}
+        return {k: (math.nan if p.stderr is None else p.stderr) for k, p in self.parameters.items()}
 
+    @property
+    def batch(self):
+        """The per-profile table as a pandas DataFrame (None for a single profile)."""
+        return None if self.profiles is None else self.profiles.to_pandas()
+
+    @property
+    def status(self) -> str:
+        """converged, at_bound, not_converged, no_solution (the worst profile of a batch), or
+        simulated."""
+        if self.statistics is not None:
+            return self.statistics.status
+        return "converged"
+
+    @property
+    def failed(self) -> bool:
+        return self.status in ("not_converged", "no_solution")
+
+    def failure(self) -> str:
+        """One sentence on why the fit failed ("" if it did not)."""
+        if not self.failed:
+            return ""
+        st = self.statistics
+        if self.profiles is not None and "status" in self.profiles:
+            bad = [(p, s) for p, s in zip(self.profiles["profile_id"], self.profiles["status"])
+                   if s in ("not_converged", "no_solution")]
+            ids = ", ".join(str(p) for p, _ in bad[:8]) + (", ..." if len(bad) > 8 else "")
+            return (f"{len(bad)} of {len(self.profiles)} profile fits failed ({ids}): "
+                    + "; ".join(sorted({'no model solution' if s == 'no_solution' else 'not converged'
+                                        for _, s in bad})) + "; see profiles.csv")
+        if st.status == "no_solution":
+            return (f"the {self.options.get('fidelity') or ''} model has no solution for these data at "
+                    "the best parameters found (every residual at the no-solution value)").replace("  ", " ")
+        return f"the fit did not converge: {st.message} after {st.n_steps} steps"
+
+    # -- serialisation ----------------------------------------------------------------------
     def curve_files(self) -> dict:
         return {name: f"{name}.csv" for name in self.curves}
 
     def to_dict(self) -> dict:
         d = {
             "format": FORMAT, "scene": self.scene, "scene_file": self.scene_file, "title": self.title,
-            "status": self.status, "model": self.model, "parameters": self.parameters,
-            "derived": self.derived, "correlation": self.correlation, "statistics": self.statistics,
+            "status": self.operation, "model": self.model,
+            "parameters": {k: p.to_dict() for k, p in self.parameters.items()},
+            "derived": {k: q.to_dict() for k, q in self.derived.items()},
+            "observables": {k: q.to_dict() for k, q in self.observables.items()},
+            "correlation": self.correlation,
+            "statistics": None if self.statistics is None else self.statistics.to_dict(),
             "options": self.options, "tables": self.tables,
-            "batch": None if self.batch is None else self.batch.to_dict("records"),
-            "curves": self.curve_files(), "notes": self.notes, "versions": self.versions,
-            "created": self.created,
+            "batch": None if self.profiles is None else self.profiles.records(),
+            "fidelities": self.fidelities, "tests": self.tests, "cutoff": self.cutoff,
+            "curves": self.curve_files(), "notes": list(self.notes), **self.extra,
+            "versions": self.versions,
         }
-        d = as_builtin(d)
-        errors = sorted(validator("result").iter_errors(d), key=lambda e: list(map(str, e.path)))
-        if errors:  # a bug, not a user error
-            raise RuntimeError("result does not match result.json schema: " + "; ".join(e.message for e in errors[:5]))
-        return d
+        return jsonable(d)
 
     def to_json(self, indent=2) -> str:
         return json.dumps(self.to_dict(), indent=indent, allow_nan=False) + "\n"
 
+    def validate(self) -> None:
+        """Check :meth:`to_dict` against the result.json schema (raises on a mismatch)."""
+        from ._schemas import validator
+
+        errors = sorted(validator("result").iter_errors(self.to_dict()), key=lambda e: list(map(str, e.path)))
+        if errors:
+            raise AssertionError("result does not match the result.json schema: "
+                                 + "; ".join(f"{list(e.path)}: {e.message}" for e in errors[:5]))
+
+    def write(self, out_dir, *, figures=None) -> Path:
+        """Write result.json, the CSV tables and (with ``figures``, a callable ``(result,
+        folder)`` such as :func:`granjax.plot.write_scene_plots`) the figures into ``out_dir``,
+        following the output contract (:mod:`granjax.scene._output`): atomically, and never over
+        files granjax did not write."""
+
+        def fill(tmp: Path):
+            (tmp / "result.json").write_text(self.to_json(), encoding="utf-8")
+            for name, frame in self.curves.items():
+                frame.to_csv(tmp / f"{name}.csv")
+            if self.profiles is not None:
+                self.profiles.to_csv(tmp / "profiles.csv")
+            if figures is not None:
+                figures(self, tmp)
+
+        return write_output_dir(out_dir, fill)
+
+    # -- the report a physicist reads -------------------------------------------------------
     def report(self) -> str:
-        lines = [f"{self.scene} scene {self.scene_file or ''} ({self.status}): {self.model}".rstrip()]
-        if self.options.get("fidelity"):
-            lines.append(f"  fidelity: {self.options['fidelity']} ({self.options.get('fidelity_reason')})")
-        for k, p in self.parameters.items():
-            err = p.get("stderr")
-            tag = "" if p.get("vary", True) else "  (fixed)"
-            reason = p.get("stderr_reason") or ""
-            es = f"{err:.4g}" if isinstance(err, float) and np.isfinite(err) else "n/a"
-            lines.append(f"  {k:>12} = {p['value']:.6g} +/- {es}{tag}{'  [' + reason + ']' if reason else ''}")
-        for k, p in self.derived.items():
-            err = p.get("stderr")
-            es = f"{err:.4g}" if isinstance(err, float) and np.isfinite(err) else "n/a"
-            val = p["value"]
-            vs = f"{val:.6g}" if isinstance(val, float) else str(val)
-            lines.append(f"  {k:>12} = {vs} +/- {es}  (derived)")
-        st = self.statistics
-        if st.get("chi2") is not None:
-            lines.append(f"  chi2 = {st['chi2']:.4g}, dof = {st['dof']}, redchi = {st['redchi']:.4g}, "
-                         f"AIC = {st['aic']:.4g}, BIC = {st['bic']:.4g}, converged = {st['converged']}")
-        if self.batch is not None:
-            lines.append(f"  {len(self.batch)} profiles:")
-            with pd.option_context("display.width", 140, "display.max_columns", 20):
-                cols = [c for c in self.batch.columns if c in ("profile_id", "theta_deg", "h", "amplitude",
-                                                               "amplitude_err", "xi", "xi_err", "v_slip",
-                                                               "v_slip_err", "redchi")]
-                lines += ["    " + x for x in self.batch[cols].to_string(index=False,
-                                                                       float_format=lambda v: f"{v:.4g}").splitlines()]
-        for n in self.notes:
-            lines.append(f"  note: {n}")
-        return "\n".join(lines)
+        from ._report import report
+
+        return report(self)
 
     def __repr__(self) -> str:  # pragma: no cover - display
         return self.report()
 
-    def write(self, out_dir, *, plots=True) -> Path:
-        """Write result.json, the CSV curves and (if granjax.plot exists) PNGs, atomically."""
+    def _repr_html_(self) -> str:  # pragma: no cover - display
+        import html
 
-        def fill(tmp: Path):
-            (tmp / "result.json").write_text(self.to_json(), encoding="utf-8")
-            for name, df in self.curves.items():
-                df.to_csv(tmp / f"{name}.csv", index=False)
-            if self.batch is not None:
-                self.batch.to_csv(tmp / "profiles.csv", index=False)
-            if plots:
-                write_plots(self, tmp)
-
-        return write_atomically(out_dir, fill)
-
-
-def write_plots(result, folder: Path) -> list:
-    """Plot hook: ``granjax.plot.write_scene_plots(result, folder) -> list of PNG paths``, if present."""
-    try:
-        from .. import plot  # type: ignore[attr-defined]
-    except ImportError:
-        return []
-    fn = getattr(plot, "write_scene_plots", None) or getattr(plot, "scene_plots", None)
-    if fn is None:
-        return []
-    import warnings
-
-    try:
-        return list(fn(result, Path(folder)) or [])
-    except Exception as exc:  # noqa: BLE001 - plots are extras: never lose a fit over a figure
-        warnings.warn(f"granjax: plots not written ({type(exc).__name__}: {exc})", stacklevel=2)
-        return []
-
-
-def write_atomically(out_dir, fill) -> Path:
-    """Create ``out_dir`` with the files ``fill(tmp_dir)`` writes, all or nothing.
-
-    The files are written into a fresh temporary folder beside ``out_dir``; only when ``fill``
-    returns is that folder renamed into place (an existing ``out_dir`` is moved aside first and
-    deleted afterwards). On any error nothing is left behind.
-    """
-    out = Path(out_dir).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    old = None
-    try:
-        fill(tmp)
-        os.chmod(tmp, 0o755)
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            os.rmdir(old)
-            os.replace(out, old)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and old.exists() and not out.exists():
-            os.replace(old, out)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return out
+        return f"<pre>{html.escape(self.report())}</pre>"

@@ -1,8 +1,8 @@
 """The JSON Schemas (draft 2020-12) of granjax's inputs and outputs.
 
-One source of truth: the package data ``granjax/schemas/*.json`` (loaded here with
-``importlib.resources``). ``data_schemas/*.json`` at the repository root are byte-identical
-copies for readers and other programs; a test keeps them in sync.
+One copy: the package data ``granjax/schemas/*.json`` (loaded here with ``importlib.resources``;
+``data_schemas/`` at the repository root is a link to that folder). The scene schema defines the
+table spec once (``$defs/table``).
 
 Schemas: ``couette_velocity``, ``couette_density``, ``incline_flow``, ``h_stop``, ``h_start``,
 ``profile`` (one per table kind: each describes one *row*; extra ``x-granjax`` keys give the
@@ -48,6 +48,4 @@ def validator(name: str):
     import jsonschema
 
     s = schema(name)
-    cls = jsonschema.validators.validator_for(s)
-    cls.check_schema(s)
-    return cls(s)
+    return jsonschema.Draft202012Validator(s)

@@ -1,0 +1,180 @@
+"""Start-up: whole processes where users wait, interleaved with the floor and the scipy scripts.
+
+Each round runs every command once, in turn (so that the shared machine's drifting load hits
+all alike), and the ratios are taken within the round, then the median over rounds is reported:
+
+* floor: ``python -c "import jax; jax.numpy.zeros(1).block_until_ready()"`` (what any JAX
+  command pays);
+* ``granjax --help``, ``granjax validate SCENE``;
+* ``granjax fit SCENE --no-plots`` of a 40-layer symmetric Couette scene with a warm cache and
+  with an empty one (cold: a fresh ``GRANJAX_CACHE_DIR`` every round), against
+  ``benchmarks/scipy_fit_script.py`` (the same fit in numpy/scipy, the same 10 starts);
+* ``granjax fit`` of one table of 200 profiles (30 layers each, symmetric), warm, against
+  ``benchmarks/scipy_loop_script.py`` (a plain scipy loop over the same profiles).
+
+Peak memory is the largest resident set of the process (``getrusage`` of the children); compile
+times are those granjax records for its programs (``GRANJAX_COMPILE_STATS``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import statistics as st
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._common import Section, fmt_time
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+N_LAYERS = 40
+TARGETS = {"help": ("floor", 0.5), "validate": ("floor", 0.6), "fit_warm": ("floor", 1.5),
+           "fit_cold": ("floor", 5.0), "batch_warm": ("scipy_loop", 1.0)}
+
+
+def _profile(n, lam, lam_star, rng, rel=0.03):
+    from granjax import couette
+
+    v = np.exp(np.asarray(couette.profile(np.arange(n), lam=lam, lam_star=lam_star, fidelity="symmetric").log_v))
+    err = rel * v + 1e-5
+    return v + err * rng.standard_normal(n), err
+
+
+def write_inputs(folder: Path) -> dict:
+    """The 40-layer scene and the 200-profile table (fixed seeds)."""
+    rng = np.random.default_rng(5)
+    v, err = _profile(N_LAYERS, 10.0, 1.5, rng)
+    lines = ["n,v,v_err"] + [f"{i},{float(a)!r},{float(e)!r}" for i, (a, e) in enumerate(zip(v, err))]
+    (folder / "velocity.csv").write_text("\n".join(lines) + "\n")
+    (folder / "scene.toml").write_text('scene = "couette"\nfidelity = "symmetric"\n'
+                                       '[data.velocity]\npath = "velocity.csv"\n')
+    rows = ["profile_id,n,v,v_err"]
+    for k in range(200):
+        lam, lam_star = float(rng.uniform(3, 15)), float(rng.uniform(0.4, 1.2))
+        v, err = _profile(30, lam, lam_star, rng)
+        rows += [f"p{k:03d},{i},{float(a)!r},{float(e)!r}" for i, (a, e) in enumerate(zip(v, err))]
+    (folder / "profiles.csv").write_text("\n".join(rows) + "\n")
+    (folder / "batch.toml").write_text('scene = "couette"\nfidelity = "symmetric"\n'
+                                       '[data.velocity]\npath = "profiles.csv"\n')
+    return {"scene": folder / "scene.toml", "batch": folder / "batch.toml", "csv": folder / "velocity.csv",
+            "table": folder / "profiles.csv"}
+
+
+def _run(cmd, env) -> tuple[float, float, int, str]:
+    """(wall seconds, peak RSS of the process in MB, exit code, stderr tail)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t = time.perf_counter()
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return wall, max(after, before) / 1024.0, p.returncode, p.stderr[-400:]
+
+
+def startup(quick: bool, fig_dir) -> Section:
+    sec = Section("5. Start-up: whole processes, interleaved with the floor and the scipy scripts")
+    rounds = 2 if quick else 5
+    exe = Path(sys.executable).parent / "granjax"
+    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "granjax.cli"]
+    times: dict = {}
+    rss: dict = {}
+    ratios: dict = {k: [] for k in TARGETS}
+    fails = []
+    compile_rows = []
+    with tempfile.TemporaryDirectory(prefix="granjax_startup_") as tmp:
+        tmp = Path(tmp)
+        inp = write_inputs(tmp)
+        base = {k: v for k, v in os.environ.items() if k != "GRANJAX_CACHE_DIR"}
+        base["PYTHONPATH"] = str(ROOT) + os.pathsep + base.get("PYTHONPATH", "")
+        warm = dict(base, GRANJAX_CACHE_DIR=str(tmp / "warm-cache"))
+        cmds = {
+            "floor": ([sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"], base),
+            "help": (cli + ["--help"], base),
+            "validate": (cli + ["validate", str(inp["scene"])], base),
+            "fit_warm": (cli + ["fit", str(inp["scene"]), "--out", str(tmp / "o-warm"), "--no-plots", "-q"], warm),
+            "fit_cold": None,  # a fresh cache each round
+            "scipy_script": ([sys.executable, str(HERE / "scipy_fit_script.py"), str(inp["csv"]), "--out",
+                              str(tmp / "o-scipy")], base),
+            "batch_warm": (cli + ["fit", str(inp["batch"]), "--out", str(tmp / "o-batch"), "--no-plots", "-q",
+                                  "--no-progress"], warm),
+            "scipy_loop": ([sys.executable, str(HERE / "scipy_loop_script.py"), str(inp["table"]), "--out",
+                            str(tmp / "o-loop.csv")], base),
+        }
+        # warm the cache once (and record the compile times of a cold process)
+        for name, extra in (("fit", inp["scene"]), ("batch", inp["batch"])):
+            stats = tmp / f"compile-{name}.json"
+            env = dict(warm, GRANJAX_COMPILE_STATS=str(stats))
+            _run(cli + ["fit", str(extra), "--out", str(tmp / f"o-prime-{name}"), "--no-plots", "-q",
+                        "--no-progress"], env)
+            if stats.exists():
+                for prog in json.loads(stats.read_text()).get("programs", []):
+                    compile_rows.append([f"{name} scene", prog["name"], f"{prog['compile_s']:.2f} s",
+                                         f"{prog['bytes'] / 1e6:.2f} MB"])
+        for r in range(rounds):
+            this = {}
+            for name, spec in cmds.items():
+                if name == "fit_cold":
+                    cache = tmp / f"cold-cache-{r}"
+                    spec = (cli + ["fit", str(inp["scene"]), "--out", str(tmp / "o-cold"), "--no-plots", "-q"],
+                            dict(base, GRANJAX_CACHE_DIR=str(cache)))
+                wall, mem, rc, err = _run(*spec)
+                if rc != 0:
+                    fails.append(f"{name}: exit {rc}: {err.strip()[-200:]}")
+                times.setdefault(name, []).append(wall)
+                rss[name] = max(rss.get(name, 0.0), mem)
+                this[name] = wall
+                if name == "fit_cold":
+                    shutil.rmtree(tmp / f"cold-cache-{r}", ignore_errors=True)
+            for k, (ref, _) in TARGETS.items():
+                ratios[k].append(this[k] / this[ref])
+            ratios.setdefault("fit_warm_vs_scipy", []).append(this["fit_warm"] / this["scipy_script"])
+        agree = _agreement(tmp)
+    med = {k: st.median(v) for k, v in times.items()}
+    rmed = {k: st.median(v) for k, v in ratios.items()}
+    sec.text(
+        f"Whole processes on this machine, {rounds} interleaved rounds (each round runs every command "
+        "once, ratios taken within a round; medians shown). The floor is `python -c \"import jax; "
+        "jax.numpy.zeros(1).block_until_ready()\"`. The scene is a 40-layer symmetric Couette profile "
+        "with error bars (fixed seed); the batch one table of 200 profiles of 30 layers. `cold` runs "
+        "with a fresh `GRANJAX_CACHE_DIR` every round; `warm` reuses one. The scipy script fits the "
+        "same model from the same 10 starts (`benchmarks/scipy_fit_script.py`); the scipy loop fits "
+        "each of the 200 profiles once from the same start (`benchmarks/scipy_loop_script.py`).")
+    names = {"floor": "floor (import jax)", "help": "granjax --help", "validate": "granjax validate SCENE",
+             "fit_warm": "granjax fit SCENE --no-plots, warm cache", "fit_cold": "the same, empty cache",
+             "scipy_script": "scipy script (one fit, 10 starts)", "batch_warm": "granjax fit, 200 profiles, warm",
+             "scipy_loop": "scipy loop over the 200 profiles"}
+    rows = []
+    for k, label in names.items():
+        target = TARGETS.get(k)
+        ratio = f"{rmed[k]:.2f}x {target[0]} (target <= {target[1]:g}x: {'met' if rmed[k] <= target[1] else 'MISSED'})" \
+            if target else ""
+        rows.append([label, fmt_time(med[k]), f"{rss[k]:.0f} MB", ratio])
+    sec.table(["process", "wall time (median)", "peak RSS", "ratio (median of rounds)"], rows)
+    sec.text(f"granjax fit, warm, against the scipy script: {rmed['fit_warm_vs_scipy']:.2f}x.")
+    if compile_rows:
+        sec.text("Programs compiled by a cold process (`GRANJAX_COMPILE_STATS`): trace, lowering and XLA "
+                 "compilation of each, and the size of its serialised executable (what a warm process loads).")
+        sec.table(["process", "program", "compile", "executable"], compile_rows)
+    if agree is not None:
+        sec.text(f"granjax's and the scipy script's best-fit values agree to {agree:.1e} (relative).")
+    if fails:
+        sec.text("Problems: " + "; ".join(fails))
+    sec.headline.update({f"{k}_s": v for k, v in med.items()})
+    sec.headline.update({f"ratio_{k}": v for k, v in rmed.items()})
+    return sec
+
+
+def _agreement(tmp: Path):
+    try:
+        g = json.loads((tmp / "o-warm" / "result.json").read_text())["parameters"]
+        s = json.loads((tmp / "o-scipy" / "result.json").read_text())["values"]
+        return max(abs(g[k]["value"] - s[k]) / max(abs(s[k]), 1.0) for k in ("log_v0", "lam", "lam_star"))
+    except (OSError, KeyError, ValueError):
+        return None

@@ -1,0 +1,127 @@
+"""Typed result pieces from the driver's outcomes, shared by every scene kind."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._result import Estimate, Frame, Quantity, Statistics
+
+__all__ = ["estimates", "correlation", "statistics", "batch_statistics", "quantity", "table_info",
+           "STATUS_RANK", "profile_rows"]
+
+STATUS_RANK = {"converged": 0, "simulated": 0, "at_bound": 1, "not_converged": 2, "no_solution": 3}
+
+
+def _f(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def estimates(outcome) -> dict:
+    out = {}
+    for name, spec in outcome.problem.specs.items():
+        err = outcome.stderr.get(name, math.nan) if spec.vary else math.nan
+        reason = outcome.reasons.get(name, "") if spec.vary else ""
+        if spec.vary and not math.isfinite(err) and not reason:
+            reason = "no error bar (singular covariance)"
+        out[name] = Estimate(name=name, value=float(outcome.values[name]), stderr=_f(err),
+                             min=spec.min, max=spec.max, vary=spec.vary, unit=spec.unit, doc=spec.doc,
+                             reason=reason)
+    return out
+
+
+def correlation(outcome) -> dict | None:
+    free = list(outcome.free)
+    if not free:
+        return None
+    cov = np.asarray(outcome.covariance, float)
+    sd = np.sqrt(np.abs(np.diag(cov)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = cov / np.outer(sd, sd)
+    return {a: {b: (float(c[i, j]) if np.isfinite(c[i, j]) else None) for j, b in enumerate(free)}
+            for i, a in enumerate(free)}
+
+
+def statistics(outcome) -> Statistics:
+    return Statistics(chi2=_f(outcome.chi2), dof=int(outcome.dof), n_points=int(outcome.n_points),
+                      n_free=int(outcome.n_free), redchi=_f(outcome.redchi), aic=_f(outcome.aic),
+                      bic=_f(outcome.bic), converged=outcome.converged, status=outcome.status,
+                      message=outcome.message, n_steps=int(outcome.n_steps),
+                      absolute_sigma=outcome.absolute_sigma)
+
+
+def batch_statistics(outcomes) -> Statistics:
+    worst = max(outcomes, key=lambda o: STATUS_RANK[o.status]).status
+    n_ok = sum(o.converged for o in outcomes)
+    chi2 = sum(o.chi2 for o in outcomes)
+    dof = sum(o.dof for o in outcomes)
+    return Statistics(chi2=_f(chi2), dof=int(dof), n_points=int(sum(o.n_points for o in outcomes)),
+                      n_free=int(sum(o.n_free for o in outcomes)), redchi=_f(chi2 / dof) if dof > 0 else None,
+                      aic=_f(sum(o.aic for o in outcomes)), bic=_f(sum(o.bic for o in outcomes)),
+                      converged=n_ok == len(outcomes), status=worst,
+                      message=f"{n_ok} of {len(outcomes)} profile fits converged",
+                      n_steps=int(max(o.n_steps for o in outcomes)),
+                      absolute_sigma=all(o.absolute_sigma for o in outcomes))
+
+
+def quantity(outcome, key, name, *, unit="", doc="", length=None) -> Quantity:
+    """``outcome.quantities[key]`` as a Quantity; ``length = (factor, unit)`` adds its value in
+    a physical length unit."""
+    v, s = outcome.quantities[key]
+    v, s = _f(np.asarray(v)), _f(np.asarray(s))
+    if s == 0.0 and any("at bound" in r for r in outcome.reasons.values()):
+        s = None  # it depends only on parameters held at a bound: no error bar, not a zero one
+    if length is None:
+        return Quantity(name, v, s, unit, doc)
+    factor, lunit = length
+    return Quantity(name, v, s, unit, doc, None if v is None else v * factor,
+                    None if s is None else s * factor, lunit)
+
+
+def table_info(scene, outcome_or_outcomes) -> dict:
+    outs = outcome_or_outcomes if isinstance(outcome_or_outcomes, list) else [outcome_or_outcomes]
+    out = {}
+    for name, t in scene.tables.items():
+        info = {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
+                "notes": list(t.notes)}
+        block = next((b for b in outs[0].problem.blocks if b.table == name), None)
+        if block is not None:
+            rule = dict(block.rule)
+            scales = [o.scales.get(name) for o in outs if o.scales.get(name) is not None]
+            if scales:
+                rule["scale"] = scales[0] if len(scales) == 1 else None
+                if len(scales) > 1:
+                    rule["scale_range"] = [min(scales), max(scales)]
+                rule["rule"] = rule["rule"] + ("; scaled by the maximum-likelihood factor "
+                                               f"{scales[0]:.4g}" if len(scales) == 1 else
+                                               "; scaled per profile by the maximum-likelihood factor")
+            info["errors"] = rule
+        out[name] = info
+    return out
+
+
+def profile_rows(ids, outcomes, extra=None) -> Frame:
+    """One row per profile: status, values and errors of every parameter, derived quantity and
+    observable, and the statistics."""
+    cols: dict = {"profile_id": np.asarray([str(i) for i in ids], dtype=object)}
+    if extra:
+        cols.update(extra)
+    cols["status"] = np.asarray([o.status for o in outcomes], dtype=object)
+    cols["n_points"] = np.asarray([o.n_points for o in outcomes])
+    names = list(outcomes[0].problem.specs)
+    for k in names:
+        cols[k] = np.asarray([o.values[k] for o in outcomes], float)
+        cols[k + "_err"] = np.asarray([o.stderr.get(k, math.nan) for o in outcomes], float)
+    for key in outcomes[0].quantities:
+        if key.startswith(("derived/", "obs/")):
+            name = key.split("/", 1)[1]
+            if name in cols:
+                continue
+            cols[name] = np.asarray([float(np.asarray(o.quantities[key][0])) for o in outcomes], float)
+            cols[name + "_err"] = np.asarray([float(np.asarray(o.quantities[key][1])) for o in outcomes], float)
+    for stat in ("chi2", "dof", "redchi", "aic", "bic"):
+        cols[stat] = np.asarray([getattr(o, stat) for o in outcomes], float)
+    cols["converged"] = np.asarray([o.converged for o in outcomes], bool)
+    return Frame(cols)

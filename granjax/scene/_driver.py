@@ -1,0 +1,598 @@
+"""The one fit driver for every scene kind: padding, error scales, multistart, batches.
+
+A :class:`Problem` is one data set of a scene kind: its static model configuration (hashable),
+its data blocks, its parameters, its multistart grid, the grids of its curves and, for incline
+flow tables, the cutoff constraints. The driver
+
+1. pads every block to a bucket size (masked rows), so that one compiled program serves every
+   table of the kind with that bucket;
+2. fits every start with ``granjax.fit.least_squares`` (one compiled program for a single data
+   set, called once per start: on a CPU that is as fast as a vmapped multistart and compiles in
+   half the time), or a whole batch of (data set, start) members with ``jax.vmap`` of
+   ``least_squares`` in chunks of a fixed size (one compiled program per chunk size);
+3. estimates the common scale of every block whose errors came from the error rule (maximum
+   likelihood with one variance per such table: the fit is repeated with the scales updated
+   until they settle; a single table needs no repeat, the scale only rescales the covariance);
+4. evaluates, in one more compiled program, the model at the data, its curves with their
+   1-sigma bands, the derived quantities and the observables, each with its delta-method error;
+5. returns an :class:`Outcome`: values, errors, covariance, the statistics and an honest status
+   (``converged``, ``at_bound``, ``not_converged``, ``no_solution``).
+
+Every compiled program goes through :class:`granjax._cache.Program`, so a later process loads
+it from disk instead of tracing and compiling again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .._cache import Program
+from ._spec import bucket
+
+__all__ = ["Problem", "Outcome", "fit_one", "fit_many", "evaluate", "STATUSES", "FitOptions"]
+
+STATUSES = ("converged", "at_bound", "not_converged", "no_solution")
+NONFINITE = 1.0e6  # residual of a point where the model is not finite (e.g. h_stop = 0)
+NO_SOLUTION = math.nan  # residuals where the model has no solution: such a point is never accepted
+SMALL_CHUNK, CHUNK = 32, 512
+_AT_BOUND, _NOT_CONVERGED = 1, 8
+_MAX_SCALE_ROUNDS = 12
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    loss: str = "linear"
+    max_steps: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    label: str
+    model: object
+    blocks: tuple
+    specs: dict
+    starts: tuple
+    grid: dict
+    constraints: dict | None = None
+    pid: str | None = None
+
+    @property
+    def names(self) -> tuple:
+        return tuple(self.specs)
+
+    @property
+    def free(self) -> tuple:
+        return tuple(k for k, s in self.specs.items() if s.vary)
+
+
+@dataclasses.dataclass
+class Outcome:
+    problem: Problem
+    values: dict
+    stderr: dict
+    reasons: dict
+    free: tuple
+    covariance: np.ndarray
+    engine_converged: bool
+    status: str
+    message: str
+    n_steps: int
+    sigma: dict
+    scales: dict
+    chi2_blocks: dict
+    chi2: float
+    n_points: int
+    n_free: int
+    m2loglike: float
+    quantities: dict
+    exists: bool
+
+    @property
+    def dof(self) -> int:
+        return self.n_points - self.n_free
+
+    @property
+    def redchi(self) -> float:
+        return self.chi2 / self.dof if self.dof > 0 else math.nan
+
+    @property
+    def aic(self) -> float:
+        return self.m2loglike + 2 * self.n_free
+
+    @property
+    def bic(self) -> float:
+        return self.m2loglike + math.log(max(self.n_points, 1)) * self.n_free
+
+    @property
+    def converged(self) -> bool:
+        return self.status in ("converged", "at_bound")
+
+    @property
+    def absolute_sigma(self) -> bool:
+        return not any(b.estimated for b in self.problem.blocks)
+
+    def pred(self, table) -> np.ndarray:
+        return self.quantities[f"pred/{table}"][0]
+
+    def residuals(self, table) -> np.ndarray:
+        b = next(b for b in self.problem.blocks if b.table == table)
+        return (b.y - self.pred(table)) / self.sigma[table]
+
+
+# --------------------------------------------------------------------------------------------
+# padded data and the residual function
+
+
+def _pad(a: np.ndarray, size: int) -> np.ndarray:
+    a = np.asarray(a)
+    if len(a) == size:
+        return a
+    fill = a[-1:] if len(a) else np.zeros(1, a.dtype)
+    return np.concatenate([a, np.repeat(fill, size - len(a), axis=0)])
+
+
+def _sizes(problems) -> dict:
+    sizes = {}
+    for p in problems:
+        for b in p.blocks:
+            sizes[b.table] = max(sizes.get(b.table, 0), b.n)
+        if p.constraints is not None:
+            sizes["_c"] = max(sizes.get("_c", 0), len(p.constraints["h"]))
+    return {k: bucket(v) for k, v in sizes.items()}
+
+
+def _data(problem: Problem, sizes: dict, sigma: dict | None = None) -> dict:
+    """The padded data pytree of one problem (``sigma`` overrides the blocks' errors)."""
+    out = {}
+    for b in problem.blocks:
+        n = sizes[b.table]
+        s = b.sigma if sigma is None else sigma[b.table]
+        out[b.table] = {"x": {k: _pad(v, n) for k, v in b.x.items()}, "y": _pad(b.y, n).astype(float),
+                        "sigma": _pad(s, n).astype(float), "mask": np.arange(n) < b.n}
+    if problem.constraints is not None:
+        c = problem.constraints
+        n = sizes["_c"]
+        out["_c"] = {"theta": _pad(c["theta"], n).astype(float), "h": _pad(c["h"], n).astype(float),
+                     "flowing": _pad(c["flowing"], n), "mask": np.arange(n) < len(c["h"])}
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Residuals:
+    """``(y - model)/sigma`` of every block (padded rows zero), then the constraint rows; a
+    point where the model is not finite gets the large :data:`NONFINITE` (the others still pull
+    the fit back), every point of a model without a solution :data:`NO_SOLUTION` (NaN: the
+    solver never accepts a step there, and a start there ends as not converged)."""
+
+    model: object
+    tables: tuple
+
+    def __call__(self, values, data):
+        import jax.numpy as jnp
+
+        x = {t: data[t]["x"] for t in self.tables}
+        preds, exists, penalty = self.model.predict(values, x, data.get("_c"))
+        parts = [jnp.where(data[t]["mask"], (data[t]["y"] - preds[t]) / data[t]["sigma"], 0.0)
+                 for t in self.tables]
+        if penalty is not None:
+            parts.append(penalty)
+        r = jnp.concatenate(parts)
+        r = jnp.where(jnp.isfinite(r), r, NONFINITE)
+        return jnp.where(exists, r, NO_SOLUTION)
+
+
+def _params_meta(problem: Problem) -> tuple:
+    return tuple((k, s.min, s.max, s.vary) for k, s in problem.specs.items())
+
+
+def _fit_fn(problem: Problem, meta, opts: FitOptions):
+    """The fit of one start and, at its optimum, everything the result reports (the post
+    quantities with their delta-method errors): one compiled program per scene configuration."""
+    tables = tuple(b.table for b in problem.blocks)
+    residuals = Residuals(problem.model, tables)
+    post = _post_fn(problem.model, problem.names, problem.free, tables)
+    names = problem.names
+
+    def fit(x0, data, grid):
+        import jax.numpy as jnp
+
+        from ..fit import Param, least_squares
+
+        params = {k: Param(x0[i], min=lo, max=hi, vary=v) for i, (k, lo, hi, v) in enumerate(meta)}
+        r = least_squares(residuals, params, args=(data,), loss=opts.loss, max_steps=opts.max_steps,
+                          absolute_sigma=True)
+        q, exists = post(jnp.stack([r.values[k] for k in names]), r.covariance, data, grid)
+        # plain containers out (a serialised executable keeps its output tree)
+        return {"values": r.values, "stderr": r.stderr, "covariance": r.covariance, "chi2": r.chi2,
+                "converged": r.converged, "n_steps": r.n_steps, "status": r.status,
+                "reason_codes": r.reason_codes, "q": q, "exists": exists}
+
+    return fit, (residuals, meta, opts)
+
+
+def _fit_program(problem: Problem, opts: FitOptions, batched: bool) -> Program:
+    fn, key = _fit_fn(problem, _params_meta(problem), opts)
+    if batched:
+        import jax
+
+        fn = jax.vmap(fn, in_axes=(0, 0, None))
+    return Program("fit-batch" if batched else "fit", fn, key)
+
+
+def _post_fn(model, names, free, tables):
+    """Values and delta-method errors of everything ``model.quantities`` reports.
+
+    Every quantity is flattened into one vector first, so that the program holds one Jacobian
+    (``jax.jacfwd``, one tangent per free parameter through one solve of the model) and one
+    quadratic form, not one per quantity. Parameters held at a bound enter as constants (the
+    errors are conditional on them; the result notes it); a singular covariance gives none."""
+
+    def post(x_all, cov, data, grid):
+        import jax
+        import jax.numpy as jnp
+
+        idx = jnp.asarray([names.index(k) for k in free], dtype=jnp.int32)
+        x = {t: data[t]["x"] for t in tables}
+        extra = (data["_c"],) if "_c" in data else ()
+
+        def q(xf):
+            xa = x_all.at[idx].set(xf) if len(free) else x_all
+            return model.quantities(dict(zip(names, xa)), x, grid, *extra)
+
+        shapes_tree = jax.eval_shape(q, x_all[idx])
+        keys = sorted(k for k in shapes_tree if k != "exists")
+        shapes = [shapes_tree[k].shape for k in keys]
+        sizes = [int(np.prod(s)) for s in shapes]
+
+        def flat(xf):  # every quantity and the existence flag (last) in one vector
+            o = q(xf)
+            parts = [jnp.ravel(o[k]).astype(x_all.dtype) for k in keys]
+            return jnp.concatenate(parts + [jnp.reshape(o["exists"], (1,)).astype(x_all.dtype)])
+
+        xf = x_all[idx]
+        if len(free):  # values and Jacobian from one forward pass (the engine's construction)
+            basis = jnp.eye(len(free), dtype=x_all.dtype)
+            values, jac = jax.vmap(lambda t: jax.jvp(flat, (xf,), (t,)), out_axes=(None, -1))(basis)
+            singular = jnp.all(jnp.isnan(cov))
+            c0 = jnp.where(jnp.isnan(cov), 0.0, cov)
+            var = jnp.einsum("ij,jk,ik->i", jac, c0, jac)
+            sd = jnp.where(singular | (var < 0), jnp.nan, jnp.sqrt(jnp.abs(var)))
+        else:
+            values = flat(xf)
+            sd = jnp.full_like(values, jnp.nan)
+        exists = values[-1] > 0.5
+        res, start = {}, 0
+        for k, shape, size in zip(keys, shapes, sizes):
+            res[k] = (jnp.reshape(values[start:start + size], shape), jnp.reshape(sd[start:start + size], shape))
+            start += size
+        return res, exists
+
+    return post
+
+
+def _post_program(problem: Problem, batched: bool) -> Program:
+    tables = tuple(b.table for b in problem.blocks)
+    fn = _post_fn(problem.model, problem.names, problem.free, tables)
+    if batched:
+        import jax
+
+        fn = jax.vmap(fn)
+    return Program("post-batch" if batched else "post", fn, (problem.model, problem.names, problem.free, tables))
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _x0(specs: dict) -> np.ndarray:
+    return np.array([s.value for s in specs.values()], dtype=float)
+
+
+def _quantities(q) -> dict:
+    return {k: (np.asarray(v), np.asarray(s)) for k, (v, s) in q.items()}
+
+
+def _host(res, problem) -> dict:
+    """One member of a fit program's output as plain numpy."""
+    names = problem.names
+    return {"values": {k: float(np.asarray(res["values"][k])) for k in names},
+            "stderr": {k: float(np.asarray(res["stderr"][k])) for k in names},
+            "cov": np.asarray(res["covariance"], float), "chi2": float(np.asarray(res["chi2"])),
+            "converged": bool(np.asarray(res["converged"])), "steps": int(np.asarray(res["n_steps"])),
+            "codes": {n: int(c) for n, c in zip(names, np.asarray(res["reason_codes"]))},
+            "status": int(np.asarray(res["status"])), "free": problem.free,
+            "q": _quantities(res["q"]), "exists": bool(np.asarray(res["exists"]))}
+
+
+def _member(res, i) -> dict:
+    """Member ``i`` of a batched output that is already on the host (numpy)."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: a[i], res)
+
+
+def _better(a: dict, b: dict | None) -> bool:
+    """Converged first, then the lower cost (finite only)."""
+    if b is None:
+        return np.isfinite(a["chi2"])
+    if not np.isfinite(a["chi2"]):
+        return False
+    if a["converged"] != b["converged"]:
+        return a["converged"]
+    return a["chi2"] < b["chi2"] * (1 - 1e-12)
+
+
+def _preds(problem, best) -> dict:
+    return {b.table: np.asarray(best["q"][f"pred/{b.table}"][0])[:b.n] for b in problem.blocks}
+
+
+def _chi2_blocks(problem, sigma, preds) -> dict:
+    return {b.table: float(np.sum(((b.y - preds[b.table]) / sigma[b.table]) ** 2)) for b in problem.blocks}
+
+
+def _raw_sigma(problem) -> dict:
+    return {b.table: b.sigma for b in problem.blocks}
+
+
+def _scales_update(problem: Problem, chi2b: dict, n_free: int) -> dict:
+    """ML scale of every block with estimated errors: s^2 = chi2_t N / (n_t (N - k))."""
+    n_all = sum(b.n for b in problem.blocks)
+    dof = max(n_all - n_free, 1)
+    return {b.table: math.sqrt(max(chi2b[b.table], 1e-300) * n_all / (b.n * dof))
+            for b in problem.blocks if b.estimated}
+
+
+def _m2loglike(problem: Problem, chi2_raw: dict, chi2_used: dict) -> float:
+    """-2 ln L (constants dropped): chi2 of blocks with known errors, n_t ln(chi2_t/n_t) of
+    blocks whose error scale is estimated (profiled out)."""
+    total = 0.0
+    for b in problem.blocks:
+        if b.estimated:
+            total += b.n * math.log(max(chi2_raw[b.table], 1e-300) / b.n)
+        else:
+            total += chi2_used[b.table]
+    return total
+
+
+_MESSAGES = {0: "converged", 1: "maximum number of steps reached before the tolerances were met",
+             2: "non-finite residuals or parameters", 3: "the solver failed (singular or divergent steps)"}
+_REASONS = {1: "at bound", 2: "singular J^T J", 4: "ill-conditioned J^T J", 8: "not converged",
+            16: "no degrees of freedom", 32: "fixed"}
+
+
+def _reason(code: int) -> str:
+    return "; ".join(t for bit, t in _REASONS.items() if code & bit)
+
+
+def _finish(problem: Problem, best: dict, sigma: dict, scales: dict) -> Outcome:
+    q = dict(best["q"])
+    preds = _preds(problem, best)
+    for b in problem.blocks:
+        q[f"pred/{b.table}"] = (preds[b.table], np.asarray(q[f"pred/{b.table}"][1])[:b.n])
+    chi2_used = _chi2_blocks(problem, sigma, preds)
+    chi2_raw = _chi2_blocks(problem, _raw_sigma(problem), preds)
+    exists = best["exists"]
+    at_bound = any(c & _AT_BOUND for c in best["codes"].values())
+    if not exists:
+        status, message = "no_solution", "the model has no solution for these data at the best parameters found"
+    elif not best["converged"]:
+        status, message = "not_converged", _MESSAGES.get(best["status"], "not converged")
+    elif at_bound:
+        status, message = "at_bound", "converged with a parameter at a bound"
+    else:
+        status, message = "converged", "converged"
+    reasons = {k: _reason(c) for k, c in best["codes"].items()}
+    return Outcome(problem=problem, values=best["values"], stderr=best["stderr"], reasons=reasons,
+                   free=best["free"], covariance=best["cov"], engine_converged=best["converged"],
+                   status=status, message=message, n_steps=best["steps"], sigma=sigma, scales=scales,
+                   chi2_blocks=chi2_used, chi2=float(sum(chi2_used.values())),
+                   n_points=sum(b.n for b in problem.blocks), n_free=len(best["free"]),
+                   m2loglike=_m2loglike(problem, chi2_raw, chi2_used), quantities=q, exists=exists)
+
+
+def _scaled(best: dict, factor: float) -> dict:
+    """A fit with raw error bars, with every error scaled by the estimated factor."""
+    out = dict(best)
+    out["cov"] = best["cov"] * factor ** 2
+    out["stderr"] = {k: v * factor for k, v in best["stderr"].items()}
+    out["q"] = {k: (v, s * factor) for k, (v, s) in best["q"].items()}
+    return out
+
+
+def _estimate_scales(problem, best, refit):
+    """The error scales of the blocks whose errors came from the rule, and the fit that goes
+    with them: one block only rescales the errors; several need refits until the scales settle
+    (``refit(sigma, best) -> best``). Returns ``(best, sigma, scales)``."""
+    sigma = _raw_sigma(problem)
+    est = [b for b in problem.blocks if b.estimated]
+    if not est:
+        return best, sigma, {}
+    n_free = len(best["free"])
+    if len(problem.blocks) == 1:
+        b = problem.blocks[0]
+        s = _scales_update(problem, _chi2_blocks(problem, sigma, _preds(problem, best)), n_free)[b.table]
+        return _scaled(best, s), {b.table: b.sigma * s}, {b.table: s}
+    scales = {b.table: 1.0 for b in est}
+    for _ in range(_MAX_SCALE_ROUNDS):
+        new = _scales_update(problem, _chi2_blocks(problem, _raw_sigma(problem), _preds(problem, best)), n_free)
+        done = all(abs(new[k] / scales[k] - 1) < 1e-6 for k in new)
+        scales = new
+        sigma = {b.table: b.sigma * scales.get(b.table, 1.0) for b in problem.blocks}
+        if done:
+            break
+        best = refit(sigma, best)
+    return best, sigma, scales
+
+
+def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -> Outcome:
+    """Fit one problem from every start (one compiled program), keep the best, estimate the
+    error scales; the result's quantities come with the fit."""
+    sizes = _sizes([problem])
+    prog = _fit_program(problem, opts, batched=False)
+    data = _data(problem, sizes)
+    best = r = None
+    for st in (problem.starts if starts is None else starts):
+        r = _host(prog(_x0(st), data, problem.grid), problem)
+        if _better(r, best):
+            best = r
+    best = r if best is None else best  # every start gave non-finite residuals
+
+    def refit(sigma, best):
+        x0 = np.array([best["values"][k] for k in problem.names])
+        r = _host(prog(x0, _data(problem, sizes, sigma), problem.grid), problem)
+        return r if np.isfinite(r["chi2"]) else best
+
+    best, sigma, scales = _estimate_scales(problem, best, refit)
+    return _finish(problem, best, sigma, scales)
+
+
+def evaluate(problem: Problem, values: dict) -> Outcome:
+    """The model at given parameter values (no fit): ``granjax simulate``."""
+    sizes = _sizes([problem])
+    k = len(problem.free)
+    post = _post_program(problem, batched=False)
+    x_all = np.array([values[n] for n in problem.names])
+    q, exists = post(x_all, np.full((k, k), np.nan), _data(problem, sizes), problem.grid)
+    best = {"values": dict(values), "stderr": {n: math.nan for n in problem.names},
+            "cov": np.full((k, k), np.nan), "chi2": math.nan, "converged": False, "steps": 0,
+            "codes": {n: 0 for n in problem.names}, "status": 0, "free": problem.free,
+            "q": _quantities(q), "exists": bool(np.asarray(exists))}
+    out = _finish(problem, best, _raw_sigma(problem), {})
+    out.status, out.message = ("no_solution", "the model has no solution at these parameter values") \
+        if not out.exists else ("simulated", "model evaluated at the scene's parameter values")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# batches: many problems of one model, every (problem, start) a member of a vmapped call
+
+
+def _stack(trees):
+    import jax
+
+    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *trees)
+
+
+_SHARDED: dict = {}
+
+
+def _sharded(prog: Program, mesh):
+    """``prog``'s batched fit over the devices of ``mesh``: the members' axis sharded over them
+    (``NamedSharding``, as :func:`granjax.fit.fit_batch` does), each device running the vmapped
+    fit on its own shard (``jax.shard_map``: nothing communicates), one jit per configuration.
+    Kept in memory and in JAX's persistent compilation cache, not as a serialised executable
+    (those are laid out for one device)."""
+    import jax
+    from jax.sharding import PartitionSpec as P
+
+    from ..fit._batch import BATCH_AXIS
+
+    key = (prog.name, repr(prog.key), mesh)
+    if key not in _SHARDED:
+        spread = P(BATCH_AXIS)
+        _SHARDED[key] = jax.jit(jax.shard_map(prog.fn, mesh=mesh, in_specs=(spread, spread, P()),
+                                              out_specs=spread, check_vma=False))
+    return _SHARDED[key]
+
+
+def _mesh(chunks: int):
+    """A one-axis mesh over as many devices of the default backend as there are ``chunks`` (at
+    most all of them), or None for one."""
+    import jax
+
+    devices = jax.devices()[:chunks]
+    if len(devices) == 1:
+        return None
+    from jax.sharding import Mesh
+
+    from ..fit._batch import BATCH_AXIS
+
+    return Mesh(np.array(devices), (BATCH_AXIS,))
+
+
+def _run_members(prog, members, grid, problem, progress=None):
+    """``members``: list of (x0, data); run in chunks of a fixed size (padded with the last).
+
+    With several devices, up to ``n_devices`` chunks run at once, one per device (the members'
+    axis sharded over them): each device fits the same chunks, of the same size, as one device
+    would, so the results are bit for bit the one-device results."""
+    import jax
+
+    size = _chunk(len(members))
+    mesh = _mesh(-(-len(members) // size))
+    step = size * (1 if mesh is None else mesh.devices.size)
+    run = prog if mesh is None else _sharded(prog, mesh)
+    results = []
+    for c in range(0, len(members), step):
+        chunk = members[c:c + step]
+        chunk = chunk + [chunk[-1]] * (step - len(chunk))
+        x0, data = np.stack([m[0] for m in chunk]), _stack([m[1] for m in chunk])
+        if mesh is not None:
+            from jax.sharding import NamedSharding, PartitionSpec
+
+            from ..fit._batch import BATCH_AXIS
+
+            x0, data = jax.device_put((x0, data), NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))
+        res = jax.device_get(run(x0, data, grid))
+        n = min(step, len(members) - c)
+        results.extend(_host(_member(res, i), problem) for i in range(n))
+        if progress is not None:
+            progress(n)
+    return results
+
+
+def _chunk(n: int) -> int:
+    # two shapes only: each batched fit program takes 10 to 25 s to compile on a small CPU
+    return SMALL_CHUNK if n <= SMALL_CHUNK else CHUNK
+
+
+def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None, progress=None) -> list:
+    """Fit many problems of one static model (the same grid); ``starts_of(i)`` gives problem
+    i's starts (default: each problem's own grid). Returns one :class:`Outcome` per problem."""
+    if not problems:
+        return []
+    sizes = _sizes(problems)
+    prog = _fit_program(problems[0], opts, batched=True)
+    grid = problems[0].grid
+    members, owner = [], []
+    for i, p in enumerate(problems):
+        data = _data(p, sizes)
+        for st in (starts_of(i) if starts_of is not None else p.starts):
+            members.append((_x0(st), data))
+            owner.append(i)
+    results = _run_members(prog, members, grid, problems[0], progress)
+    best = [None] * len(problems)
+    for i, r in zip(owner, results):
+        if _better(r, best[i]):
+            best[i] = r
+    for i, r in zip(owner, results):
+        best[i] = r if best[i] is None else best[i]
+    sigma = [_raw_sigma(p) for p in problems]
+    scales = [{} for _ in problems]
+    multi = []
+    for i, p in enumerate(problems):
+        if any(b.estimated for b in p.blocks):
+            if len(p.blocks) == 1:
+                best[i], sigma[i], scales[i] = _estimate_scales(p, best[i], None)
+            else:
+                multi.append(i)
+                scales[i] = {b.table: 1.0 for b in p.blocks if b.estimated}
+    for _ in range(_MAX_SCALE_ROUNDS if multi else 0):
+        moving = []
+        for i in multi:
+            p = problems[i]
+            new = _scales_update(p, _chi2_blocks(p, _raw_sigma(p), _preds(p, best[i])), len(best[i]["free"]))
+            if not all(abs(new[k] / scales[i][k] - 1) < 1e-6 for k in new):
+                moving.append(i)
+            scales[i] = new
+            sigma[i] = {b.table: b.sigma * new.get(b.table, 1.0) for b in p.blocks}
+        if not moving:
+            break
+        refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), _data(problems[i], sizes, sigma[i]))
+                 for i in moving]
+        for i, r in zip(moving, _run_members(prog, refit, grid, problems[0])):
+            if np.isfinite(r["chi2"]):
+                best[i] = r
+    return [_finish(p, b, s, sc) for p, b, s, sc in zip(problems, best, sigma, scales)]

@@ -1,0 +1,65 @@
+"""``granjax fit SCENE --posterior``: posterior draws of the scene's own model.
+
+The sampler is :func:`granjax.fit.sample` (NUTS with window adaptation, blackjax) on the same
+residual function the fit minimised (the driver's :class:`~granjax.scene._driver.Residuals`,
+with the error bars the fit used, estimated scales included, and, for incline flow tables, the
+cutoff rows), started at the fit's optimum, flat priors inside the parameters' bounds.
+
+The draws go to ``posterior.csv`` in the long form of every figure's data (``panel`` = the
+parameter, ``series`` = the chain, ``x`` = the draw, ``y`` = the value), which is also exactly
+what the corner plot ``posterior.png`` draws; the summary (mean, sd, 3 % and 97 % quantiles,
+r_hat, bulk and tail ESS, divergences) goes into ``result.json`` under ``posterior``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._errors import DataError
+
+__all__ = ["attach_posterior"]
+
+
+def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4, seed=0):
+    """Sample the posterior of a single-profile fit result; adds ``result.extra["posterior"]``
+    (the summary) and ``result.curves["posterior"]`` (the draws, long form)."""
+    from ..fit import Param, sample
+    from . import _driver as D
+    from ._result import Frame
+
+    o = result.outcome
+    if o is None:
+        raise DataError("--posterior samples one fit: it needs a scene of one profile (this one holds "
+                        f"{0 if result.profiles is None else len(result.profiles)} profiles)")
+    p = o.problem
+    residuals = D.Residuals(p.model, tuple(b.table for b in p.blocks))
+    data = D._data(p, D._sizes([p]), o.sigma)
+    params = {k: Param(o.values[k], min=s.min, max=s.max, vary=s.vary) for k, s in p.specs.items()}
+    post = sample(residuals, params, args=(data,), num_warmup=num_warmup, num_samples=num_samples,
+                  num_chains=num_chains, key=seed)
+    table = post.summary()
+    summary = {name: {k: float(v) for k, v in row.items()} for name, row in table.iterrows()}
+    result.extra["posterior"] = {
+        "sampler": "NUTS with window adaptation (blackjax), the fit's own Gaussian likelihood, flat priors "
+                   "inside the bounds", "num_chains": num_chains, "num_warmup": num_warmup,
+        "num_samples": num_samples, "seed": seed, "divergences": [int(d) for d in post.divergences],
+        "summary": summary, "file": "posterior.csv"}
+    panel, series, x, y = [], [], [], []
+    for name, d in post.draws.items():
+        d = np.asarray(d, float)
+        for c in range(d.shape[0]):
+            panel += [name] * d.shape[1]
+            series += [f"chain {c}"] * d.shape[1]
+            x.append(np.arange(d.shape[1], dtype=float))
+            y.append(d[c])
+    result.curves["posterior"] = Frame({"panel": np.asarray(panel, dtype=object),
+                                        "series": np.asarray(series, dtype=object),
+                                        "x": np.concatenate(x), "y": np.concatenate(y),
+                                        "y_err": np.full(len(panel), np.nan)})
+    bad = [k for k, s in summary.items() if not s["r_hat"] < 1.01]
+    if bad:
+        result.notes.append(f"posterior: r_hat >= 1.01 for {', '.join(bad)}: the chains have not mixed; "
+                            "draw more (num_warmup, num_samples)")
+    if sum(post.divergences):
+        result.notes.append(f"posterior: {int(sum(post.divergences))} divergent transition(s)")
+    return post

@@ -1,0 +1,92 @@
+"""The plain-text report of a scene result (what ``granjax fit`` prints), lmfit style."""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["report"]
+
+
+def _pm(value, err, unit="") -> str:
+    if value is None:
+        return "n/a"
+    u = f" {unit}" if unit else ""
+    if err is None or not math.isfinite(err):
+        return f"{value:.6g}{u}"
+    return f"{value:.6g} +/- {err:.2g}{u}"
+
+
+def report(r) -> str:
+    lines = [f"{r.scene} scene {r.scene_file or ''}: {r.model}".replace("  ", " ")]
+    if r.title:
+        lines.append(f"  {r.title}")
+    st = r.statistics
+    if st is not None:
+        verdict = {"converged": "converged", "at_bound": "converged, with a parameter at a bound",
+                   "not_converged": "DID NOT CONVERGE", "no_solution": "NO MODEL SOLUTION"}[st.status]
+        lines.append(f"  status: {verdict} ({st.message}; {st.n_steps} steps)")
+        if st.chi2 is not None:
+            red = f"{st.redchi:.4g}" if st.redchi is not None else "n/a"
+            lines.append(f"  chi2 = {st.chi2:.6g}, dof = {st.dof}, chi2/dof = {red}, AIC = {st.aic:.6g}, "
+                         f"BIC = {st.bic:.6g}" + ("" if st.absolute_sigma else "  (error scale estimated)"))
+    opts = r.options
+    if opts.get("fidelity"):
+        lines.append(f"  fidelity: {opts['fidelity']} ({opts.get('fidelity_reason')})")
+    if r.parameters:
+        lines.append("  [[parameters]]")
+        w = max(len(k) for k in r.parameters)
+        for k, p in r.parameters.items():
+            tag = "" if p.vary else "  (fixed)"
+            why = f"  [{p.reason}]" if p.reason and p.vary else ""
+            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{tag}{why}")
+    for title, group in (("derived", r.derived), ("observables", r.observables)):
+        if group:
+            lines.append(f"  [[{title}]]")
+            w = max(len(k) for k in group)
+            for k, q in group.items():
+                extra = ""
+                if q.length_unit is not None and q.value_length is not None:
+                    extra = f"  = {_pm(q.value_length, q.stderr_length, q.length_unit)}"
+                lines.append(f"    {k:>{w}} = {_pm(q.value, q.stderr, q.unit)}{extra}")
+    if r.fidelities and r.profiles is None:
+        lines.append("  [[fidelities]] (each at its own optimum)")
+        for f in r.fidelities:
+            lines.append(f"    {f['fidelity']:>10}: chi2 = {f['chi2']:.6g}, AIC = {f['aic']:.6g} ({f['status']})")
+    for name, test in (r.tests or {}).items():
+        if isinstance(test, dict) and "verdict" in test:
+            lines.append(f"  [[test {name}]] {test['verdict']}")
+    if r.cutoff:
+        c = r.cutoff
+        lines.append(f"  [[cutoff]] {c['constraints']} run(s) constrain h_stop/h_start: "
+                     f"{len(c['active'])} active, {len(c['unreconciled'])} unreconciled")
+        if "scale_bracket" in c:
+            b = c["scale_bracket"]
+            lines.append(f"    the runs allow {b['parameter']} in [{b['min']:.4g}, {b['max']:.4g}) at the fitted "
+                         f"beta/{b['parameter']}")
+    if r.profiles is not None:
+        fr = r.profiles
+        lines.append(f"  [[profiles]] {len(fr)} profiles (profiles.csv)")
+        cols = [c for c in fr.names if c in ("profile_id", "fidelity", "status", "theta_deg", "h", "lam",
+                                              "lam_star", "xi", "v_slip", "depth_half", "chi2")]
+        shown = min(len(fr), 12)
+        widths = {c: max(len(c), *(len(_cell(fr[c][i])) for i in range(shown))) for c in cols}
+        lines.append("    " + "  ".join(c.rjust(widths[c]) for c in cols))
+        for i in range(shown):
+            lines.append("    " + "  ".join(_cell(fr[c][i]).rjust(widths[c]) for c in cols))
+        if len(fr) > shown:
+            lines.append(f"    ... and {len(fr) - shown} more")
+    for n in r.notes:
+        lines.append(f"  note: {n}")
+    return "\n".join(lines)
+
+
+def _cell(x) -> str:
+    if isinstance(x, float):
+        return "n/a" if not math.isfinite(x) else f"{x:.4g}"
+    try:
+        f = float(x)
+        if not isinstance(x, (str, bool)) and math.isfinite(f):
+            return f"{f:.4g}"
+    except (TypeError, ValueError):
+        pass
+    return str(x)

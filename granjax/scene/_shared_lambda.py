@@ -1,0 +1,249 @@
+r"""The paper's own prediction, tested: do the velocity and the density profile share lambda?
+
+The free-volume profile :math:`\phi_n = e^{-n/\lambda}` (phisol) sets both the density profile
+((delta), (delphi)) and the velocity profile ((velsol), through :math:`c_n = s e^{-n/\lambda}`),
+so one ``lam`` should describe both (docs/physics.md §1). The test fits the joint scene twice at
+the chosen fidelity, with one ``lam`` (``lam_link = "shared"``, the paper) and with ``lam_v`` and
+``lam_rho`` (``"separate"``), and forms the likelihood-ratio statistic
+
+.. math:: T = 2(\ln L_\mathrm{sep} - \ln L_\mathrm{shared}) \ge 0
+
+(the same Gaussian likelihood as the fits' AIC: chi-square where the error bars are known,
+``n ln(chi2/n)`` per table whose error scale is estimated). Where the regularity conditions hold
+(no parameter on or next to a bound), T is chi-square with one degree of freedom under the shared
+hypothesis (Wilks): ``p = erfc(sqrt(T/2))``. Where a parameter sits on a bound or next to one
+(the density amplitude ``a`` at 0, ``lam`` at its maximum), Wilks' theorem does not apply and a
+**parametric bootstrap** is used: ``n_bootstrap`` data sets are drawn from the shared fit with the
+data's error model (the errors used, Gaussian), both models are refitted to each in one vmapped
+batch, and ``p = (1 + #{T* >= T}) / (n_bootstrap + 1)`` with its Monte-Carlo error
+``sqrt(p (1 - p) / n_bootstrap)``.
+
+The test needs a density profile: where the separate fit's amplitude ``a`` is less than
+:data:`DETECTION` standard errors above 0 (or at its bound), the density table does not identify
+``lam_rho``, and the result says ``testable: false`` with a verdict that says why (the p-value is
+still reported, but it is no evidence either way).
+
+The profile likelihood of ``lam_rho`` at the separate fit's ``lam_v`` (every other parameter
+refitted at each point) shows the tension; the shared hypothesis is ``lam_rho = lam_v``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+__all__ = ["shared_lambda_test", "bootstrap_statistics", "N_BOOTSTRAP", "LEVEL", "DETECTION"]
+
+N_BOOTSTRAP = 200
+LEVEL = 0.05  # the verdict's level (the p-value is always reported)
+_NEAR = 1e-3  # relative distance to a bound that counts as "next to" it
+#: the density amplitude ``a`` must be this many standard errors above 0 for the test to mean
+#: anything (below it the density table shows no free-volume profile; ``testable`` is false)
+DETECTION = 2.0
+_SEED = 20_000  # the bootstrap's draws are reproducible
+_SHORT_STEPS, _FULL_STEPS = 100, 2000  # the bootstrap's passes and its budget (see _fit_draws)
+#: the upper quantiles of chi-square with one degree of freedom: (Phi^-1(1 - level/2))^2
+_CHI2_1 = {0.05: 3.841458820694124, 0.01: 6.6348966010212145}
+
+
+def _separate_specs(specs: dict, d, tables, given):
+    from ._couette import default_parameters
+    from ._spec import merge_parameters
+
+    defaults = default_parameters(d, tables, "separate")
+    user = {}
+    for k, v in given.items():
+        if k == "lam":  # a start or bounds given for the shared lam apply to both
+            user["lam_v"], user["lam_rho"] = v, v
+        else:
+            user[k] = v
+    out = merge_parameters(defaults, user, "<shared-lambda test>", context="separate link")
+    shared = {k: s.value for k, s in specs.items()}
+    return out, shared
+
+
+def _near_bound(outcome) -> list:
+    names = []
+    for k, s in outcome.problem.specs.items():
+        if not s.vary:
+            continue
+        v = outcome.values[k]
+        if "at bound" in outcome.reasons.get(k, ""):
+            names.append(k)
+            continue
+        for b in (s.min, s.max):
+            if b is not None and abs(v - b) <= _NEAR * max(abs(b), abs(v), 1.0):
+                names.append(k)
+    return sorted(set(names))
+
+
+def _with_values(specs, values):
+    return {k: s.with_value(values[k]) for k, s in specs.items()}
+
+
+def _resampled(problem, outcome, rng):
+    """The problem with every block's values drawn from the fit: model + sigma_used * N(0, 1)."""
+    blocks = []
+    for b in problem.blocks:
+        y = outcome.pred(b.table) + outcome.sigma[b.table] * rng.standard_normal(b.n)
+        blocks.append(dataclasses.replace(b, y=y))
+    return dataclasses.replace(problem, blocks=tuple(blocks))
+
+
+def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap, opts=None, seed=_SEED):
+    """T* of ``n_bootstrap`` data sets drawn from the shared fit ``shared`` (model + sigma_used
+    times N(0, 1), every table): both models refitted to each draw in one batch each, the shared
+    one from its fit, the separate one from its fit ``sep`` and from ``start``. NaN where a draw
+    gave no finite likelihood."""
+    from . import _driver as D
+
+    rng = np.random.default_rng(seed)
+    sh_prob = shared.problem
+    draws_sh, draws_sep = [], []
+    for _ in range(n_bootstrap):
+        sh_b = _resampled(sh_prob, shared, rng)
+        draws_sh.append(dataclasses.replace(sh_b, starts=(_with_values(sh_prob.specs, shared.values),)))
+        draws_sep.append(dataclasses.replace(sep_problem, blocks=sh_b.blocks,
+                                             starts=(_with_values(sep_specs, sep.values),
+                                                     _with_values(sep_specs, start))))
+    opts = opts or D.FitOptions()
+    out_sh = _fit_draws(draws_sh, opts)
+    out_sep = _fit_draws(draws_sep, opts)
+    return np.array([max(a.m2loglike - b.m2loglike, 0.0) for a, b in zip(out_sh, out_sep)])
+
+
+def _fit_draws(draws, opts):
+    """Fit the bootstrap draws with a short step budget, then go on, from where they stopped,
+    with only the draws that did not converge in it (in groups of the small batch size), until
+    all have or the full budget is spent. Most draws converge in tens of steps, but a few crawl
+    towards a bound (``lam`` at its maximum) for a thousand; in one batch those few would hold
+    every member's loop (a vmapped loop runs until its slowest member ends). One compiled program
+    (the short one) serves every pass."""
+    from . import _driver as D
+
+    budget = opts.max_steps or _FULL_STEPS
+    short = dataclasses.replace(opts, max_steps=min(_SHORT_STEPS, budget))
+    out = D.fit_many(draws, short)
+    spent = short.max_steps
+    slow = [i for i, o in enumerate(out) if not o.engine_converged]
+    while slow and spent < budget:
+        for g in range(0, len(slow), D.SMALL_CHUNK):
+            group = slow[g:g + D.SMALL_CHUNK]
+            again = [dataclasses.replace(draws[i], starts=(_with_values(draws[i].specs, out[i].values),))
+                     for i in group]
+            for i, o in zip(group, D.fit_many(again, short)):
+                out[i] = o
+        spent += short.max_steps
+        slow = [i for i in slow if not out[i].engine_converged]
+    return out
+
+
+def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP, profile_points=21,
+                       method=None):
+    """``(test, profile_frame)``: the likelihood-ratio test of one shared lambda (see the module
+    docstring) for a single-profile joint Couette scene, and the profile likelihood of lam_rho.
+
+    ``method``: None (chi-square where the regularity conditions hold, else the bootstrap),
+    ``"chi2"`` or ``"bootstrap"`` (both reported: ``p_value_chi2`` is always there)."""
+    from . import _driver as D
+    from ._couette import _problems, starts
+
+    shared = fits[fid][0]
+    d = plan.datas[0]
+    sep_specs, _ = _separate_specs(shared.problem.specs, d, plan.tables, scene.parameters)
+    lam = shared.values["lam"]
+    start = {**{k: v for k, v in shared.values.items() if k != "lam"}, "lam_v": lam, "lam_rho": lam}
+    hints = sep_specs  # the data's own starts for the density parameters
+    sep_specs = _with_values(sep_specs, start)
+    sep_plan = dataclasses.replace(plan, lam_link="separate", specs=(sep_specs,))
+    prob = _problems(scene, sep_plan, fid)[0]
+    grid = [sep_specs] + [dict(sep_specs, lam_rho=sep_specs["lam_rho"].with_value(lam * f)) for f in (0.25, 4.0)]
+    # where the shared fit flattened the density (a = 0) neither a nor lam_rho has a gradient
+    # there: start the density part also from the data's hints, over a range of lam_rho
+    grid += [dict(sep_specs, a=hints["a"], rho_cp=hints["rho_cp"], lam_rho=sep_specs["lam_rho"].with_value(lr))
+             for lr in (0.5, 1.0, 2.0, 5.0, 20.0)]
+    sep = D.fit_one(prob, opts, starts=grid + starts(sep_specs)[1:])
+    stat = max(shared.m2loglike - sep.m2loglike, 0.0)
+    p_chi2 = math.erfc(math.sqrt(stat / 2.0))
+    boundary = sorted(set(_near_bound(shared)) | set(_near_bound(sep)))
+    test = {"statistic": stat, "p_value_chi2": p_chi2, "method": "chi2", "n_bootstrap": 0,
+            "fidelity": fid, "lam_shared": {"value": lam, "stderr": shared.stderr.get("lam")},
+            "lam_v": {"value": sep.values["lam_v"], "stderr": sep.stderr.get("lam_v")},
+            "lam_rho": {"value": sep.values["lam_rho"], "stderr": sep.stderr.get("lam_rho")},
+            "separate": {"status": sep.status, "chi2": sep.chi2, "aic": sep.aic},
+            "parameters_at_bounds": boundary}
+    if method not in (None, "chi2", "bootstrap"):
+        raise ValueError(f"method must be None, 'chi2' or 'bootstrap', got {method!r}")
+    if n_bootstrap > 0 and (method == "bootstrap" or (method is None and boundary)):
+        t_star = bootstrap_statistics(shared, sep, prob, sep_specs, start, n_bootstrap, opts)
+        ok = np.isfinite(t_star)
+        b = int(ok.sum())
+        p = (1.0 + float(np.sum(t_star[ok] >= stat))) / (b + 1.0)
+        test.update({"method": "bootstrap", "n_bootstrap": b, "p_value": p,
+                     "mc_error": math.sqrt(p * (1 - p) / max(b, 1)),
+                     "bootstrap_statistic_quantiles": {q: float(np.quantile(t_star[ok], q)) for q in (0.5, 0.9, 0.99)}
+                     if b else {},
+                     # the chi-square test's actual size on these data: the share of draws from the
+                     # shared model that it would reject at each level (chi2(1) quantiles 3.841, 6.635)
+                     "chi2_size": {level: float(np.mean(t_star[ok] > _CHI2_1[level])) if b else None
+                                   for level in _CHI2_1}})
+    else:
+        test["p_value"] = p_chi2
+    p = test["p_value"]
+    how = (f"parametric bootstrap, {test['n_bootstrap']} draws, Monte-Carlo error {test['mc_error']:.2g}; "
+           f"{', '.join(boundary)} on or next to a bound" if test["method"] == "bootstrap"
+           else "chi-square, 1 degree of freedom")
+    lv, lr = test["lam_v"], test["lam_rho"]
+    # a consistent with 0: the density table shows no free-volume profile, so it prefers no
+    # lam_rho and the likelihood ratio is near 0 whatever the velocity says; a "do not reject"
+    # would be no evidence. Detected: a at least DETECTION standard errors above 0.
+    a, a_err = sep.values["a"], sep.stderr.get("a")
+    a_min = sep.problem.specs["a"].min or 0.0
+    if a <= a_min + _NEAR * max(1.0, abs(a_min)):
+        test["testable"] = False  # no density drop at all
+    elif a_err is not None and math.isfinite(a_err) and a_err > 0:
+        test["testable"] = bool(a >= DETECTION * a_err)
+    else:  # a held at its upper bound: the largest density drop the model allows
+        test["testable"] = True
+    verdict = "reject" if p < LEVEL else "do not reject"
+    numbers = (f"2 ln(L_sep/L_shared) = {stat:.4g}, p = {p:.3g} ({how}); separately lam_v = "
+               f"{lv['value']:.4g}, lam_rho = {lr['value']:.4g}")
+    if test["testable"]:
+        test["verdict"] = (f"the data {verdict} one lambda shared by velocity and density at the {LEVEL:g} "
+                           f"level: {numbers}")
+    else:
+        a_text = f"a = {a:.3g}" + (f" +/- {a_err:.2g}" if a_err is not None and math.isfinite(a_err) else
+                                   " at its bound")
+        test["verdict"] = ("not testable on these data: the density table shows no free-volume profile "
+                           f"({a_text} in the separate fit, less than {DETECTION:g} standard errors from 0), "
+                           f"so lam_rho is not identified and the p-value is no evidence for a shared "
+                           f"lambda; {numbers}")
+    profile = _profile(scene, sep_plan, sep, fid, opts, profile_points)
+    return test, profile
+
+
+def _profile(scene, sep_plan, sep, fid, opts, points):
+    """-2 ln L of the separate model with lam_v at its best fit and lam_rho held on a grid."""
+    from . import _driver as D
+    from ._couette import LAYER_BOUNDS, _problems
+    from ._result import Frame
+
+    lo, hi = LAYER_BOUNDS
+    lr, lv = sep.values["lam_rho"], sep.values["lam_v"]
+    err = sep.stderr.get("lam_rho")
+    span = 4 * err if err is not None and math.isfinite(err) and err > 0 else 0.5 * lr
+    vals = np.linspace(max(lo, lr - span), min(hi, lr + span), points)
+    vals = np.unique(np.clip(np.concatenate([vals, [lv]]), lo, hi))
+    specs = sep.problem.specs
+    held = {k: dataclasses.replace(s, vary=k not in ("lam_v", "lam_rho")) for k, s in specs.items()}
+    held = _with_values(held, sep.values)
+    prob = _problems(scene, dataclasses.replace(sep_plan, specs=(held,)), fid)[0]
+    rows = []
+    for v in vals:
+        st = dict(held, lam_rho=held["lam_rho"].with_value(v))
+        o = D.fit_one(dataclasses.replace(prob, specs=st), opts, starts=[st])
+        rows.append(o.m2loglike)
+    m2 = np.asarray(rows) - sep.m2loglike
+    return Frame({"lam_rho": vals, "delta_m2lnL": m2, "lam_v": np.full(len(vals), lv)})

@@ -1,0 +1,343 @@
+"""Reading table files safely: regular files only, bounded size and rows, checked before any
+allocation; text with its header checked for duplicate and empty names.
+
+Nothing here imports JAX (``granjax validate`` and argument errors must start fast) or pandas for
+ordinary tables: CSV files up to :data:`SMALL_CSV_BYTES` are read with the standard library's
+``csv`` module (pandas takes ~0.5 s to import, more than reading and checking a lab table), larger
+ones with pandas' C parser, Parquet with pyarrow. Every reader returns a :class:`RawTable` of
+column arrays (strings, or numbers where the format stores numbers), rows counted from 1 after
+the header.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import os
+import stat
+from pathlib import Path
+
+import numpy as np
+
+from .._text import safe
+
+__all__ = ["LIMITS", "RawTable", "read_table", "from_frame", "to_float", "check_readable_file"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Input limits, generous for real data, checked before anything is allocated for them."""
+
+    file_bytes: int = 1 << 30  #: largest table file (1 GiB)
+    rows: int = 10_000_000  #: most rows in one table (all its files together)
+    layer: int = 1_000_000  #: largest Couette layer index n (and options.wall_at)
+    scene_bytes: int = 1 << 20  #: largest scene file (1 MiB)
+    files: int = 100_000  #: most files a table's path/glob may name
+    columns: int = 1_000  #: most columns in one table file
+
+
+LIMITS = Limits()
+
+#: CSV files up to this size are parsed by the ``csv`` module, larger ones by pandas.
+SMALL_CSV_BYTES = 16 << 20
+
+
+@dataclasses.dataclass
+class RawTable:
+    """One file's columns as read: ``columns[name]`` is a 1-D array (object array of str, or
+    float/int), ``n_rows`` data rows (row 1 = the first line after the header)."""
+
+    label: str
+    names: list
+    columns: dict
+    n_rows: int
+
+
+def _kind_of(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_readable_file(path: Path, probs, what: str = "file", max_bytes: int | None = None):
+    """``os.stat`` of ``path`` (symlinks followed) if it is a readable regular file within the
+    size limit, else ``None`` with the problem recorded. Never opens anything else: a FIFO or a
+    device would block or never end."""
+    max_bytes = LIMITS.file_bytes if max_bytes is None else max_bytes
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        probs.add(f"{what} does not exist", file=path)
+        return None
+    except PermissionError:
+        probs.add(f"{what} cannot be read (permission denied)", file=path)
+        return None
+    except OSError as exc:
+        probs.add(f"{what} cannot be read ({safe(exc.strerror or exc)})", file=path)
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        probs.add(f"{what} is {_kind_of(st.st_mode)}, not a regular file; only regular files are "
+                  "read", file=path)
+        return None
+    if st.st_size > max_bytes:
+        probs.add(f"{what} is {st.st_size / 2**20:.0f} MiB; files larger than "
+                  f"{max_bytes / 2**20:.0f} MiB are not read", file=path)
+        return None
+    if not os.access(path, os.R_OK):
+        probs.add(f"{what} cannot be read (permission denied)", file=path)
+        return None
+    return st
+
+
+def _count_lines(path: Path, stop: int) -> int:
+    """Newlines in the file, counted in chunks (stops counting beyond ``stop``)."""
+    count = 0
+    with open(path, "rb") as f:
+        while count <= stop:
+            chunk = f.read(1 << 22)
+            if not chunk:
+                break
+            count += chunk.count(b"\n")
+    return count
+
+
+def _is_comment(cells) -> bool:
+    return bool(cells) and cells[0].lstrip().startswith("#")
+
+
+def _strip_comment(cells):
+    """A data row with a trailing ``# comment`` cell removed (everything from that cell on)."""
+    for i, c in enumerate(cells):
+        if c.lstrip().startswith("#"):
+            return cells[:i]
+    return cells
+
+
+def _check_header(names, label, probs) -> bool:
+    ok = True
+    if len(names) > LIMITS.columns:
+        probs.add(f"has {len(names)} columns; at most {LIMITS.columns} are read", file=label)
+        return False
+    seen: dict[str, int] = {}
+    for i, name in enumerate(names, 1):
+        if not name:
+            probs.add(f"header column {i} has no name", file=label)
+            ok = False
+        elif name in seen:
+            probs.add(f"column name {safe(name)!r} appears twice in the header (columns "
+                      f"{seen[name]} and {i}); every column needs its own name", file=label)
+            ok = False
+        else:
+            seen[name] = i
+    return ok
+
+
+def _decode(raw: bytes, label, probs) -> str | None:
+    if b"\x00" in raw[:1 << 16]:
+        probs.add("is a binary file (NUL bytes), not a CSV text table", file=label)
+        return None
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        probs.add(f"is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})", file=label)
+        return None
+
+
+def _read_csv_small(path: Path, label: str, probs) -> RawTable | None:
+    with open(path, "rb") as f:
+        text = _decode(f.read(), label, probs)
+    if text is None:
+        return None
+    reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True)
+    names = None
+    rows = []
+    bad = 0
+    try:
+        for cells in reader:
+            if not cells or all(not c.strip() for c in cells) or _is_comment(cells):
+                continue
+            if names is None:
+                names = [c.strip() for c in cells]
+                while names and not names[-1]:  # a trailing comma in the header
+                    names.pop()
+                if not _check_header(names, label, probs):
+                    return None
+                continue
+            cells = _strip_comment(cells)
+            if len(cells) > len(names) and not any(c.strip() for c in cells[len(names):]):
+                cells = cells[:len(names)]
+            if len(cells) != len(names):
+                bad += 1
+                if bad <= 3:
+                    probs.add(f"has {len(cells)} field(s) where the header has {len(names)}",
+                              file=label, row=len(rows) + 1)
+                rows.append(None)
+                continue
+            rows.append(cells)
+    except csv.Error as exc:
+        probs.add(f"cannot be read as CSV ({safe(exc)})", file=label, row=len(rows) + 1)
+        return None
+    if names is None:
+        probs.add("is empty (no header line)", file=label)
+        return None
+    if bad:
+        if bad > 3:
+            probs.add(f"{bad} rows in all have the wrong number of fields", file=label)
+        return None
+    cols = {}
+    for j, name in enumerate(names):
+        col = np.empty(len(rows), dtype=object)
+        col[:] = [r[j] for r in rows]
+        cols[name] = col
+    return RawTable(label, names, cols, len(rows))
+
+
+def _read_csv_large(path: Path, label: str, probs) -> RawTable | None:
+    import pandas as pd  # only for large files: its C parser keeps numbers as float arrays
+
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    text = _decode(head, label, probs)
+    if text is None:
+        return None
+    names = None
+    for cells in csv.reader(io.StringIO(text, newline=""), skipinitialspace=True):
+        if cells and not _is_comment(cells) and any(c.strip() for c in cells):
+            names = [c.strip() for c in cells]
+            break
+    if names is None:
+        probs.add("is empty (no header line)", file=label)
+        return None
+    while names and not names[-1]:
+        names.pop()
+    if not _check_header(names, label, probs):
+        return None
+    try:
+        df = pd.read_csv(path, comment="#", skipinitialspace=True, keep_default_na=False,
+                         na_filter=False, encoding="utf-8-sig", engine="c", low_memory=False,
+                         usecols=range(len(names)))
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError,
+            OSError) as exc:
+        probs.add(f"cannot be read as CSV ({safe(str(exc).strip().splitlines()[0])})", file=label)
+        return None
+    cols = {name: df.iloc[:, j].to_numpy() for j, name in enumerate(names)}
+    return RawTable(label, names, cols, len(df))
+
+
+def _read_parquet(path: Path, label: str, probs) -> RawTable | None:
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        probs.add("reading Parquet needs pyarrow (pip install 'granjax[parquet]')", file=label)
+        return None
+    try:
+        meta = pq.read_metadata(path)
+        if meta.num_rows > LIMITS.rows:
+            probs.add(f"has {meta.num_rows} rows; at most {LIMITS.rows} are read", file=label)
+            return None
+        table = pq.read_table(path)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises many types for corrupt files
+        probs.add(f"cannot be read as Parquet ({safe(type(exc).__name__)}: "
+                  f"{safe(str(exc).splitlines()[0] if str(exc) else '')})", file=label)
+        return None
+    names = [str(n).strip() for n in table.column_names]
+    if not _check_header(names, label, probs):
+        return None
+    cols = {}
+    for name, col in zip(names, table.columns):
+        arr = col.to_numpy(zero_copy_only=False)
+        cols[name] = arr if arr.dtype.kind in "fiub" else np.asarray(arr, dtype=object)
+    return RawTable(label, names, cols, table.num_rows)
+
+
+def read_table(path: Path, fmt: str | None, probs) -> RawTable | None:
+    """Read one table file (CSV or Parquet) into a :class:`RawTable`, or record why not."""
+    label = str(path)
+    st = check_readable_file(path, probs)
+    if st is None:
+        return None
+    fmt = fmt or ("parquet" if path.suffix.lower() in (".parquet", ".pq") else "csv")
+    if fmt == "parquet":
+        return _read_parquet(path, label, probs)
+    try:
+        lines = _count_lines(path, LIMITS.rows + 1)
+        if lines > LIMITS.rows + 1:
+            probs.add(f"has more than {LIMITS.rows} rows; larger tables are not read "
+                      "(split it into several files or profiles)", file=label)
+            return None
+        reader = _read_csv_small if st.st_size <= SMALL_CSV_BYTES else _read_csv_large
+        return reader(path, label, probs)
+    except OSError as exc:
+        probs.add(f"cannot be read ({safe(exc.strerror or exc)})", file=label)
+        return None
+
+
+def from_frame(frame, label: str, probs) -> RawTable | None:
+    """A pandas DataFrame (or a dict of 1-D arrays) given from Python, as a :class:`RawTable`."""
+    if isinstance(frame, dict):
+        names = [str(k).strip() for k in frame]
+        arrays = [np.asarray(v) for v in frame.values()]
+    elif hasattr(frame, "columns") and hasattr(frame, "iloc"):
+        names = [str(c).strip() for c in frame.columns]
+        arrays = [frame.iloc[:, j].to_numpy() for j in range(len(names))]
+    else:
+        probs.add(f"must be a pandas DataFrame, a dict of columns or a path, got "
+                  f"{safe(type(frame).__name__)}", file=label)
+        return None
+    if not _check_header(names, label, probs):
+        return None
+    sizes = {a.shape for a in arrays}
+    if any(a.ndim != 1 for a in arrays) or len({s[0] for s in sizes if s}) > 1:
+        probs.add("columns must be 1-D and of one length", file=label)
+        return None
+    n = len(arrays[0]) if arrays else 0
+    if n > LIMITS.rows:
+        probs.add(f"has {n} rows; at most {LIMITS.rows} are read", file=label)
+        return None
+    cols = {name: (a if a.dtype.kind in "fiub" else np.asarray(a, dtype=object))
+            for name, a in zip(names, arrays)}
+    return RawTable(label, names, cols, n)
+
+
+_MISSING = frozenset({"", "nan", "na", "n/a", "null", "none", "inf", "+inf", "-inf", "infinity",
+                      "-infinity", "+infinity"})
+
+
+def to_float(col: np.ndarray):
+    """``(values, bad, missing)``: float values, the mask of entries that are not numbers, and
+    the mask of missing, NaN or infinite entries."""
+    if col.dtype.kind == "b":
+        vals = col.astype(float)
+        return vals, np.zeros(len(col), bool), np.zeros(len(col), bool)
+    if col.dtype.kind in "fiu":
+        vals = col.astype(float)
+        return vals, np.zeros(len(col), bool), ~np.isfinite(vals)
+    vals = np.full(len(col), np.nan)
+    bad = np.zeros(len(col), bool)
+    missing = np.zeros(len(col), bool)
+    try:  # fast path: every entry converts
+        vals = np.asarray(col, dtype=float)
+        missing = ~np.isfinite(vals)
+        return vals, bad, missing
+    except (ValueError, TypeError):
+        pass
+    for i, x in enumerate(col):
+        s = str(x).strip()
+        if s.lower() in _MISSING:
+            missing[i] = True
+            continue
+        try:
+            v = float(s)
+        except ValueError:
+            bad[i] = True
+            continue
+        if math.isfinite(v):
+            vals[i] = v
+        else:
+            missing[i] = True
+    return vals, bad, missing

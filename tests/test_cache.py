@@ -1,0 +1,86 @@
+"""The compiled-program cache (granjax._cache.Program): a later call loads the serialised
+executable; an entry that cannot run (a kernel missing from it) is dropped and compiled again."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from granjax import _cache
+
+
+def _program(tag):
+    return _cache.Program(f"test-{tag}", lambda x: jnp.cumsum(jnp.sin(x)) * 2.0, ("test", tag))
+
+
+def test_a_later_process_loads_what_was_compiled(tmp_path, monkeypatch):
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    x = np.linspace(0.0, 1.0, 7)
+    first = np.asarray(_program("load")(x))
+    files = list((tmp_path / "programs").glob("test-load-*.bin"))
+    assert len(files) == 1
+    monkeypatch.setattr(_cache, "_memory", {})  # as in a new process: only the file is left
+    loaded = _cache.compile_stats["loaded"]
+    again = np.asarray(_program("load")(x))
+    assert _cache.compile_stats["loaded"] == loaded + 1
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(first, np.cumsum(np.sin(x)) * 2.0)
+
+
+class _Pending:
+    """An asynchronously dispatched result whose program fails when it is waited for."""
+
+    def block_until_ready(self):
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_broadcast.5 not found (type id: 1)")
+
+
+@pytest.mark.parametrize("when", ["at the call", "when the result is read"])
+def test_an_entry_missing_a_kernel_is_compiled_again(tmp_path, monkeypatch, when):
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    x = np.linspace(0.0, 1.0, 5)
+    monkeypatch.setattr(_cache, "_memory", {})  # compiled here, written to this tmp_path
+    prog = _program("broken")
+    expected = np.asarray(prog(x))
+    monkeypatch.setattr(_cache, "_memory", {})
+
+    def broken(*args):
+        if when == "when the result is read":
+            return _Pending()
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function broadcast_copy_fusion not found (type id: 1)")
+
+    real_load = _cache.Program._load
+
+    def load(path):
+        exe = real_load(path)
+        assert exe is not None
+        _cache._from_disk.add(id(broken))
+        return broken
+
+    monkeypatch.setattr(_cache.Program, "_load", staticmethod(load))
+    before = _cache.compile_stats.get("broken", 0)
+    got = np.asarray(_program("broken")(x))
+    np.testing.assert_array_equal(got, expected)
+    assert _cache.compile_stats["broken"] == before + 1
+    assert len(list((tmp_path / "programs").glob("test-broken-*.bin"))) == 1  # written anew
+
+
+def test_other_runtime_errors_are_not_swallowed(tmp_path, monkeypatch):
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", "off")
+    prog = _cache.Program("test-raise", lambda x: x, ("test", "raise"))
+
+    class Boom(RuntimeError):
+        pass
+
+    def exe(*args):
+        raise Boom("RESOURCE_EXHAUSTED: out of memory")
+
+    monkeypatch.setattr(prog, "executable", lambda *args: exe)
+    _cache._from_disk.add(id(exe))
+    try:
+        prog(np.zeros(2))
+    except Boom:
+        pass
+    else:  # pragma: no cover
+        raise AssertionError("the error was swallowed")

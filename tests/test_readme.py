@@ -1,0 +1,38 @@
+"""The README's Python examples run as written (from the repository root, in order, one namespace).
+
+The multi-host example is not run: it needs several processes joined by jax.distributed
+(tests/test_sharding.py runs that layout)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _blocks():
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_python_examples_run(capsys, monkeypatch, tmp_path):
+    """Run where the README's relative paths resolve (fits/ beside the working folder) and what
+    they write (out/) lands in a temporary folder, not in the repository."""
+    blocks = _blocks()
+    assert len(blocks) >= 3
+    (tmp_path / "fits").symlink_to(ROOT / "fits", target_is_directory=True)
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    ran = 0
+    for code in blocks:
+        if "jax.distributed.initialize" in code:
+            continue
+        exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
+        ran += 1
+    assert ran == len(blocks) - 1
+    out = capsys.readouterr().out
+    # what the examples print: a posterior summary, a scene report and a fit report
+    assert "tau" in out and "r_hat" in out.lower().replace("-", "_")
+    assert "Couette velocity" in out and "lam_star" in out
+    assert (tmp_path / "out" / "result.json").is_file()

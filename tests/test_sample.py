@@ -1,0 +1,174 @@
+"""``granjax.fit.sample``: NUTS posterior draws against closed forms, the least-squares error bars
+and ArviZ.
+
+Monte-Carlo checks use 3 standard errors from the bulk ESS (se of a mean sd / sqrt(ESS), of a
+variance var * sqrt(2 / ESS)); the keys are fixed, so each check passes or fails the same way on
+every run.
+"""
+
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import granjax  # noqa: F401  (x64)
+from benchmarks import _fit_problems as P
+from granjax import FitError, ParameterError
+from granjax.fit import Param, sample
+
+T = np.linspace(0.0, 1.0, 20)
+SIGMA = 0.1 + 0.05 * T
+DESIGN = np.stack([np.ones_like(T), T, T**2], axis=1)
+Y = DESIGN @ np.array([1.0, -2.0, 0.5]) + SIGMA * np.random.default_rng(0).normal(size=T.size)
+ARGS = tuple(jnp.asarray(a) for a in (T, Y, SIGMA))
+
+
+def _poly(values, t, y, sigma):
+    return (values["a"] + values["b"] * t + values["c"] * t**2 - y) / sigma
+
+
+def _mc_se(post, name):
+    """Monte-Carlo standard errors of the mean and of the variance of ``name``."""
+    row = post.summary(diagnostics="granjax").loc[name]
+    return row["sd"] / np.sqrt(row["ess_bulk"]), row["sd"] ** 2 * np.sqrt(2 / row["ess_bulk"])
+
+
+@pytest.fixture(scope="module")
+def linear():
+    return sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, args=ARGS, num_warmup=300,
+                  num_samples=500, key=1)
+
+
+def test_linear_gaussian_matches_the_analytic_posterior(linear):
+    """Flat prior, linear model: the posterior is N((A^T W A)^-1 A^T W y, (A^T W A)^-1)."""
+    w = 1 / SIGMA**2
+    cov = np.linalg.inv(DESIGN.T @ (w[:, None] * DESIGN))
+    mean = cov @ DESIGN.T @ (w * Y)
+    draws = np.stack([linear.draws[n].ravel() for n in "abc"])
+    sample_cov = np.cov(draws)
+    for k, name in enumerate("abc"):
+        se_mean, se_var = _mc_se(linear, name)
+        assert abs(draws[k].mean() - mean[k]) < 3 * se_mean, name
+        assert abs(sample_cov[k, k] - cov[k, k]) < 3 * se_var, name
+    corr = sample_cov / np.sqrt(np.outer(np.diag(sample_cov), np.diag(sample_cov)))
+    ref = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    # a correlation's se is (1 - rho^2) / sqrt(ESS); the smallest bulk ESS bounds them all
+    ess = linear.summary(diagnostics="granjax")["ess_bulk"].min()
+    assert np.all(np.abs(corr - ref) <= 3 * (1 - ref**2) / np.sqrt(ess) + 1e-12)
+    summary = linear.summary()
+    assert (summary["r_hat"] < 1.01).all() and linear.divergences.sum() == 0
+    assert linear.draws["a"].shape == (4, 500) and linear.divergences.shape == (4,)
+
+
+def test_same_key_same_draws_other_key_other_draws(linear):
+    again = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, args=ARGS, num_warmup=300,
+                   num_samples=500, key=1)
+    for name in "abc":
+        np.testing.assert_array_equal(again.draws[name], linear.draws[name])
+    other = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, args=ARGS, num_warmup=300,
+                   num_samples=500, key=2)
+    assert not np.array_equal(other.draws["a"], linear.draws["a"])
+
+
+def test_summary_matches_arviz(linear):
+    import arviz as az  # a test dependency (pyproject's test extra)
+
+    ours = linear.summary(diagnostics="granjax")
+    theirs = linear.summary(diagnostics="arviz")
+    for column in ("r_hat", "ess_bulk", "ess_tail"):
+        np.testing.assert_allclose(ours[column], theirs[column], rtol=1e-10)
+    for name in "abc":
+        d = linear.draws[name]
+        row = ours.loc[name]
+        assert row["mean"] == pytest.approx(d.mean(), rel=1e-12)
+        assert row["sd"] == pytest.approx(d.std(ddof=1), rel=1e-12)
+        assert (row["q3%"], row["q97%"]) == pytest.approx(tuple(np.quantile(d, [0.03, 0.97])))
+    ref = az.summary(linear.to_arviz(), kind="diagnostics")
+    np.testing.assert_allclose(ours["ess_bulk"], ref.loc[list("abc"), "ess_bulk"], rtol=1e-3)
+    assert list(ours.columns) == ["mean", "sd", "q3%", "q97%", "r_hat", "ess_bulk", "ess_tail"]
+
+
+def test_couette_posterior_sd_matches_the_covariance_error_bars():
+    """A well-determined Couette fit (40 layers, 3 % errors): the posterior is close to the
+    Gaussian of the least-squares covariance, so the sds agree within 5 %."""
+    prob = P.couette3()
+    post = sample(prob.gj_residuals, prob.params, args=prob.gj_args, num_warmup=300,
+                  num_samples=600, key=3)
+    summary = post.summary()
+    for name in prob.names:
+        assert summary.loc[name, "sd"] == pytest.approx(float(post.fit.stderr[name]), rel=0.05)
+    assert (summary["r_hat"] < 1.01).all() and post.divergences.sum() == 0
+    assert bool(post.fit.converged)
+
+
+def test_bounds_priors_and_fixed_parameters_give_truncated_gaussians():
+    """A line with orthogonal columns (sum t = 0, equal errors), so the flat-prior posterior is
+    a product of Gaussians: ``a`` bounded on both sides, ``b`` >= 0 where the data fall (the
+    least-squares fit holds it at the bound) with a Gaussian prior, and a fixed offset ``c``.
+    Each marginal is then a truncated normal (the prior's precision added to b's)."""
+    t = np.linspace(-1.0, 1.0, 20)
+    sigma = 0.1
+    y = 1.0 - 0.2 * t + sigma * np.random.default_rng(9).normal(size=t.size) + 0.25
+    mu_a, sd_a = np.mean(y) - 0.25, sigma / np.sqrt(t.size)
+    mu_b, sd_b = np.sum(t * y) / np.sum(t * t), sigma / np.sqrt(np.sum(t * t))
+    prior_sd = 0.05
+    prec = 1 / sd_b**2 + 1 / prior_sd**2
+    mu_b_post, sd_b_post = mu_b / sd_b**2 / prec, 1 / np.sqrt(prec)
+    lo, hi = float(mu_a - 0.5 * sd_a), float(mu_a + sd_a)
+
+    def line(values, t, y):
+        return (values["a"] + values["b"] * t + values["c"] - y) / sigma
+
+    params = {"a": Param(float(mu_a), min=lo, max=hi), "b": Param(0.1, min=0.0),
+              "c": Param(0.25, vary=False)}
+    post = sample(line, params, args=(jnp.asarray(t), jnp.asarray(y)), num_warmup=300,
+                  num_samples=500, key=4, priors={"b": lambda b: -0.5 * (b / prior_sd) ** 2})
+    assert post.fit.stderr_reason["b"] == "at bound"
+    assert set(post.draws) == {"a", "b"} and float(post.fixed["c"]) == 0.25
+    assert np.all(post.draws["b"] > 0)
+    assert np.all((post.draws["a"] > lo) & (post.draws["a"] < hi))
+    summary = post.summary()
+    assert np.all(np.isfinite(summary.to_numpy()))
+    assert 0 < summary.loc["b", "q3%"] < summary.loc["b", "mean"] < summary.loc["b", "q97%"]
+    for name, (mu, sd, a, b) in {"a": (mu_a, sd_a, lo, hi),
+                                 "b": (mu_b_post, sd_b_post, 0.0, np.inf)}.items():
+        ref = stats.truncnorm((a - mu) / sd, (b - mu) / sd, loc=mu, scale=sd)
+        se_mean, se_var = _mc_se(post, name)
+        draws = post.draws[name]
+        assert abs(draws.mean() - ref.mean()) < 3 * se_mean, name
+        assert abs(draws.var(ddof=1) - ref.var()) < 3 * se_var, name
+    assert (summary["r_hat"] < 1.01).all() and post.divergences.sum() == 0
+
+
+def test_typed_errors():
+    params = {"a": 0.0, "b": 0.0, "c": Param(0.0, vary=False)}
+    with pytest.raises(ParameterError, match="unknown parameter 'z'"):
+        sample(_poly, params, args=ARGS, priors={"z": lambda x: 0.0})
+    with pytest.raises(ParameterError, match="does not vary"):
+        sample(_poly, params, args=ARGS, priors={"c": lambda x: 0.0})
+    with pytest.raises(ParameterError, match="callable"):
+        sample(_poly, params, args=ARGS, priors={"a": 3.0})
+    with pytest.raises(ParameterError, match="num_samples"):
+        sample(_poly, params, args=ARGS, num_samples=0)
+    with pytest.raises(ParameterError, match="key"):
+        sample(_poly, params, args=ARGS, key="seed")
+
+
+def test_without_arviz(linear, monkeypatch):
+    """No ArviZ: summary() falls back to granjax's estimators, to_arviz() names what is
+    missing."""
+    expected = linear.summary(diagnostics="granjax")
+    monkeypatch.setitem(sys.modules, "arviz", None)
+    np.testing.assert_array_equal(linear.summary().to_numpy(), expected.to_numpy())
+    with pytest.raises(FitError, match="needs arviz"):
+        linear.to_arviz()
+
+
+def test_import_loads_no_sampler():
+    code = ("import sys, granjax, granjax.fit; "
+            "print(sorted(m for m in ('blackjax', 'arviz', 'numpyro') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

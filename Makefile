@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(PY) -m granjax.plot --readme-figures docs/figures
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 tests
+	$(PY) -m pytest -q -n 2 --durations=25 tests
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run

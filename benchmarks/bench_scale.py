@@ -148,13 +148,14 @@ def _many_vs_loop(scenes, tmp: Path, tag):
 
 
 def scale(quick: bool, fig_dir: Path) -> Section:
-    from .bench_fit import _plt, _write_scene
+    from .bench_fit import _plt
+    from .bench_startup import write_inputs
 
     plt = _plt()
     sec = Section("8. Scale-out: a batch sharded over devices, many scenes over dask workers")
     model = "couette_one_sided_residuals" if quick else "couette_velocity_residuals"
     count, chunk = (1024, 256) if quick else (4096, "auto")
-    counts = (1, 2, 4)
+    counts = (1, 2) if quick else (1, 2, 4)
     runs, fails = [], []
     with tempfile.TemporaryDirectory(prefix="granjax_scale_") as tmp:
         tmp = Path(tmp)
@@ -168,7 +169,7 @@ def scale(quick: bool, fig_dir: Path) -> Section:
             scenes = []
             for k in (1, 2):
                 (tmp / f"scene{k}").mkdir()
-                scene = _write_scene(tmp / f"scene{k}")
+                scene = write_inputs(tmp / f"scene{k}")["scene"]
                 scene.write_text(scene.read_text().replace('"symmetric"', '"one_sided"'))
                 scenes.append(str(scene))
         else:
@@ -185,14 +186,14 @@ def scale(quick: bool, fig_dir: Path) -> Section:
     label = "symmetric" if not quick else "one_sided (closed form)"
     sec.text(
         f"**Sharding.** {count:,} Couette 3-parameter fits ({label}, 40 layers, the data of "
-        f"section 3) in one `fit_batch` call (`chunk_size={chunk!r}`), in a process with 1, 2 or "
-        "4 CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=N`; `devices=None`, "
+        f"section 3) in one `fit_batch` call (`chunk_size={chunk!r}`), in a process with "
+        f"{', '.join(map(str, counts))} CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=N`; `devices=None`, "
         "i.e. all of them); time = median of 3 eager calls after the first (which includes the "
         f"compile). The machine has {os.cpu_count()} cores: the forced CPU devices share them, "
         "so this measures what sharding costs and what the cores give, not accelerator scaling. "
         "The pieces are the same at every device count (fit_batch's docstring), and the fitted "
         "values and steps are "
-        + ("**bit for bit identical** across 1, 2 and 4 devices." if identical else
+        + (f"**bit for bit identical** across {', '.join(map(str, counts))} devices." if identical else
            "**not** bit for bit identical across device counts (a regression).")
     )
     rows = []

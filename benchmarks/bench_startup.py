@@ -80,7 +80,7 @@ def _run(cmd, env) -> tuple[float, float, int, str]:
 
 def startup(quick: bool, fig_dir) -> Section:
     sec = Section("5. Start-up: whole processes, interleaved with the floor and the scipy scripts")
-    rounds = 2 if quick else 5
+    rounds = 1 if quick else 5  # quick: a smoke check of the section (CI), not numbers
     exe = Path(sys.executable).parent / "granjax"
     cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "granjax.cli"]
     times: dict = {}

@@ -96,7 +96,7 @@ def test_failed_fit_exits_1_and_says_why(tmp_path, capsys):
                                          '[data.velocity]\npath = "velocity.csv"\n')
     out = tmp_path / "out"
     rc = main(["fit", str(tmp_path / "scene.toml"), "--out", str(out), "--no-plots", "-q"])
-    err = capsys.readouterr().err
+    err = " ".join(capsys.readouterr().err.split())  # wrapped to the terminal
     assert rc == 1 and "did not converge" in err and "Traceback" not in err
     d = json.loads((out / "result.json").read_text())
     assert d["statistics"]["converged"] is False and d["statistics"]["status"] == "not_converged"
@@ -117,3 +117,33 @@ def test_no_jax_for_what_needs_none(argv, couette_scene):
             "sys.stderr.write('HEAVY=' + ','.join(bad) + '\\n')\n")
     r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
     assert "HEAVY=\n" in r.stderr, r.stderr
+
+
+def test_posterior_of_a_bundled_scene(tmp_path, capsys):
+    """``granjax fit --posterior`` on a bundled scene: posterior.csv (long form) holds the draws
+    that result.json summarises; the chains have mixed (r_hat < 1.01) without divergences; the
+    corner plot has its CSV; the posterior mean sits within 3 sd of the least-squares value."""
+    import csv
+
+    import numpy as np
+
+    scene = Path(__file__).resolve().parents[1] / "fits" / "guillard2016_shear" / "scene.toml"
+    out = tmp_path / "post"
+    rc = main(["fit", str(scene), "--out", str(out), "--fidelity", "one_sided", "--posterior",
+               "--posterior-samples", "500", "-q"])
+    assert rc == 0, capsys.readouterr().err
+    res = json.loads((out / "result.json").read_text())
+    post = res["posterior"]
+    assert (out / "posterior.png").is_file() and (out / "posterior.csv").is_file()
+    with open(out / "posterior.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    assert {"panel", "series", "x", "y", "y_err"} <= set(rows[0])
+    for name in ("log_v0", "lam", "lam_star"):
+        s = post["summary"][name]
+        assert s["r_hat"] < 1.01, (name, s)
+        y = np.array([float(r["y"]) for r in rows if r["panel"] == name])
+        assert y.size >= 500
+        assert np.isclose(y.mean(), s["mean"], rtol=1e-9) and np.isclose(y.std(ddof=1), s["sd"], rtol=1e-6)
+        best = res["parameters"][name]
+        assert abs(s["mean"] - best["value"]) < 3 * s["sd"]
+    assert sum(post["divergences"]) == 0 if isinstance(post["divergences"], list) else post["divergences"] == 0

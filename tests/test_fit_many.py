@@ -140,7 +140,8 @@ def test_without_dask_one_process(runs, bad_scene, tmp_path):
             "from granjax.cli import main; sys.exit(main(sys.argv[1:]))")
     code, out, err = _done(_granjax("fit-many", COUETTE, bad_scene, "--out", str(tmp_path / "o"),
                                     "--no-plots", code=hide))
-    assert code == 2 and "dask is not installed" in err and "one after the other" in err
+    flat = " ".join(err.split())  # wrapped to the terminal
+    assert code == 2 and "dask is not installed" in flat and "one after the other" in flat
     assert "Traceback" not in err
     rows = _rows(tmp_path / "o")
     assert [r[:2] for r in rows[1:]] == [[COUETTE, "ok"], [bad_scene, "bad_input"]]
@@ -209,12 +210,12 @@ def test_output_folder_rules(tmp_path, capsys):
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
     assert main(["fit-many", scene, "--out", str(foreign)]) == 2
-    assert "holds no earlier fit-many output" in capsys.readouterr().err
+    assert "holds no earlier fit-many output" in " ".join(capsys.readouterr().err.split())
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
     a_file = tmp_path / "file"
     a_file.write_text("x")
     assert main(["fit-many", scene, "--out", str(a_file)]) == 2
-    assert "is a file" in capsys.readouterr().err and a_file.read_text() == "x"
+    assert "is a file" in " ".join(capsys.readouterr().err.split()) and a_file.read_text() == "x"
     earlier = tmp_path / "earlier"
     assert _many.prepare_out(earlier, ["one"]) == {"one"}  # new: created, marker written
     (earlier / "one").mkdir()
@@ -224,7 +225,7 @@ def test_output_folder_rules(tmp_path, capsys):
     with pytest.raises(granjax.DataError, match="theirs, which fit-many did not write"):
         _many.prepare_out(earlier, ["theirs"])
     assert main(["fit-many", scene, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
-    assert "--workers must be at least 1" in capsys.readouterr().err
+    assert "--workers must be at least 1" in " ".join(capsys.readouterr().err.split())
 
 
 def test_statuses_and_exit_codes(monkeypatch, tmp_path):

@@ -52,7 +52,9 @@ def _run(argv, capsys):
     rc = main([str(a) for a in argv])
     cap = capsys.readouterr()
     assert "Traceback" not in cap.err + cap.out
-    return rc, cap.err
+    # whitespace normalised: messages are wrapped to the terminal, and a long path (a deep
+    # temporary folder) moves the breaks
+    return rc, " ".join(cap.err.split())
 
 
 # ------------------------------------------------------------------ the output contract

@@ -55,9 +55,15 @@ def test_linear_gaussian_matches_the_analytic_posterior(linear):
         assert abs(sample_cov[k, k] - cov[k, k]) < 3 * se_var, name
     corr = sample_cov / np.sqrt(np.outer(np.diag(sample_cov), np.diag(sample_cov)))
     ref = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
-    # a correlation's se is (1 - rho^2) / sqrt(ESS); the smallest bulk ESS bounds them all
-    ess = linear.summary(diagnostics="granjax")["ess_bulk"].min()
-    assert np.all(np.abs(corr - ref) <= 3 * (1 - ref**2) / np.sqrt(ess) + 1e-12)
+    # a correlation's se is (1 - rho^2) / sqrt(ESS), with the ESS of the products of the centred
+    # draws (the chains of x_i x_j): NUTS draws can be anticorrelated in each marginal (bulk ESS
+    # above the number of draws) while their products are not, so a marginal ESS would overstate it
+    from granjax.fit._diagnostics import ess_bulk
+
+    centred = {n: linear.draws[n] - linear.draws[n].mean() for n in "abc"}
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        ess = ess_bulk(centred["abc"[i]] * centred["abc"[j]])
+        assert abs(corr[i, j] - ref[i, j]) <= 3 * (1 - ref[i, j] ** 2) / np.sqrt(ess), ("abc"[i], "abc"[j], ess)
     summary = linear.summary()
     assert (summary["r_hat"] < 1.01).all() and linear.divergences.sum() == 0
     assert linear.draws["a"].shape == (4, 500) and linear.divergences.shape == (4,)

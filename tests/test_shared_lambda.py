@@ -96,3 +96,22 @@ def test_flat_density_is_not_testable():
     data = joint(4.0, 4.0, seed=3, a=0.0)
     test = _fit(data).tests["shared_lambda"]
     assert not test["testable"] and test["verdict"].startswith("not testable")
+
+
+def test_bootstrap_draws_option():
+    """``[options] shared_lambda_bootstrap``: 0 gives the chi-square p-value even where a parameter
+    is on a bound (and the verdict says the chi-square law need not hold there); a negative count
+    is bad input."""
+    data = joint(4.0, 4.0, seed=3, a=0.0)  # a = 0 is on its bound: the bootstrap would be used
+    test = _fit(data, options={"shared_lambda_bootstrap": 0}).tests["shared_lambda"]
+    assert test["parameters_at_bounds"]
+    assert test["method"] == "chi2" and test["n_bootstrap"] == 0
+    assert test["p_value"] == test["p_value_chi2"]
+    assert "need not hold" in test["verdict"]
+    with pytest.raises(granjax.DataError, match="shared_lambda_bootstrap"):
+        _fit(data, options={"shared_lambda_bootstrap": -1})
+    with pytest.raises(granjax.DataError, match="shared_lambda_bootstrap"):
+        granjax.fit_scene({"scene": "incline", "options": {"shared_lambda_bootstrap": 10},
+                           "data": {"flow": {}}},
+                          data={"flow": pd.DataFrame({"theta_deg": [25.0, 26.0], "h": [10.0, 12.0],
+                                                      "u": [1.0, 1.5]})})

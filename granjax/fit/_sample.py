@@ -214,7 +214,10 @@ def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_
         def chain(key):
             k_start, k_warm, k_draw = jax.random.split(key, 3)
             u0 = jax.random.normal(k_start, x_hat.shape, dtype)  # a draw of the approximation
-            warmup = blackjax.window_adaptation(blackjax.nuts, logdensity,
+            # target acceptance 0.9 (Stan's default is 0.8): the bounded parameters' logistic
+            # transforms give curved tails (lam_star of a shear profile), where 0.8 leaves a few
+            # divergent transitions per thousand; the smaller step costs about 20 % more steps
+            warmup = blackjax.window_adaptation(blackjax.nuts, logdensity, target_acceptance_rate=TARGET_ACCEPTANCE,
                                                 adaptation_info_fn=get_filter_adapt_info_fn())
             (state, tuned), _ = warmup.run(k_warm, u0, num_steps=num_warmup)
             step = blackjax.nuts(logdensity, **tuned).step
@@ -231,6 +234,8 @@ def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_
 
     return jax.jit(run)
 
+
+TARGET_ACCEPTANCE = 0.9
 
 def _count(name, value, minimum):
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:

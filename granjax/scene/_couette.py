@@ -613,9 +613,10 @@ def result(scene, p: CouettePlan, fits, choices, opts):
         o = fits[fid][0]
         curves, tests = _curves(o), {}
         if p.tables == ("velocity", "density") and p.lam_link == "shared" and o.converged:
-            from ._shared_lambda import shared_lambda_test
+            from ._shared_lambda import bootstrap_draws, shared_lambda_test
 
-            tests["shared_lambda"], curves["shared_lambda_profile"] = shared_lambda_test(scene, p, fits, fid, opts)
+            tests["shared_lambda"], curves["shared_lambda_profile"] = shared_lambda_test(
+                scene, p, fits, fid, opts, n_bootstrap=bootstrap_draws(scene))
         return SceneResult(
             scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
             operation="fit", model=_model_text(p, fid), parameters=B.estimates(o), derived=_derived(scene, o),
@@ -730,12 +731,12 @@ def compare(scene, p: CouettePlan, opts):
                                                 if k == "lam_v" else s for k, s in sp.items()} for sp in vel.specs))
     rows = []
     if p.tables == ("velocity", "density") and not p.multi:
-        from ._shared_lambda import shared_lambda_test
+        from ._shared_lambda import bootstrap_draws, shared_lambda_test
 
         shared_plan = dataclasses.replace(p, lam_link="shared")
         fits, choices = fit(scene, shared_plan, opts)
         fid = choices[0][0]
-        test, _ = shared_lambda_test(scene, shared_plan, fits, fid, opts)
+        test, _ = shared_lambda_test(scene, shared_plan, fits, fid, opts, n_bootstrap=bootstrap_draws(scene))
         o = fits[fid][0]
         note = (f"2 ln(L_sep/L_shared) = {test['statistic']:.4g}, p = {test['p_value']:.3g} ({test['method']}"
                 + (f", {test['n_bootstrap']} draws" if test["n_bootstrap"] else "") + ")")

@@ -42,7 +42,7 @@ _MAX_LISTED = 12
 KIND_KEYS = {"couette": ("fidelity", "lam_link"),
              "incline": ("xi_family", "froude", "angle_factor", "flow_rule", "h_start_law",
                          "profile_xi")}
-KIND_OPTIONS = {"couette": ("wall_at", "n_layers"), "incline": ("base_slip", "solid_fraction")}
+KIND_OPTIONS = {"couette": ("wall_at", "n_layers", "shared_lambda_bootstrap"), "incline": ("base_slip", "solid_fraction")}
 
 #: Sort keys of each table kind (after profile_id), in order; every other column follows.
 SORT_KEYS = {"couette_velocity": ("n",), "couette_density": ("n",),

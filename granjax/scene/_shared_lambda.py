@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-__all__ = ["shared_lambda_test", "bootstrap_statistics", "N_BOOTSTRAP", "LEVEL", "DETECTION"]
+__all__ = ["shared_lambda_test", "bootstrap_draws", "bootstrap_statistics", "N_BOOTSTRAP", "LEVEL", "DETECTION"]
 
 N_BOOTSTRAP = 200
 LEVEL = 0.05  # the verdict's level (the p-value is always reported)
@@ -46,6 +46,12 @@ _SEED = 20_000  # the bootstrap's draws are reproducible
 _SHORT_STEPS, _FULL_STEPS = 100, 2000  # the bootstrap's passes and its budget (see _fit_draws)
 #: the upper quantiles of chi-square with one degree of freedom: (Phi^-1(1 - level/2))^2
 _CHI2_1 = {0.05: 3.841458820694124, 0.01: 6.6348966010212145}
+
+
+def bootstrap_draws(scene) -> int:
+    """The scene's ``[options] shared_lambda_bootstrap`` (default :data:`N_BOOTSTRAP`; 0: the
+    chi-square p-value only, also where a parameter is on a bound, which the verdict then says)."""
+    return int(scene.options.get("shared_lambda_bootstrap", N_BOOTSTRAP))
 
 
 def _separate_specs(specs: dict, d, tables, given):
@@ -194,7 +200,9 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     p = test["p_value"]
     how = (f"parametric bootstrap, {test['n_bootstrap']} draws, Monte-Carlo error {test['mc_error']:.2g}; "
            f"{', '.join(boundary)} on or next to a bound" if test["method"] == "bootstrap"
-           else "chi-square, 1 degree of freedom")
+           else "chi-square, 1 degree of freedom" + (
+               f"; {', '.join(boundary)} on or next to a bound, where the chi-square law need not hold "
+               "(no bootstrap: shared_lambda_bootstrap = 0)" if boundary else ""))
     lv, lr = test["lam_v"], test["lam_rho"]
     # a consistent with 0: the density table shows no free-volume profile, so it prefers no
     # lam_rho and the likelihood ratio is near 0 whatever the velocity says; a "do not reject"

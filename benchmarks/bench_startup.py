@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import statistics as st
 import subprocess
@@ -69,13 +68,19 @@ def write_inputs(folder: Path) -> dict:
 
 
 def _run(cmd, env) -> tuple[float, float, int, str]:
-    """(wall seconds, peak RSS of the process in MB, exit code, stderr tail)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t
-    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return wall, max(after, before) / 1024.0, p.returncode, p.stderr[-400:]
+    """(wall seconds, peak RSS of the process in MB, exit code, stderr tail).
+
+    The peak is that one child's (``os.wait4``): ``getrusage(RUSAGE_CHILDREN)`` is the largest of
+    all children waited for so far, the same number for every later command."""
+    with tempfile.TemporaryFile() as err:
+        t = time.perf_counter()
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t
+        p.returncode = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        tail = err.read().decode("utf-8", "replace")[-400:]
+    return wall, usage.ru_maxrss / 1024.0, p.returncode, tail
 
 
 def startup(quick: bool, fig_dir) -> Section:

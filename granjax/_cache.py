@@ -128,10 +128,40 @@ def _environment() -> str:
 
         from . import __version__
 
+        # the device count and XLA's flags too: an executable serialised in a process with
+        # several (forced) CPU devices crashed a one-device process that loaded it (SIGSEGV in
+        # deserialize_executable, jaxlib 0.10.2)
         _ENV = "|".join([__version__, jax.__version__, jaxlib.__version__, platform.machine(),
                          _cpu(), jax.default_backend(), str(jax.devices()[0].device_kind),
+                         str(len(jax.devices())), os.environ.get("XLA_FLAGS", ""),
                          str(jax.config.jax_enable_x64), _source_fingerprint()])
     return _ENV
+
+
+def _crashed_loading(path: Path) -> bool:
+    """Whether a process died while loading ``path`` (its ``.loading-<pid>`` marker is left and
+    that process is gone): the entry is then removed, so a native crash in jaxlib's
+    deserialisation happens once per entry, not in every later process."""
+    dead = False
+    for marker in path.parent.glob(f"{path.name}.loading-*"):
+        try:
+            pid = int(marker.name.rsplit("-", 1)[1])
+            os.kill(pid, 0)  # alive (another process loading it now): leave it
+        except ProcessLookupError:
+            dead = True
+            try:
+                marker.unlink()
+            except OSError:
+                pass
+        except (ValueError, PermissionError, OSError):
+            continue
+    if dead:
+        try:
+            path.unlink()
+        except OSError:
+            pass
+        compile_stats["broken"] = compile_stats.get("broken", 0) + 1
+    return dead
 
 
 def _signature(args) -> str:
@@ -219,9 +249,13 @@ class Program:
     def _load(path):
         if path is None or not path.is_file():
             return None
+        if _crashed_loading(path):
+            return None  # compiled again (and written anew) by the caller
+        marker = path.with_name(f"{path.name}.loading-{os.getpid()}")
         try:
             from jax.experimental import serialize_executable
 
+            marker.touch()
             with open(path, "rb") as f:
                 blob, in_tree, out_tree, needs_lapack = pickle.load(f)
             if needs_lapack:  # LAPACK kernels find their routines only once initialised
@@ -231,6 +265,11 @@ class Program:
             exe = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
         except Exception:  # noqa: BLE001 - a stale or corrupt entry is compiled again
             return None
+        finally:
+            try:
+                marker.unlink()
+            except OSError:
+                pass
         compile_stats["loaded"] += 1
         _from_disk.add(id(exe))
         return exe

@@ -3,6 +3,8 @@ executable; an entry that cannot run (a kernel missing from it) is dropped and c
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,3 +86,32 @@ def test_other_runtime_errors_are_not_swallowed(tmp_path, monkeypatch):
         pass
     else:  # pragma: no cover
         raise AssertionError("the error was swallowed")
+
+
+def test_an_entry_whose_loader_died_is_compiled_again(tmp_path, monkeypatch):
+    """A process that crashed in jaxlib's native deserialisation leaves its ``.loading-<pid>``
+    marker: the next process removes that entry and compiles the program again (once)."""
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_cache, "_memory", {})
+    x = np.linspace(0.0, 1.0, 6)
+    expected = np.asarray(_program("died")(x))
+    (entry,) = (tmp_path / "programs").glob("test-died-*.bin")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    (entry.parent / f"{entry.name}.loading-{dead}").touch()
+    alive = entry.parent / f"{entry.name}.loading-{os.getpid()}-x"  # not a pid: ignored
+    alive.touch()
+    monkeypatch.setattr(_cache, "_memory", {})
+    stats = dict(_cache.compile_stats)
+    got = np.asarray(_program("died")(x))
+    np.testing.assert_array_equal(got, expected)
+    assert _cache.compile_stats["compiled"] == stats["compiled"] + 1
+    assert _cache.compile_stats["loaded"] == stats["loaded"]
+    assert not list(entry.parent.glob(f"{entry.name}.loading-{dead}"))
+    assert entry.is_file()  # written anew
+    monkeypatch.setattr(_cache, "_memory", {})
+    np.asarray(_program("died")(x))  # a later process loads it again
+    assert _cache.compile_stats["loaded"] == stats["loaded"] + 1

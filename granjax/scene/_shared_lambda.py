@@ -43,7 +43,6 @@ _NEAR = 1e-3  # relative distance to a bound that counts as "next to" it
 #: anything (below it the density table shows no free-volume profile; ``testable`` is false)
 DETECTION = 2.0
 _SEED = 20_000  # the bootstrap's draws are reproducible
-_SHORT_STEPS, _FULL_STEPS = 100, 2000  # the bootstrap's passes and its budget (see _fit_draws)
 #: the upper quantiles of chi-square with one degree of freedom: (Phi^-1(1 - level/2))^2
 _CHI2_1 = {0.05: 3.841458820694124, 0.01: 6.6348966010212145}
 
@@ -121,29 +120,16 @@ def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap
 
 
 def _fit_draws(draws, opts):
-    """Fit the bootstrap draws with a short step budget, then go on, from where they stopped,
-    with only the draws that did not converge in it (in groups of the small batch size), until
-    all have or the full budget is spent. Most draws converge in tens of steps, but a few crawl
-    towards a bound (``lam`` at its maximum) for a thousand; in one batch those few would hold
-    every member's loop (a vmapped loop runs until its slowest member ends). One compiled program
-    (the short one) serves every pass."""
+    """Fit the bootstrap draws in one batched program, the scene fit's own.
+
+    (A first pass with a short step budget, continuing only the draws that had not converged,
+    was 3x faster on the DEM shear scenes, since a few draws crawl towards lam's bound for a
+    thousand steps and hold the whole vmapped loop; but its second compiled program crashed
+    jaxlib 0.10.2 (SIGSEGV in deserialize_executable) when another process loaded it, in two of
+    three fresh-cache test runs. Not used until that is understood.)"""
     from . import _driver as D
 
-    budget = opts.max_steps or _FULL_STEPS
-    short = dataclasses.replace(opts, max_steps=min(_SHORT_STEPS, budget))
-    out = D.fit_many(draws, short)
-    spent = short.max_steps
-    slow = [i for i, o in enumerate(out) if not o.engine_converged]
-    while slow and spent < budget:
-        for g in range(0, len(slow), D.SMALL_CHUNK):
-            group = slow[g:g + D.SMALL_CHUNK]
-            again = [dataclasses.replace(draws[i], starts=(_with_values(draws[i].specs, out[i].values),))
-                     for i in group]
-            for i, o in zip(group, D.fit_many(again, short)):
-                out[i] = o
-        spent += short.max_steps
-        slow = [i for i in slow if not out[i].engine_converged]
-    return out
+    return D.fit_many(draws, opts)
 
 
 def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP, profile_points=21,

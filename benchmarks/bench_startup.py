@@ -67,20 +67,26 @@ def write_inputs(folder: Path) -> dict:
             "table": folder / "profiles.csv"}
 
 
+_TIME = shutil.which("time") or ("/usr/bin/time" if os.path.exists("/usr/bin/time") else None)
+
+
 def _run(cmd, env) -> tuple[float, float, int, str]:
     """(wall seconds, peak RSS of the process in MB, exit code, stderr tail).
 
-    The peak is that one child's (``os.wait4``): ``getrusage(RUSAGE_CHILDREN)`` is the largest of
-    all children waited for so far, the same number for every later command."""
-    with tempfile.TemporaryFile() as err:
+    The peak is read by GNU time (``%M``) around the command: the rusage of a child forked from
+    this process (``getrusage``, ``os.wait4``) counts this process's own pages, shared before
+    the child's exec, so every command would report this benchmark's size. NaN without it."""
+    with tempfile.TemporaryDirectory() as d:
+        peak_file = Path(d) / "peak"
+        full = [_TIME, "-f", "%M", "-o", str(peak_file), *cmd] if _TIME else list(cmd)
         t = time.perf_counter()
-        p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
-        _, status, usage = os.wait4(p.pid, 0)
+        p = subprocess.run(full, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wall = time.perf_counter() - t
-        p.returncode = os.waitstatus_to_exitcode(status)
-        err.seek(0)
-        tail = err.read().decode("utf-8", "replace")[-400:]
-    return wall, usage.ru_maxrss / 1024.0, p.returncode, tail
+        try:
+            peak = float(peak_file.read_text().split()[-1]) / 1024.0
+        except (OSError, ValueError, IndexError):
+            peak = float("nan")
+    return wall, peak, p.returncode, p.stderr[-400:]
 
 
 def startup(quick: bool, fig_dir) -> Section:

@@ -1,5 +1,5 @@
-"""Test-session settings: one compiled-program cache shared by every xdist worker of the run
-(each program compiles once per session, in a fresh folder, so nothing leaks between runs)."""
+"""Test-session settings: a compiled-program cache per xdist worker of the run, in a fresh folder
+(so nothing leaks between runs)."""
 
 import os
 import tempfile
@@ -14,7 +14,11 @@ def pytest_configure(config):
         # the controller makes the folder; workers inherit the variable from it
         os.environ["GRANJAX_TEST_CACHE"] = tempfile.mkdtemp(prefix="granjax-test-cache-")
     if worker is None or "GRANJAX_CACHE_DIR" not in os.environ:
-        os.environ["GRANJAX_CACHE_DIR"] = os.environ["GRANJAX_TEST_CACHE"]
+        # one folder per xdist worker (its subprocesses share it): in three fresh-cache runs a
+        # worker that loaded a batched program the other worker had serialised died in jaxlib's
+        # deserialize_executable (SIGSEGV / abort, jaxlib 0.10.2; root cause not found, see
+        # granjax/_cache.py). Each program then compiles once per worker.
+        os.environ["GRANJAX_CACHE_DIR"] = str(Path(os.environ["GRANJAX_TEST_CACHE"]) / (worker or "main"))
     os.environ.setdefault("MPLBACKEND", "Agg")
 
 

@@ -39,7 +39,7 @@ def test_readme_numbers_are_the_fit(name, results):
     b = [float(x) for x in _NUMBER.findall(fitted)]
     assert len(a) == len(b), f"README of {name} and the fit differ:\n{stated}\n----\n{fitted}"
     np.testing.assert_allclose(a, b, rtol=2e-3, atol=1e-12, err_msg=f"fits/{name}: README numbers differ from the fit")
-    assert "shared/" not in text  # the repository is self-contained
+    assert "../" not in text  # the repository is self-contained: no path leaves it
 
 
 def _series(fd, name):

@@ -67,7 +67,7 @@ def test_notebooks_exist_and_are_clean():
             if cell.cell_type == "code":
                 assert not cell.get("outputs") and cell.get("execution_count") is None, \
                     f"{p.name} is stored with outputs"
-            assert "/work/" not in cell.source and "../shared" not in cell.source, p.name
+            assert "/work/" not in cell.source and "../" not in cell.source, p.name  # no path outside the repository
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])

@@ -25,6 +25,12 @@ def rational_h_stop(theta, mu_1, mu_2, length):
     return length * (mu_2 - t) / (t - mu_1)
 
 
+def published_rational_h_stop(law, length_key):
+    """h_stop(theta) of a paper's rational law: its delta_1_deg, delta_2_deg and length."""
+    mu_1, mu_2 = tangents(law["delta_1_deg"], law["delta_2_deg"])
+    return lambda theta: rational_h_stop(theta, mu_1, mu_2, law[length_key])
+
+
 class Tables:
     """The folder's parameters.toml, its seeded noise and the writer of its tables."""
 

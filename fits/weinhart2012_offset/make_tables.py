@@ -10,15 +10,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _generated import Tables, rational_h_stop, tangents  # noqa: E402
+from _generated import Tables, published_rational_h_stop  # noqa: E402
 
 tables = Tables(__file__)
 law, gen = tables.spec["weinhart_2012_dem"], tables.gen
-mu_1, mu_2 = tangents(law["delta_1_deg"], law["delta_2_deg"])
-
-
-def h_stop(theta):
-    return rational_h_stop(theta, mu_1, mu_2, law["A"])  # lengths in d: L = A d
+h_stop = published_rational_h_stop(law, "A")  # lengths in d: L = A d
 
 
 tables.write_curve("h_stop", gen["h_stop_angles_deg"], h_stop(np.radians(gen["h_stop_angles_deg"])),

@@ -114,22 +114,14 @@ def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap
                                              starts=(_with_values(sep_specs, sep.values),
                                                      _with_values(sep_specs, start))))
     opts = opts or D.FitOptions()
-    out_sh = _fit_draws(draws_sh, opts)
-    out_sep = _fit_draws(draws_sep, opts)
+    # one batched program, the scene fit's own, runs until its slowest draw ends (a few crawl
+    # towards lam's bound for a thousand steps). A two-pass budget (short, then only the
+    # unconverged) was 3x faster; its extra program was suspected in a jaxlib 0.10.2 crash while
+    # loading programs (granjax/_cache.py), which came without it too: not restored until that
+    # is understood.
+    out_sh = D.fit_many(draws_sh, opts)
+    out_sep = D.fit_many(draws_sep, opts)
     return np.array([max(a.m2loglike - b.m2loglike, 0.0) for a, b in zip(out_sh, out_sep)])
-
-
-def _fit_draws(draws, opts):
-    """Fit the bootstrap draws in one batched program, the scene fit's own.
-
-    (A first pass with a short step budget, continuing only the draws that had not converged,
-    was 3x faster on the DEM shear scenes, since a few draws crawl towards lam's bound for a
-    thousand steps and hold the whole vmapped loop; but its second compiled program crashed
-    jaxlib 0.10.2 (SIGSEGV in deserialize_executable) when another process loaded it, in two of
-    three fresh-cache test runs. Not used until that is understood.)"""
-    from . import _driver as D
-
-    return D.fit_many(draws, opts)
 
 
 def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP, profile_points=21,

@@ -29,7 +29,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-__all__ = ["Program", "cache_dir", "enable_compilation_cache", "compile_stats"]
+__all__ = ["Program", "cache_dir", "enable_compilation_cache", "compile_stats", "trim_compiled"]
 
 _OFF = {"", "0", "off", "none", "false", "no"}
 _enabled: Path | None = None
@@ -43,6 +43,51 @@ compile_stats = {"compiled": 0, "loaded": 0, "reused": 0, "compile_s": 0.0, "pro
 
 #: ids of the executables loaded from disk (kept alive by ``_memory``)
 _from_disk: set = set()
+
+
+def _map_limit() -> int:
+    try:
+        return int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        return 0  # not Linux: no such limit known
+
+
+_MAP_LIMIT = _map_limit()
+
+
+def _map_count() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
+def trim_compiled(fraction: float = 0.6) -> bool:
+    """Drop the compiled programs held in memory when the process has used ``fraction`` of its
+    memory-map budget; return whether it did.
+
+    Why: every XLA CPU executable (jaxlib 0.10) keeps its machine code in about 18 separate memory
+    mappings, and nothing frees an executable while a jit cache holds it. A long-lived process
+    that compiles a few thousand programs (a notebook fitting scenes of many shapes, a test
+    suite) reaches Linux's ``vm.max_map_count`` (65,530 by default); the next ``mmap`` inside
+    XLA fails and the process dies with SIGSEGV in compilation or in ``deserialize_executable``.
+    Dropping granjax's programs and JAX's caches (``jax.clear_caches``) unmaps them; a later call
+    compiles (or loads from disk) again. Called before every compile or load; no-op where the
+    limit is unknown."""
+    if not _MAP_LIMIT or _map_count() < fraction * _MAP_LIMIT:
+        return False
+    import gc
+
+    import jax
+
+    with _lock:
+        _memory.clear()
+        _from_disk.clear()
+    jax.clear_caches()
+    gc.collect()
+    compile_stats["trimmed"] = compile_stats.get("trimmed", 0) + 1
+    return True
 
 
 def _missing_kernel(exc) -> bool:
@@ -203,6 +248,8 @@ class Program:
 
     def executable(self, *args):
         ident = self._id(args)
+        if ident not in _memory:
+            trim_compiled()
         with _lock:
             exe = _memory.get(ident)
             if exe is not None:

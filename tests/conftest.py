@@ -1,4 +1,5 @@
-"""Test-session settings: no persistent compiled-program cache (see pytest_configure), Agg."""
+"""Test-session settings: no persistent compiled-program cache (see pytest_configure), Agg, and
+compiled programs dropped before a worker runs out of memory maps (pytest_runtest_teardown)."""
 
 import os
 from pathlib import Path
@@ -9,11 +10,21 @@ import pytest
 def pytest_configure(config):
     if "GRANJAX_CACHE_DIR" not in os.environ:
         # No persistent program cache in the suite's processes (tests/test_cache.py tests it in
-        # folders of its own): in five fresh-clone runs a worker that had loaded serialised
-        # executables died once per run in jaxlib 0.10.2 (SIGSEGV/abort in deserialize_executable,
-        # once in a later XLA compile of the same process). Every process compiles what it needs.
+        # folders of its own): a test run writes nothing into the user's ~/.cache, and no test's
+        # result depends on which worker filled a shared cache first. (This was first turned off
+        # for worker crashes in jaxlib; their cause was the memory-map budget, see below.)
         os.environ["GRANJAX_CACHE_DIR"] = "off"
     os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def pytest_runtest_teardown(item, nextitem):
+    # A worker process runs hundreds of tests that compile thousands of XLA programs, ~18 memory
+    # maps each: without this it reaches vm.max_map_count (65,530) and dies with SIGSEGV inside
+    # XLA (granjax._cache.trim_compiled explains; Program does the same before each compile).
+    # Half the budget here leaves room for a test's own compiles that happen outside Program.
+    from granjax._cache import trim_compiled
+
+    trim_compiled(0.5)
 
 
 ROOT = Path(__file__).resolve().parents[1]

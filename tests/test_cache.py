@@ -115,3 +115,36 @@ def test_an_entry_whose_loader_died_is_compiled_again(tmp_path, monkeypatch):
     monkeypatch.setattr(_cache, "_memory", {})
     np.asarray(_program("died")(x))  # a later process loads it again
     assert _cache.compile_stats["loaded"] == stats["loaded"] + 1
+
+
+@pytest.mark.skipif(not _cache._MAP_LIMIT, reason="no vm.max_map_count on this system (not Linux)")
+def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatch, no_program_cache):
+    # Each XLA CPU executable holds ~18 memory maps; a worker that kept thousands reached
+    # vm.max_map_count and died with SIGSEGV inside XLA. Here the budget is set just above the
+    # current use, 40 programs are compiled, and trimming must give the maps back.
+    monkeypatch.setattr(_cache, "_memory", {})
+    monkeypatch.setattr(_cache, "_from_disk", set())
+    progs = [_cache.Program(f"test-maps-{i}", lambda x, i=i: jnp.cumsum(jnp.sin(x)) * i, ("maps", i))
+             for i in range(40)]
+    x = np.linspace(0.0, 1.0, 9)
+    before = _cache._map_count()
+    for p in progs:
+        p(x)
+    grown = _cache._map_count()
+    assert len(_cache._memory) == 40
+    assert grown - before > 40  # several maps per executable: the reason for trimming
+    monkeypatch.setattr(_cache, "_MAP_LIMIT", grown + 1)
+    trimmed = _cache.compile_stats.get("trimmed", 0)
+    assert not _cache.trim_compiled(1.0)  # under the budget: nothing dropped
+    assert len(_cache._memory) == 40
+    assert _cache.trim_compiled(0.9)
+    assert _cache.compile_stats["trimmed"] == trimmed + 1
+    assert _cache._memory == {}
+    assert _cache._map_count() < before + (grown - before) / 2
+    # a program called after the trim compiles again and gives the same numbers
+    np.testing.assert_array_equal(np.asarray(progs[3](x)), np.cumsum(np.sin(x)) * 3)
+
+
+def test_no_trim_where_the_map_limit_is_unknown(monkeypatch):
+    monkeypatch.setattr(_cache, "_MAP_LIMIT", 0)
+    assert not _cache.trim_compiled(0.0)

@@ -17,7 +17,36 @@ import numpy as np
 
 from .._errors import DataError
 
-__all__ = ["attach_posterior"]
+__all__ = ["attach_posterior", "mixing_notes"]
+
+
+def mixing_notes(summary, draws, *, r_hat_max=1.01, outside=0.10):
+    """Notes on parameters whose chains disagree (``r_hat >= r_hat_max``).
+
+    A chain with more than ``outside`` of its draws beyond the central 99 % of the other chains'
+    pooled draws is named: it sits in, or visits, a region the others never reach (another mode
+    of the posterior, or a tail crossed rarely), which more draws of the same chains cure only
+    slowly. Otherwise the chains have merely mixed slowly, and more draws help."""
+    notes = []
+    for name, row in summary.items():
+        if row["r_hat"] < r_hat_max:
+            continue
+        d = np.asarray(draws[name], float)
+        apart = []
+        for c in range(d.shape[0]):
+            lo, hi = np.quantile(np.delete(d, c, axis=0), [0.005, 0.995])
+            frac = float(np.mean((d[c] < lo) | (d[c] > hi)))
+            if frac > outside:
+                apart.append(f"chain {c} ({100 * frac:.0f} % of its draws)")
+        if apart:
+            notes.append(f"posterior: r_hat {row['r_hat']:.3f} for {name}: {', '.join(apart)} outside the "
+                         "range of the other chains: another mode, or a tail the chains cross rarely, "
+                         "which more draws of the same chains may not cure; read the draws "
+                         "(posterior.csv), not only the summary")
+        else:
+            notes.append(f"posterior: r_hat {row['r_hat']:.3f} for {name}: the chains have not mixed; "
+                         "draw more (--posterior-samples)")
+    return notes
 
 
 def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4, seed=0):
@@ -56,10 +85,7 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
                                         "series": np.asarray(series, dtype=object),
                                         "x": np.concatenate(x), "y": np.concatenate(y),
                                         "y_err": np.full(len(panel), np.nan)})
-    bad = [k for k, s in summary.items() if not s["r_hat"] < 1.01]
-    if bad:
-        result.notes.append(f"posterior: r_hat >= 1.01 for {', '.join(bad)}: the chains have not mixed; "
-                            "draw more (num_warmup, num_samples)")
+    result.notes.extend(mixing_notes(summary, post.draws))
     if sum(post.divergences):
         result.notes.append(f"posterior: {int(sum(post.divergences))} divergent transition(s)")
     return post

@@ -173,9 +173,9 @@ def _environment() -> str:
 
         from . import __version__
 
-        # the device count and XLA's flags too: an executable serialised in a process with
-        # several (forced) CPU devices crashed a one-device process that loaded it (SIGSEGV in
-        # deserialize_executable, jaxlib 0.10.2)
+        # the device count and XLA's flags too: an executable is compiled for its process's
+        # devices and flags (a crash once blamed on this was the memory-map budget, see
+        # trim_compiled)
         _ENV = "|".join([__version__, jax.__version__, jaxlib.__version__, platform.machine(),
                          _cpu(), jax.default_backend(), str(jax.devices()[0].device_kind),
                          str(len(jax.devices())), os.environ.get("XLA_FLAGS", ""),

@@ -116,9 +116,10 @@ def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap
     opts = opts or D.FitOptions()
     # one batched program, the scene fit's own, runs until its slowest draw ends (a few crawl
     # towards lam's bound for a thousand steps). A two-pass budget (short, then only the
-    # unconverged) was 3x faster; its extra program was suspected in a jaxlib 0.10.2 crash while
-    # loading programs (granjax/_cache.py), which came without it too: not restored until that
-    # is understood.
+    # unconverged, git show 096be10^) was 3x faster; it was reverted for worker crashes that it
+    # did not cause (the memory-map budget, granjax/_cache.py trim_compiled). Before it returns,
+    # its continuation pass needs checking against fit_many's per-table scale estimation, which
+    # starts again from scratch in every call.
     out_sh = D.fit_many(draws_sh, opts)
     out_sep = D.fit_many(draws_sep, opts)
     return np.array([max(a.m2loglike - b.m2loglike, 0.0) for a, b in zip(out_sh, out_sep)])

@@ -43,6 +43,7 @@ _NEAR = 1e-3  # relative distance to a bound that counts as "next to" it
 #: anything (below it the density table shows no free-volume profile; ``testable`` is false)
 DETECTION = 2.0
 _SEED = 20_000  # the bootstrap's draws are reproducible
+_SHORT_STEPS, _FULL_STEPS = 100, 2000  # the bootstrap's passes and its budget (see _fit_draws)
 #: the upper quantiles of chi-square with one degree of freedom: (Phi^-1(1 - level/2))^2
 _CHI2_1 = {0.05: 3.841458820694124, 0.01: 6.6348966010212145}
 
@@ -114,15 +115,40 @@ def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap
                                              starts=(_with_values(sep_specs, sep.values),
                                                      _with_values(sep_specs, start))))
     opts = opts or D.FitOptions()
-    # one batched program, the scene fit's own, runs until its slowest draw ends (a few crawl
-    # towards lam's bound for a thousand steps). A two-pass budget (short, then only the
-    # unconverged, git show 096be10^) was 3x faster; it was reverted for worker crashes that it
-    # did not cause (the memory-map budget, granjax/_cache.py trim_compiled). Before it returns,
-    # its continuation pass needs checking against fit_many's per-table scale estimation, which
-    # starts again from scratch in every call.
-    out_sh = D.fit_many(draws_sh, opts)
-    out_sep = D.fit_many(draws_sep, opts)
+    out_sh = _fit_draws(draws_sh, opts)
+    out_sep = _fit_draws(draws_sep, opts)
     return np.array([max(a.m2loglike - b.m2loglike, 0.0) for a, b in zip(out_sh, out_sep)])
+
+
+def _fit_draws(draws, opts):
+    """Fit the bootstrap draws with a short step budget, then go on, from where they stopped,
+    with only the draws that did not converge in it (in groups of the small batch size), until
+    all have or the full budget is spent.
+
+    Why: most draws converge in tens of steps, but a few crawl towards a bound (``lam`` at its
+    maximum) for a thousand; in one batch those few hold every member's loop (a vmapped loop
+    runs until its slowest member ends). On fits/dem_shear_U0.5 this is 3x faster than one
+    batch. One compiled program (the short one) serves every pass. A continued draw starts
+    from its last values and estimates its tables' error scales again (``fit_many``), so it
+    ends at the same fixed point (values converged at the scales their own residuals give) as
+    a draw that converged in the first pass."""
+    from . import _driver as D
+
+    budget = opts.max_steps or _FULL_STEPS
+    short = dataclasses.replace(opts, max_steps=min(_SHORT_STEPS, budget))
+    out = D.fit_many(draws, short)
+    spent = short.max_steps
+    slow = [i for i, o in enumerate(out) if not o.engine_converged]
+    while slow and spent < budget:
+        for g in range(0, len(slow), D.SMALL_CHUNK):
+            group = slow[g:g + D.SMALL_CHUNK]
+            again = [dataclasses.replace(draws[i], starts=(_with_values(draws[i].specs, out[i].values),))
+                     for i in group]
+            for i, o in zip(group, D.fit_many(again, short)):
+                out[i] = o
+        spent += short.max_steps
+        slow = [i for i in slow if not out[i].engine_converged]
+    return out
 
 
 def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP, profile_points=21,

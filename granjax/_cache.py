@@ -53,6 +53,7 @@ def _map_limit() -> int:
 
 
 _MAP_LIMIT = _map_limit()
+_after_trim = 0  # the map count the last trim left
 
 
 def _map_count() -> int:
@@ -75,7 +76,12 @@ def trim_compiled(fraction: float = 0.6) -> bool:
     Dropping granjax's programs and JAX's caches (``jax.clear_caches``) unmaps them; a later call
     compiles (or loads from disk) again. Called before every compile or load; no-op where the
     limit is unknown."""
-    if not _MAP_LIMIT or _map_count() < fraction * _MAP_LIMIT:
+    global _after_trim
+    if not _MAP_LIMIT:
+        return False
+    # after a trim that left many maps (held by objects outside these caches), the next one
+    # waits until a tenth of the budget more is used: no recompiling everything at every call
+    if _map_count() < max(fraction * _MAP_LIMIT, _after_trim + 0.1 * _MAP_LIMIT):
         return False
     import gc
 
@@ -87,6 +93,7 @@ def trim_compiled(fraction: float = 0.6) -> bool:
     jax.clear_caches()
     gc.collect()
     compile_stats["trimmed"] = compile_stats.get("trimmed", 0) + 1
+    _after_trim = _map_count()
     return True
 
 

@@ -124,6 +124,7 @@ def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatc
     # current use, 40 programs are compiled, and trimming must give the maps back.
     monkeypatch.setattr(_cache, "_memory", {})
     monkeypatch.setattr(_cache, "_from_disk", set())
+    monkeypatch.setattr(_cache, "_after_trim", 0)
     progs = [_cache.Program(f"test-maps-{i}", lambda x, i=i: jnp.cumsum(jnp.sin(x)) * i, ("maps", i))
              for i in range(40)]
     x = np.linspace(0.0, 1.0, 9)
@@ -143,6 +144,23 @@ def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatc
     assert _cache._map_count() < before + (grown - before) / 2
     # a program called after the trim compiles again and gives the same numbers
     np.testing.assert_array_equal(np.asarray(progs[3](x)), np.cumsum(np.sin(x)) * 3)
+
+
+def test_maps_held_elsewhere_do_not_make_every_call_trim(monkeypatch):
+    # where the maps a trim leaves are still above the threshold (held by objects outside the
+    # caches), the next trim waits for a tenth of the budget more: no recompiling at every call
+    monkeypatch.setattr(_cache, "_MAP_LIMIT", 1)
+    monkeypatch.setattr(_cache, "_after_trim", 0)
+    assert _cache.trim_compiled(0.5)  # first everything this process can give back
+    now = _cache._map_count()
+    monkeypatch.setattr(_cache, "_MAP_LIMIT", now + 10)
+    monkeypatch.setattr(_cache, "_after_trim", 0)
+    assert _cache.trim_compiled(0.5)
+    left = _cache._after_trim
+    assert left > 0.5 * _cache._MAP_LIMIT
+    assert not _cache.trim_compiled(0.5)  # still above the threshold, but nothing grew
+    monkeypatch.setattr(_cache, "_after_trim", left - 0.1 * _cache._MAP_LIMIT - 1)
+    assert _cache.trim_compiled(0.5)  # a tenth of the budget more in use: trims again
 
 
 def test_no_trim_where_the_map_limit_is_unknown(monkeypatch):

@@ -178,10 +178,23 @@ def _run(args) -> int:
                            for k, t in sc.tables.items())
         _say(args, f"{args.scene}: valid {sc.kind} scene; tables: {tables}")
         return EXIT_OK
+    from ._errors import DataError, OutputError, ParameterError
+
     out = args.out if getattr(args, "out", None) else _default_out(args.scene)
+    out_error = None
     if args.command in ("fit", "simulate") or args.out:
-        check_output_dir(out)  # before any work: a wrong --out is reported at once
-    scene = _api.validate_scene(args.scene)  # every input check, before JAX is imported
+        try:
+            check_output_dir(out)  # before any work: a wrong --out is reported at once
+        except OutputError as exc:
+            out_error = exc
+    try:
+        scene = _api.validate_scene(args.scene)  # every input check, before JAX is imported
+    except (DataError, ParameterError) as exc:
+        if out_error is not None:  # both wrong: say both at once, not one per run
+            raise type(exc)(f"{exc} (and --out: {out_error})") from exc
+        raise
+    if out_error is not None:
+        raise out_error
     from ._cache import enable_compilation_cache
 
     enable_compilation_cache()

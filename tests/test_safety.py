@@ -67,6 +67,20 @@ def test_out_pointing_at_the_users_folder_deletes_nothing(lab, capsys):
     assert _tree(lab.parent) == before
 
 
+def test_a_typo_and_a_wrong_out_are_reported_together(lab, capsys):
+    # a misnamed column and --out at the user's own folder: one run names both, writes nothing
+    (lab / "scene.toml").write_text(SCENE.replace('path = "velocity.csv"\n',
+                                                  'path = "velocity.csv"\ncolumns = { v = "velocty" }\n'))
+    before = _tree(lab.parent)
+    rc, err = _run(["fit", lab / "scene.toml", "--out", lab, "--no-plots", "-q"], capsys)
+    assert rc == 2 and "velocty" in err and "(and --out:" in err and "another folder" in err
+    assert _tree(lab.parent) == before
+    # each alone: only its own message
+    rc, err = _run(["fit", lab / "scene.toml", "--out", lab.parent / "new", "--no-plots", "-q"], capsys)
+    assert rc == 2 and "velocty" in err and "--out" not in err
+    assert _tree(lab.parent) == before
+
+
 def test_out_naming_a_file_is_refused_untouched(lab, capsys):
     target = lab / "analysis.ipynb"
     before = _tree(lab.parent)

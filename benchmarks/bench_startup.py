@@ -12,8 +12,11 @@ all alike), and the ratios are taken within the round, then the median over roun
 * ``granjax fit`` of one table of 200 profiles (30 layers each, symmetric), warm, against
   ``benchmarks/scipy_loop_script.py`` (a plain scipy loop over the same profiles).
 
-Peak memory is the largest resident set of the process (``getrusage`` of the children); compile
-times are those granjax records for its programs (``GRANJAX_COMPILE_STATS``).
+Two more commands measure the floor of the 200-profile target: ``granjax validate`` of the
+batch scene (reading and checking the table, no JAX) and the import of what ``granjax fit``
+loads (``granjax.scene`` and JAX). Peak memory is the largest resident set of the process (GNU
+time's ``%M``); compile times are those granjax records for its programs
+(``GRANJAX_COMPILE_STATS``).
 """
 
 from __future__ import annotations
@@ -117,6 +120,9 @@ def startup(quick: bool, fig_dir) -> Section:
                                   "--no-progress"], warm),
             "scipy_loop": ([sys.executable, str(HERE / "scipy_loop_script.py"), str(inp["table"]), "--out",
                             str(tmp / "o-loop.csv")], base),
+            "validate_batch": (cli + ["validate", str(inp["batch"])], base),
+            "import_fit": ([sys.executable, "-c", "import granjax.scene._driver, granjax.fit, jax; "
+                            "jax.numpy.zeros(1).block_until_ready()"], base),
         }
         # warm the cache once (and record the compile times of a cold process)
         for name, extra in (("fit", inp["scene"]), ("batch", inp["batch"])):
@@ -146,6 +152,10 @@ def startup(quick: bool, fig_dir) -> Section:
             for k, (ref, _) in TARGETS.items():
                 ratios[k].append(this[k] / this[ref])
             ratios.setdefault("fit_warm_vs_scipy", []).append(this["fit_warm"] / this["scipy_script"])
+            ratios.setdefault("floor_vs_scipy_loop", []).append(this["floor"] / this["scipy_loop"])
+            ratios.setdefault("import_fit_vs_scipy_loop", []).append(this["import_fit"] / this["scipy_loop"])
+            ratios.setdefault("batch_rest_s", []).append(this["batch_warm"] - this["import_fit"]
+                                                         - this["validate_batch"])
         agree = _agreement(tmp)
     med = {k: st.median(v) for k, v in times.items()}
     rmed = {k: st.median(v) for k, v in ratios.items()}
@@ -160,7 +170,9 @@ def startup(quick: bool, fig_dir) -> Section:
     names = {"floor": "floor (import jax)", "help": "granjax --help", "validate": "granjax validate SCENE",
              "fit_warm": "granjax fit SCENE --no-plots, warm cache", "fit_cold": "the same, empty cache",
              "scipy_script": "scipy script (one fit, 10 starts)", "batch_warm": "granjax fit, 200 profiles, warm",
-             "scipy_loop": "scipy loop over the 200 profiles"}
+             "scipy_loop": "scipy loop over the 200 profiles",
+             "validate_batch": "granjax validate of the 200-profile scene (no JAX)",
+             "import_fit": "import of what granjax fit loads (granjax.scene, JAX)"}
     rows = []
     for k, label in names.items():
         target = TARGETS.get(k)
@@ -169,6 +181,18 @@ def startup(quick: bool, fig_dir) -> Section:
         rows.append([label, fmt_time(med[k]), f"{rss[k]:.0f} MB", ratio])
     sec.table(["process", "wall time (median)", "peak RSS", "ratio (median of rounds)"], rows)
     sec.text(f"granjax fit, warm, against the scipy script: {rmed['fit_warm_vs_scipy']:.2f}x.")
+    left = med["scipy_loop"] - med["import_fit"]
+    budget = (f"the imports alone take {rmed['import_fit_vs_scipy_loop']:.2f}x the whole scipy loop process"
+              if left <= 0 else f"after the imports that leaves {fmt_time(left)} for everything else")
+    sec.text(
+        "The floor of the 200-profile target: a process that only imports JAX takes "
+        f"{rmed['floor_vs_scipy_loop']:.2f}x the scipy loop process (which imports only numpy and scipy), "
+        f"one that imports what `granjax fit` loads {rmed['import_fit_vs_scipy_loop']:.2f}x. Reading and "
+        f"checking the table takes {fmt_time(med['validate_batch'])} on its own (`granjax validate`, no JAX); "
+        "loading the compiled batch program, the 200 fits and writing result.json and the CSVs take "
+        f"about {fmt_time(rmed['batch_rest_s'])} more (median of rounds; the interpreter start is in both). For 1.0x the whole process would have to "
+        f"end within the scipy loop's {fmt_time(med['scipy_loop'])}: {budget}. The in-process batch "
+        "throughput against a scipy loop is section 3.")
     if compile_rows:
         sec.text("Programs compiled by a cold process (`GRANJAX_COMPILE_STATS`): trace, lowering and XLA "
                  "compilation of each, and the size of its serialised executable (what a warm process loads).")

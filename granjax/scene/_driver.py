@@ -513,14 +513,34 @@ def _mesh(chunks: int):
 
 
 def _run_members(prog, members, grid, problem, progress=None):
-    """``members``: list of (x0, data); run in chunks of a fixed size (padded with the last).
+    """``members``: list of (x0, data); run in chunks of two fixed sizes (see :func:`_segments`),
+    a last partial chunk padded with its last member.
 
-    With several devices, up to ``n_devices`` chunks run at once, one per device (the members'
-    axis sharded over them): each device fits the same chunks, of the same size, as one device
-    would, so the results are bit for bit the one-device results."""
+    With several devices, up to ``n_devices`` chunks of a size run at once, one per device (the
+    members' axis sharded over them): each device fits the same chunks, of the same size, as
+    one device would, so the results are bit for bit the one-device results."""
+    results = []
+    for start, stop, size in _segments(len(members)):
+        results.extend(_run_chunks(prog, members[start:stop], size, grid, problem, progress))
+    return results
+
+
+def _segments(n: int) -> list:
+    """``(start, stop, chunk size)``: whole chunks of ``CHUNK``, then the rest in chunks of
+    ``SMALL_CHUNK``. Two sizes only: each batched fit program takes 10 to 25 s to compile on a
+    small CPU. The rest is not padded to a whole ``CHUNK``: every padded member of a vmapped fit
+    costs as much as a real one (200 bootstrap draws in one chunk of 512 did 2.6x the work;
+    fits/dem_shear_U0.1 ran 20 % faster in chunks of 32, with the same numbers)."""
+    whole = n // CHUNK * CHUNK
+    out = [(0, whole, CHUNK)] if whole else []
+    if n > whole:
+        out.append((whole, n, SMALL_CHUNK))
+    return out
+
+
+def _run_chunks(prog, members, size, grid, problem, progress):
     import jax
 
-    size = _chunk(len(members))
     mesh = _mesh(-(-len(members) // size))
     step = size * (1 if mesh is None else mesh.devices.size)
     run = prog if mesh is None else _sharded(prog, mesh)
@@ -541,11 +561,6 @@ def _run_members(prog, members, grid, problem, progress=None):
         if progress is not None:
             progress(n)
     return results
-
-
-def _chunk(n: int) -> int:
-    # two shapes only: each batched fit program takes 10 to 25 s to compile on a small CPU
-    return SMALL_CHUNK if n <= SMALL_CHUNK else CHUNK
 
 
 def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None, progress=None) -> list:

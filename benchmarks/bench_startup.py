@@ -190,7 +190,8 @@ def startup(quick: bool, fig_dir) -> Section:
         f"one that imports what `granjax fit` loads {rmed['import_fit_vs_scipy_loop']:.2f}x. Reading and "
         f"checking the table takes {fmt_time(med['validate_batch'])} on its own (`granjax validate`, no JAX); "
         "loading the compiled batch program, the 200 fits and writing result.json and the CSVs take "
-        f"about {fmt_time(rmed['batch_rest_s'])} more (median of rounds; the interpreter start is in both). For 1.0x the whole process would have to "
+        f"about {fmt_time(rmed['batch_rest_s'])} more (median of rounds; the interpreter start is in "
+        "both). For 1.0x the whole process would have to "
         f"end within the scipy loop's {fmt_time(med['scipy_loop'])}: {budget}. The in-process batch "
         "throughput against a scipy loop is section 3.")
     if compile_rows:

@@ -117,7 +117,11 @@ def test_an_entry_whose_loader_died_is_compiled_again(tmp_path, monkeypatch):
     assert _cache.compile_stats["loaded"] == stats["loaded"] + 1
 
 
-@pytest.mark.skipif(not _cache._MAP_LIMIT, reason="no vm.max_map_count on this system (not Linux)")
+# Skipped off Linux only: there is no vm.max_map_count (nor /proc/self/maps) to measure, and
+# trim_compiled is then a no-op, which test_no_trim_where_the_map_limit_is_unknown asserts. CI
+# and the project's machines are Linux, where this test always runs.
+@pytest.mark.skipif(not _cache._MAP_LIMIT, reason="no vm.max_map_count on this system (not Linux): "
+                    "trim_compiled is a no-op there, tested by test_no_trim_where_the_map_limit_is_unknown")
 def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatch, no_program_cache):
     # Each XLA CPU executable holds ~18 memory maps; a worker that kept thousands reached
     # vm.max_map_count and died with SIGSEGV inside XLA. Here the budget is set just above the

@@ -303,3 +303,36 @@ def nist(name: str, start: int = 1) -> Problem:
         nist_np_residuals, (prob.x, prob.y, name), x0,
         np.full(k, -np.inf), np.full(k, np.inf), cert, absolute_sigma=False, max_steps=3000,
         reference=cert, note=f"{prob.y.size} points, start {start}, unweighted")
+
+
+# ------------------------------------------------------------------------------- two wells
+
+WELL_WIDTH = 0.2
+WELL_BOUNDS = (-3.0, 3.0)
+
+
+def two_wells(values):
+    """A likelihood with two separated modes: chi2 = ((x^2 - 1) / 0.2)^2 + ((x - 2) / 2)^2, wells
+    at x = -1 and +1 with 12.5 in -log L between them at x = 0, the right well the heavier (the
+    second term); flat prior on [-3, 3]."""
+    x = values["x"]
+    return jnp.stack([(x**2 - 1) / WELL_WIDTH, (x - 2) / 2])
+
+
+def two_wells_np(x):
+    """The same, -chi2/2 of a NumPy float (for emcee)."""
+    return -0.5 * (((x**2 - 1) / WELL_WIDTH) ** 2 + ((x - 2) / 2) ** 2)
+
+
+def two_wells_exact() -> tuple[float, float]:
+    """The posterior weight of the right well (x > 0) and the posterior mean, by quadrature."""
+    from scipy import integrate
+
+    lo, hi = WELL_BOUNDS
+
+    def dens(x):
+        return np.exp(two_wells_np(x))
+    z = integrate.quad(dens, lo, hi, points=[-1, 0, 1])[0]
+    right = integrate.quad(dens, 0, hi, points=[1])[0] / z
+    mean = integrate.quad(lambda x: x * dens(x), lo, hi, points=[-1, 0, 1])[0] / z
+    return right, mean

@@ -110,7 +110,61 @@ def posterior(quick: bool, fig_dir) -> Section:
              "of the JAX model), model calls for emcee. Posterior sd against the least-squares "
              "error bars (granjax): " + ", ".join(
                  f"{n} {summary.loc[n, 'sd'] / float(fit.stderr[n]):.3f}" for n in prob.names) + ".")
+    wells = _two_wells(sec, quick)
     sec.headline = {"granjax_time_per_ess_s": per_g, "emcee_time_per_ess_s": per_e,
                     "speedup": per_e / per_g, "granjax_first_call_s": g["first"],
-                    "granjax_min_ess": g["ess"], "emcee_min_ess": e["ess"]}
+                    "granjax_min_ess": g["ess"], "emcee_min_ess": e["ess"],
+                    "two_wells_weight_error": wells}
     return sec
+
+
+def _two_wells(sec, quick):
+    """Two separated modes (``_fit_problems.two_wells``): the weight of the right well from NUTS
+    alone, replica exchange and emcee against quadrature, as a table of ``sec``; returns each
+    sampler's error in that weight."""
+    import emcee
+
+    from granjax.fit import Param
+
+    right, _ = P.two_wells_exact()
+    params = {"x": Param(0.9, min=P.WELL_BOUNDS[0], max=P.WELL_BOUNDS[1])}
+    n = 300 if quick else 1000
+    rows, errors = [], {}
+    for label, k in (("granjax NUTS", 1), ("granjax replica exchange, 6 replicas", 6)):
+        sample(P.two_wells, params, key=0, temperatures=k, num_warmup=n, num_samples=n)
+        t0 = time.perf_counter()
+        post = sample(P.two_wells, params, key=1, temperatures=k, num_warmup=n, num_samples=n)
+        wall = time.perf_counter() - t0
+        d = post.draws["x"]
+        w = (d > 0).mean(axis=1)
+        errors[label] = float((d > 0).mean() - right)
+        rows.append([label, fmt_time(wall), d.size, f"{(d > 0).mean():.3f}",
+                     " ".join(f"{v:.2f}" for v in w), f"{_diagnostics.r_hat(d):.4f}",
+                     f"{int(post.divergences.sum())} divergent"])
+    lo, hi = P.WELL_BOUNDS
+
+    def log_prob(p):
+        return -np.inf if not lo < p[0] < hi else P.two_wells_np(p[0])
+
+    walkers, steps = 16, (3 * n)
+    p0 = 1.0 + 0.01 * np.random.default_rng(0).normal(size=(walkers, 1))
+    sampler = emcee.EnsembleSampler(walkers, 1, log_prob)
+    sampler.random_state = np.random.RandomState(1).get_state()
+    t0 = time.perf_counter()
+    sampler.run_mcmc(p0, steps)
+    wall = time.perf_counter() - t0
+    d = sampler.get_chain(discard=steps // 3)[:, :, 0].T
+    errors["emcee"] = float((d > 0).mean() - right)
+    rows.append(["emcee (16 walkers, started in the right well)", fmt_time(wall), d.size,
+                 f"{(d > 0).mean():.3f}", f"walkers {(d > 0).mean(axis=1).min():.2f}.."
+                 f"{(d > 0).mean(axis=1).max():.2f}", f"{_diagnostics.r_hat(d):.4f}",
+                 f"acceptance {np.mean(sampler.acceptance_fraction):.2f}"])
+    sec.table(["sampler (two wells)", "wall", "draws", "weight of x > 0", "per chain", "r_hat",
+               "note"], rows)
+    sec.text(f"Two wells (benchmarks/_fit_problems.py `two_wells`): the weight of x > 0 is "
+             f"{right:.4f} by quadrature. Every sampler starts in the right well (emcee in a "
+             "small ball at x = 1, as its documentation suggests); 4 chains of "
+             f"{n} warmup and {n} kept draws for granjax, {walkers} walkers of {steps} steps "
+             "(the first third discarded) for emcee. Chains that never leave the right well "
+             "agree with each other, so their r_hat is near 1 although the weight is wrong.")
+    return errors

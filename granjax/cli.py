@@ -88,6 +88,21 @@ written), 3 internal error, 130 interrupted.
 """
 
 
+
+def _temperatures(text):
+    """``--posterior-temperatures``: ``auto`` or an integer >= 1."""
+    import argparse
+
+    if text == "auto":
+        return text
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer >= 1, got {text!r}")
+    return k
+
 def _parser():
     import argparse
 
@@ -122,6 +137,10 @@ def _parser():
                    "result.json, a corner plot posterior.png")
     f.add_argument("--posterior-samples", type=int, default=1000, metavar="N",
                    help="draws per chain after as many warmup steps (default 1000, 4 chains)")
+    f.add_argument("--posterior-temperatures", type=_temperatures, default="auto", metavar="K",
+                   help="replicas per chain for replica exchange (parallel tempering), which weighs "
+                   "separated modes; 1: NUTS alone; auto (default): NUTS, and replica exchange "
+                   "again if the NUTS chains disagree (R-hat >= 1.01)")
     s = sub.add_parser("simulate", help="write model curves for the scene's parameter values",
                        description="Evaluate the model at the scene's parameter values (their "
                        "`value`s; no fit) and write DIR/result.json (status simulate) and CSV curves.")
@@ -200,7 +219,8 @@ def _run(args) -> int:
     enable_compilation_cache()
     if args.command == "fit":
         progress = False if args.no_progress or args.quiet else None
-        post = {"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples} if args.posterior else None
+        post = ({"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples,
+                 "temperatures": args.posterior_temperatures} if args.posterior else None)
         if post and any(t.multi for t in scene.tables.values()):
             from ._errors import DataError
 

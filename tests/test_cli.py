@@ -41,6 +41,16 @@ def test_no_command_is_usage_error(capsys):
     assert main([]) == 2
 
 
+@pytest.mark.parametrize("value", ["0", "-2", "hot", "1.5"])
+def test_bad_posterior_temperatures_are_usage_errors(value, couette_scene, tmp_path, capsys):
+    out = tmp_path / "never"
+    with pytest.raises(SystemExit) as exit_:  # argparse's usage error: exit 2
+        main(["fit", str(couette_scene), "--out", str(out), "--posterior",
+              "--posterior-temperatures", value])
+    assert exit_.value.code == 2
+    assert "--posterior-temperatures" in capsys.readouterr().err and not out.exists()
+
+
 def test_fit_writes_result_and_figures_with_their_data(couette_scene, tmp_path, capsys):
     import jsonschema
     import numpy as np
@@ -147,3 +157,28 @@ def test_posterior_of_a_bundled_scene(tmp_path, capsys):
         best = res["parameters"][name]
         assert abs(s["mean"] - best["value"]) < 3 * s["sd"]
     assert sum(post["divergences"]) == 0 if isinstance(post["divergences"], list) else post["divergences"] == 0
+    # auto: the NUTS chains agreed, so no replica exchange
+    assert post["temperatures"] == [1.0] and post["why"] is None
+
+
+def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
+    """fits/dem_shear_U0.5 under flat priors has two modes (lam at its bound 200 with lam_star
+    ~0.7; lam ~1.6 with lam_star from 2 up to its bound): the NUTS chains disagree, ``auto``
+    samples again with replica exchange, and then every chain visits both modes and they agree."""
+    import csv
+
+    import numpy as np
+
+    scene = Path(__file__).resolve().parents[1] / "fits" / "dem_shear_U0.5" / "scene.toml"
+    out = tmp_path / "post"
+    assert main(["fit", str(scene), "--out", str(out), "--posterior", "-q"]) == 0
+    res = json.loads((out / "result.json").read_text())
+    post = res["posterior"]
+    assert post["why"].startswith("NUTS alone: r_hat") and len(post["temperatures"]) == 8
+    assert sum(post["divergences"]) == 0
+    assert all(s["r_hat"] < 1.01 for s in post["summary"].values()), post["summary"]
+    with open(out / "posterior.csv", newline="", encoding="utf-8") as f:
+        rows = [r for r in csv.DictReader(f) if r["panel"] == "lam_star"]
+    for chain in {r["series"] for r in rows}:
+        y = np.array([float(r["y"]) for r in rows if r["series"] == chain])
+        assert y.size == 1000 and 0.02 < (y > 2).mean() < 0.5, (chain, (y > 2).mean())

@@ -40,3 +40,52 @@ def test_mixed_chains_get_no_note():
     s = _summary({"a": d})
     assert s["a"]["r_hat"] < 1.01
     assert mixing_notes(s, {"a": d}) == []
+
+
+def _fake_posterior(fit, draws, betas):
+    from granjax.fit import Posterior
+
+    shape = next(iter(draws.values())).shape
+    return Posterior(draws=draws, divergent=np.zeros(shape, bool), step_size=np.ones(shape[0]),
+                     n_leapfrog=np.ones(shape, int), fit=fit, fixed={}, betas=betas,
+                     swap_acceptance=np.full((shape[0], len(betas) - 1), 0.5))
+
+
+def test_auto_temperatures_resample_with_replica_exchange_only_when_nuts_disagrees(monkeypatch):
+    """``--posterior-temperatures auto``: NUTS alone first; replica exchange from the same seed
+    when its chains disagree, and the result says so; NUTS alone kept when they agree."""
+    from pathlib import Path
+
+    import granjax.fit
+    from granjax.scene import _posterior, fit_scene
+
+    scene = Path(__file__).resolve().parents[1] / "fits" / "guillard2016_shear" / "scene.toml"
+    rng = np.random.default_rng(3)
+    apart = rng.normal(0.0, 1.0, size=(4, 200))
+    apart[1] += 3.0  # one chain elsewhere
+    mixed = rng.normal(0.0, 1.0, size=(4, 200))
+    for first, expect in ((apart, [1, _posterior.AUTO_TEMPERATURES]), (mixed, [1])):
+        calls = []
+
+        def fake(residuals, params, *, temperatures=1, key=None, first=first, calls=calls, **kw):
+            calls.append((temperatures, key))
+            names = [n for n, p in params.items() if p.vary]
+            k = 1 if temperatures == 1 else temperatures
+            d = first if k == 1 else mixed
+            return _fake_posterior(None, {n: d for n in names}, (1.0,) if k == 1
+                                   else tuple(0.5 ** i for i in range(k)))
+
+        monkeypatch.setattr(granjax.fit, "sample", fake)
+        res = fit_scene(scene, fidelity="one_sided")
+        _posterior.attach_posterior(res, num_warmup=10, num_samples=200, seed=7)
+        assert [c[0] for c in calls] == expect and all(c[1] == 7 for c in calls)
+        post = res.extra["posterior"]
+        if len(expect) == 2:
+            assert post["why"].startswith("NUTS alone: r_hat") and "replica exchange, 8" in post["why"]
+            assert any(n.startswith("posterior: NUTS alone: r_hat") for n in res.notes)
+            assert len(post["temperatures"]) == 8 and "replica exchange" in post["sampler"]
+            assert np.asarray(post["swap_acceptance"]).shape == (4, 7)
+        else:
+            assert post["why"] is None and post["temperatures"] == [1.0]
+            assert "replica exchange" not in post["sampler"]
+        assert max(s["r_hat"] for s in post["summary"].values()) < 1.01

@@ -178,3 +178,56 @@ def test_import_loads_no_sampler():
             "print(sorted(m for m in ('blackjax', 'arviz', 'numpyro') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# --------------------------------------------------------------------------------------------
+# Replica exchange: two separated modes of unequal weight (benchmarks._fit_problems.two_wells),
+# against quadrature.
+
+def test_replica_exchange_weighs_two_modes_where_nuts_sees_one():
+    right, mean = P.two_wells_exact()  # 0.727, 0.451
+    params = {"x": Param(0.9, min=-3, max=3)}
+    nuts = sample(P.two_wells, params, key=1)
+    # the NUTS chains, all started in the right well, never leave it, and R-hat cannot tell
+    assert (nuts.draws["x"] > 0).mean() > 0.99
+    post = sample(P.two_wells, params, key=1, temperatures=6)
+    assert post.betas == pytest.approx([0.01 ** (k / 5) for k in range(6)])
+    assert post.swap_acceptance.shape == (4, 5) and (post.swap_acceptance > 0.3).all()
+    assert post.draws["x"].shape == (4, 1000)
+    d = post.draws["x"]
+    # the weight of the right well: the indicator's own ESS gives its Monte-Carlo error
+    from granjax.fit._diagnostics import ess_bulk
+    ind = (d > 0).astype(float)
+    p = ind.mean()
+    assert abs(p - right) < 3 * np.sqrt(p * (1 - p) / ess_bulk(ind))
+    se_mean, _ = _mc_se(post, "x")
+    assert abs(d.mean() - mean) < 3 * se_mean
+    # every chain visits both wells, in about the right proportion
+    assert (np.abs(ind.mean(axis=1) - right) < 0.1).all()
+    summary = post.summary(diagnostics="granjax")
+    assert summary.loc["x", "r_hat"] < 1.01 and post.divergences.sum() == 0
+    again = sample(P.two_wells, params, key=1, temperatures=6)
+    np.testing.assert_array_equal(again.draws["x"], d)
+
+
+def test_replica_exchange_ladders_and_proper_priors():
+    params = {"x": Param(0.9, min=-3, max=3)}
+    post = sample(P.two_wells, params, key=0, temperatures=(1.0, 0.3, 0.05), num_warmup=40,
+                  num_samples=20)
+    assert post.betas == (1.0, 0.3, 0.05) and post.swap_acceptance.shape == (4, 2)
+    plain = sample(P.two_wells, params, key=0, num_warmup=40, num_samples=20)
+    assert plain.betas == (1.0,) and plain.swap_acceptance.shape == (4, 0)
+    for bad in ((0.5, 0.1), (1.0, 0.2, 0.4), (1.0, 0.0), (1.0, 1.0), (), 0, "hot", True):
+        with pytest.raises(ParameterError, match="temperatures|inverse temperatures"):
+            sample(P.two_wells, params, temperatures=bad, num_warmup=2, num_samples=2)
+    # open ranges under flat priors: the hot replicas are kept by the reference Gaussian, and the
+    # draws at beta = 1 are the posterior's: N(1, 0.5^2) for x, and y - 1 ~ Exp(1) for y >= 1
+    def gauss(v):
+        return jnp.stack([(v["x"] - 1.0) / 0.5, jnp.sqrt(2.0 * (v["y"] - 1.0))])
+    post = sample(gauss, {"x": Param(0.0), "y": Param(2.0, min=1.0)}, temperatures=4, key=2)
+    x, y = post.draws["x"], post.draws["y"] - 1.0
+    se_x, se_var = _mc_se(post, "x")
+    assert abs(x.mean() - 1.0) < 3 * se_x and abs(x.var() - 0.25) < 3 * se_var
+    se_y, _ = _mc_se(post, "y")
+    assert abs(y.mean() - 1.0) < 3 * se_y
+    assert post.divergences.sum() == 0 and (post.swap_acceptance > 0.2).all()

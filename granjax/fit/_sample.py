@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import numbers
 
 import jax
@@ -48,7 +49,10 @@ class Posterior:
       coordinates); ``n_leapfrog``: leapfrog steps (gradient evaluations) of each draw, shape
       ``(chains, draws)``;
     - ``fit``: the least-squares :class:`FitResult` the chains started from;
-    - ``fixed``: the values of the parameters with ``vary=False``.
+    - ``fixed``: the values of the parameters with ``vary=False``;
+    - ``betas``: the inverse temperatures of each chain's replicas (``(1.0,)``: plain NUTS),
+      and ``swap_acceptance``: the accepted fraction of proposed swaps of each neighbouring
+      pair, shape ``(chains, len(betas) - 1)``.
     """
 
     draws: dict
@@ -57,6 +61,8 @@ class Posterior:
     n_leapfrog: np.ndarray
     fit: FitResult
     fixed: dict
+    betas: tuple = (1.0,)
+    swap_acceptance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def divergences(self) -> np.ndarray:
@@ -159,15 +165,19 @@ def _start(kind, lo, hi, x, sd):
 
 @functools.lru_cache(maxsize=64)
 def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_samples,
-                    num_chains):
+                    num_chains, betas=(1.0,)):
     """The jitted sampler for one set of static inputs (as ``_least_squares._jitted_core``):
-    ``run(key, x_all, dynamic) -> (draws, divergent, step_size, n_leapfrog)``."""
+    ``run(key, x_all, dynamic) -> (draws, divergent, n_leapfrog, step_size, swaps)``.
+
+    ``betas``: the inverse temperatures of the replicas of each chain, ``betas[0] == 1`` the
+    posterior itself; one replica is plain NUTS (``swaps`` is then empty)."""
     import blackjax
     from blackjax.adaptation.base import get_filter_adapt_info_fn
 
     free = np.asarray(layout.free)
     kinds, lower, upper = layout.kinds, layout.lower, layout.upper
     prior_fns = dict(priors)
+    tempered = len(betas) > 1
 
     def run(key, x_all, dynamic):
         args = join_args(dynamic, treedef, static)
@@ -203,32 +213,145 @@ def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_
             pairs = [_to_user(*p, z[k]) for k, p in enumerate(parts)]
             return jnp.stack([x for x, _ in pairs]), sum(j for _, j in pairs)
 
-        def logdensity(u):
+        # the reference of the tempered densities (see _exchange) in the open directions: a
+        # Gaussian in z around the start, REFERENCE_WIDTH times the Gaussian approximation wide
+        open_ = np.array([kinds[k] != "both" and name not in prior_fns
+                          for k, name in enumerate(layout.free_names)], bool)
+        ref_sd = REFERENCE_WIDTH * jnp.sqrt(jnp.sum(jnp.square(whiten), axis=1))
+
+        def terms(u):
+            """-chi2/2 at ``u``; log prior density plus log-Jacobian; log reference density."""
             x, log_jac = user(u)
-            lp = -0.5 * jnp.sum(jnp.square(resid(x))) + log_jac
+            prior = jnp.zeros((), dtype)
             for k, name in enumerate(layout.free_names):
                 if name in prior_fns:
-                    lp = lp + jnp.asarray(prior_fns[name](x[k]), dtype)
+                    prior = prior + jnp.asarray(prior_fns[name](x[k]), dtype)
+            ref = -0.5 * jnp.sum(jnp.where(open_, jnp.square((whiten @ u) / ref_sd), 0.0))
+            return -0.5 * jnp.sum(jnp.square(resid(x))), log_jac + prior, ref
+
+        def tempered_part(u):
+            """What the temperature multiplies: log L - log q."""
+            ll, _, ref = terms(u)
+            return jnp.where(jnp.isfinite(ll), ll - ref, -jnp.inf)
+
+        def logdensity(u, beta=None):
+            """The log posterior density of ``u``; with ``beta``, the tempered density
+            ``beta (log L - log q) + log prior + log q``, the posterior at ``beta = 1``."""
+            ll, base, ref = terms(u)
+            lp = ll + base if beta is None else beta * (ll - ref) + base + ref
             return jnp.where(jnp.isfinite(lp), lp, -jnp.inf)
+
+        def adapt(key, u0, beta, num_steps=num_warmup):
+            # target acceptance 0.9 (Stan's default is 0.8): the bounded parameters' logistic
+            # transforms give curved tails (lam_star of a shear profile), where 0.8 leaves a few
+            # divergent transitions per thousand; the smaller step costs about 20 % more steps
+            warmup = blackjax.window_adaptation(
+                blackjax.nuts, functools.partial(logdensity, beta=beta),
+                target_acceptance_rate=TARGET_ACCEPTANCE,
+                adaptation_info_fn=get_filter_adapt_info_fn())
+            (state, tuned), _ = warmup.run(key, u0, num_steps=num_steps)
+            return state, tuned
 
         def chain(key):
             k_start, k_warm, k_draw = jax.random.split(key, 3)
             u0 = jax.random.normal(k_start, x_hat.shape, dtype)  # a draw of the approximation
-            # target acceptance 0.9 (Stan's default is 0.8): the bounded parameters' logistic
-            # transforms give curved tails (lam_star of a shear profile), where 0.8 leaves a few
-            # divergent transitions per thousand; the smaller step costs about 20 % more steps
-            warmup = blackjax.window_adaptation(blackjax.nuts, logdensity, target_acceptance_rate=TARGET_ACCEPTANCE,
-                                                adaptation_info_fn=get_filter_adapt_info_fn())
-            (state, tuned), _ = warmup.run(k_warm, u0, num_steps=num_warmup)
-            step = blackjax.nuts(logdensity, **tuned).step
+            if not tempered:
+                state, tuned = adapt(k_warm, u0, None)
+                step = blackjax.nuts(logdensity, **tuned).step
 
-            def one(state, k):
-                state, info = step(k, state)
-                return state, (user(state.position)[0], info.is_divergent,
-                               info.num_integration_steps)
+                def one(state, k):
+                    state, info = step(k, state)
+                    return state, (user(state.position)[0], info.is_divergent,
+                                   info.num_integration_steps)
 
-            _, out = jax.lax.scan(one, state, jax.random.split(k_draw, num_samples))
-            return (*out, tuned["step_size"])
+                _, out = jax.lax.scan(one, state, jax.random.split(k_draw, num_samples))
+                return (*out, tuned["step_size"], jnp.zeros((0,), dtype))
+            return _exchange(k_warm, k_draw, u0)
+
+        def _exchange(k_warm, k_draw, u0):
+            """Replica exchange (parallel tempering; Swendsen & Wang 1986, Geyer 1991): one
+            NUTS chain per inverse temperature ``beta_i``, drawing from
+            ``(L prior)^beta_i q^(1 - beta_i)`` (the posterior at ``beta = 1``), and, after every
+            step, a swap of neighbouring replicas ``i, i+1`` (the even pairs on even steps, the
+            odd pairs on odd ones; Syed et al. 2021) accepted with probability
+            ``min(1, exp((beta_i - beta_i+1) (l_i+1 - l_i)))``, ``l = log L - log q``. The
+            reference ``q`` is a wide Gaussian in the directions with no upper or no lower bound
+            (and no prior), uniform in the bounded ones: a flat prior over an open range, which
+            does no harm at ``beta = 1`` where ``L`` has fallen to nothing, would leave the hot
+            replicas an improper density to walk off in. Written here because blackjax 1.7
+            has no replica exchange (its tempered SMC returns weighted particles, not chains).
+
+            Warmup, in three parts: half of ``num_warmup`` steps of blackjax's window
+            adaptation at each temperature alone; a quarter exchanging with those settings,
+            whose draws give each temperature's diagonal mass matrix (the variance, with
+            Stan's regularisation), now across the modes the swaps brought in; a quarter of
+            dual averaging of each step size at that mass matrix, exchanging. The
+            beta = 1 replica's settings are then fit for every mode it visits, not only the
+            one its own warmup found."""
+            from blackjax.adaptation.step_size import dual_averaging_adaptation
+
+            beta = jnp.asarray(betas, dtype)
+            n = len(betas)
+            pair = jnp.arange(n - 1)
+            n_a = max(num_warmup // 2, 1)
+            n_b = (num_warmup - n_a) // 2
+            n_c = num_warmup - n_a - n_b
+            k_a, k_b, k_c = jax.random.split(k_warm, 3)
+            states, tuned = jax.vmap(functools.partial(adapt, num_steps=n_a),
+                                     in_axes=(0, None, 0))(jax.random.split(k_a, n), u0, beta)
+            step_size, imm = tuned["step_size"], tuned["inverse_mass_matrix"]
+
+            def nuts_step(k, state, b, eps, inverse_mass):
+                return blackjax.nuts(functools.partial(logdensity, beta=b), step_size=eps,
+                                     inverse_mass_matrix=inverse_mass).step(k, state)
+
+            def reinit(position, b):
+                return blackjax.nuts.init(position, functools.partial(logdensity, beta=b))
+
+            def sweep(states, k, t, eps, inverse_mass):
+                """One NUTS step of every replica, then the swaps of parity ``t``."""
+                k_step, k_swap = jax.random.split(k)
+                states, info = jax.vmap(nuts_step)(jax.random.split(k_step, n), states, beta,
+                                                  eps, inverse_mass)
+                ll = jax.vmap(tempered_part)(states.position)
+                log_acc = (beta[:-1] - beta[1:]) * (ll[1:] - ll[:-1])
+                accept = ((pair % 2 == t % 2)
+                          & (jnp.log(jax.random.uniform(k_swap, (n - 1,), dtype)) < log_acc))
+                a = accept.astype(jnp.int32)
+                perm = jnp.arange(n) + jnp.pad(a, (0, 1)) - jnp.pad(a, (1, 0))
+                return jax.vmap(reinit)(states.position[perm], beta), info, accept
+
+            def steps(key, count):
+                return jax.random.split(key, count), jnp.arange(count)
+
+            if n_b and n_c:
+                def b_step(states, xs):
+                    states, _, _ = sweep(states, *xs, step_size, imm)
+                    return states, states.position
+
+                states, pos = jax.lax.scan(b_step, states, steps(k_b, n_b))
+                imm = (n_b / (n_b + 5.0)) * pos.var(axis=0) + 1e-3 * (5.0 / (n_b + 5.0))
+                da_init, da_update, da_final = dual_averaging_adaptation(TARGET_ACCEPTANCE)
+
+                def c_step(carry, xs):
+                    states, da = carry
+                    states, info, _ = sweep(states, *xs, jnp.exp(da.log_step_size), imm)
+                    return (states, jax.vmap(da_update)(da, info.acceptance_rate)), None
+
+                (states, da), _ = jax.lax.scan(c_step, (states, jax.vmap(da_init)(step_size)),
+                                               steps(k_c, n_c))
+                step_size = jax.vmap(da_final)(da)
+
+            def one(states, xs):
+                states, info, accept = sweep(states, *xs, step_size, imm)
+                return states, (user(states.position[0])[0], info.is_divergent[0],
+                                info.num_integration_steps[0], accept)
+
+            _, (x, divergent, n_leapfrog, accepted) = jax.lax.scan(one, states,
+                                                                   steps(k_draw, num_samples))
+            tried = (jnp.arange(num_samples)[:, None] % 2 == pair[None, :] % 2)
+            rate = accepted.sum(0) / jnp.maximum(tried.sum(0), 1)
+            return x, divergent, n_leapfrog, step_size[0], rate
 
         return jax.vmap(chain)(jax.random.split(key, num_chains))
 
@@ -236,6 +359,33 @@ def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_
 
 
 TARGET_ACCEPTANCE = 0.9
+
+#: Width of the reference Gaussian of tempered replicas in the open directions, in units of the
+#: least-squares approximation (in unconstrained coordinates).
+REFERENCE_WIDTH = 10.0
+
+#: The hottest replica of an ``int`` ladder: beta = 1/100, chi2 flattened a hundredfold, so that
+#: a valley of tens in chi2 between two modes is crossed.
+BETA_MIN = 0.01
+
+
+def _ladder(temperatures):
+    """Inverse temperatures, 1 first: ``K`` (int) -> geometric from 1 to :data:`BETA_MIN`; or
+    an explicit decreasing sequence of betas in (0, 1] starting at 1."""
+    if isinstance(temperatures, numbers.Integral) and not isinstance(temperatures, bool):
+        k = _count("temperatures", temperatures, 1)
+        return tuple(float(BETA_MIN ** (i / (k - 1))) if k > 1 else 1.0 for i in range(k))
+    try:
+        betas = tuple(float(b) for b in temperatures)
+    except (TypeError, ValueError):
+        raise ParameterError(f"sample: temperatures must be an int or a sequence of inverse "
+                             f"temperatures, got {temperatures!r}") from None
+    if (not betas or betas[0] != 1.0 or any(not 0 < b <= 1 for b in betas)
+            or any(b >= a for a, b in itertools.pairwise(betas))):
+        raise ParameterError(f"sample: inverse temperatures must start at 1 and decrease within "
+                             f"(0, 1], got {betas}")
+    return betas
+
 
 def _count(name, value, minimum):
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
@@ -276,7 +426,7 @@ def _priors(priors, layout):
 
 
 def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num_chains=4,
-           key=None, priors=None) -> Posterior:
+           key=None, priors=None, temperatures=1) -> Posterior:
     r"""Draws from the posterior of ``params`` under the Gaussian likelihood of ``residuals``.
 
     ``residuals(values, *args)`` and ``params`` are those of :func:`least_squares` (residuals
@@ -306,6 +456,23 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
     size and diagonal mass matrix, per chain) and keep ``num_samples`` draws each: all chains in
     one ``jax.vmap``-ed, jitted call (compiled once per model, data shapes and sizes).
 
+    ``temperatures``: ``1`` (default) runs the NUTS chains alone. More replicas run *replica
+    exchange* (parallel tempering): each chain becomes ``K`` NUTS replicas at inverse
+    temperatures :math:`1 = \beta_0 > \beta_1 > \dots`, replica :math:`k` drawing from
+    :math:`L^{\beta_k}\,\pi` (likelihood flattened, prior kept), with swaps of neighbours
+    after every step; the draws are those of :math:`\beta_0 = 1`. Hot replicas cross the low
+    valleys between modes that a NUTS chain never crosses, and the swaps carry them down, so that
+    separated modes get their right weights. An ``int`` ``K`` gives the geometric ladder
+    :math:`\beta_k = 0.01^{k/(K-1)}`; a decreasing sequence starting at 1 gives the betas
+    themselves (denser near 1 where the posterior changes shape quickly between temperatures:
+    ``Posterior.swap_acceptance``, per chain and neighbouring pair, says where swaps are rare).
+    Cost: ``K`` times the NUTS chains. The hot replicas draw from
+    :math:`(L\,\pi)^{\beta} q^{1-\beta}`, with a reference :math:`q` that is uniform in
+    the bounded directions and, in those open on a side, a Gaussian in :math:`z` 100 times as
+    wide as the least-squares approximation (which keeps them proper where a flat prior over an
+    open range is not); the draws at :math:`\beta = 1` do not depend on it. Note that R-hat does not see a mode that no
+    chain found: NUTS chains all started in one mode agree, with R-hat near 1.
+
     ``key``: a JAX PRNG key or an int seed (default ``0``); the same key gives bit-identical
     draws. Returns a :class:`Posterior`.
     """
@@ -320,9 +487,10 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
     if not bool(jnp.all(jnp.isfinite(x_all))):
         raise FitError(f"sample: the least-squares start is not finite ({fit.message})")
     dynamic, treedef, static = split_args(args)
+    betas = _ladder(temperatures)
     run = _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_samples,
-                          num_chains)
-    draws, divergent, n_leapfrog, step_size = jax.device_get(run(key, x_all, dynamic))
+                          num_chains, betas)
+    draws, divergent, n_leapfrog, step_size, swaps = jax.device_get(run(key, x_all, dynamic))
     return Posterior(
         draws={n: draws[..., k] for k, n in enumerate(layout.free_names)},
         divergent=divergent,
@@ -330,4 +498,6 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
         n_leapfrog=n_leapfrog,
         fit=fit,
         fixed={n: fit.values[n] for n in layout.names if n not in layout.free_names},
+        betas=betas,
+        swap_acceptance=swaps,
     )

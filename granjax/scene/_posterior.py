@@ -42,16 +42,28 @@ def mixing_notes(summary, draws, *, r_hat_max=1.01, outside=0.10):
             notes.append(f"posterior: r_hat {row['r_hat']:.3f} for {name}: {', '.join(apart)} outside the "
                          "range of the other chains: another mode, or a tail the chains cross rarely, "
                          "which more draws of the same chains may not cure; read the draws "
-                         "(posterior.csv), not only the summary")
+                         "(posterior.csv), not only the summary; replica exchange "
+                         "(--posterior-temperatures K) weighs separated modes")
         else:
             notes.append(f"posterior: r_hat {row['r_hat']:.3f} for {name}: the chains have not mixed; "
                          "draw more (--posterior-samples)")
     return notes
 
 
-def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4, seed=0):
+#: The ladder of ``--posterior-temperatures auto`` when NUTS alone disagrees: 8 replicas,
+#: geometric from beta = 1 to 0.01 (see the measurements in the README, "Several modes").
+AUTO_TEMPERATURES = 8
+
+
+def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4, seed=0,
+                     temperatures="auto"):
     """Sample the posterior of a single-profile fit result; adds ``result.extra["posterior"]``
-    (the summary) and ``result.curves["posterior"]`` (the draws, long form)."""
+    (the summary) and ``result.curves["posterior"]`` (the draws, long form).
+
+    ``temperatures``: replicas per chain of :func:`granjax.fit.sample` (``1``: NUTS alone), or
+    ``"auto"``: NUTS alone, then, if its chains disagree (R-hat >= 1.01 for a parameter),
+    replica exchange with :data:`AUTO_TEMPERATURES` replicas from the same seed, which is what
+    the result keeps (and says)."""
     from ..fit import Param, sample
     from . import _driver as D
     from ._result import Frame
@@ -64,15 +76,31 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     residuals = D.Residuals(p.model, tuple(b.table for b in p.blocks))
     data = D._data(p, D._sizes([p]), o.sigma)
     params = {k: Param(o.values[k], min=s.min, max=s.max, vary=s.vary) for k, s in p.specs.items()}
-    post = sample(residuals, params, args=(data,), num_warmup=num_warmup, num_samples=num_samples,
-                  num_chains=num_chains, key=seed)
-    table = post.summary()
-    summary = {name: {k: float(v) for k, v in row.items()} for name, row in table.iterrows()}
+
+    def draw(k):
+        post = sample(residuals, params, args=(data,), num_warmup=num_warmup,
+                      num_samples=num_samples, num_chains=num_chains, key=seed, temperatures=k)
+        table = post.summary()
+        return post, {name: {c: float(v) for c, v in row.items()} for name, row in table.iterrows()}
+
+    post, summary = draw(1 if temperatures == "auto" else temperatures)
+    why = None
+    if temperatures == "auto":
+        worst = max(summary, key=lambda n: summary[n]["r_hat"])
+        if summary[worst]["r_hat"] >= 1.01:
+            why = (f"NUTS alone: r_hat {summary[worst]['r_hat']:.3f} for {worst}; sampled again "
+                   f"with replica exchange, {AUTO_TEMPERATURES} replicas per chain")
+            post, summary = draw(AUTO_TEMPERATURES)
+    exchange = len(post.betas) > 1
+    sampler = ("NUTS with window adaptation (blackjax)" + (
+        f", replica exchange of {len(post.betas)} tempered replicas per chain" if exchange else "")
+        + ", the fit's own Gaussian likelihood, flat priors inside the bounds")
     result.extra["posterior"] = {
-        "sampler": "NUTS with window adaptation (blackjax), the fit's own Gaussian likelihood, flat priors "
-                   "inside the bounds", "num_chains": num_chains, "num_warmup": num_warmup,
+        "sampler": sampler, "num_chains": num_chains, "num_warmup": num_warmup,
         "num_samples": num_samples, "seed": seed, "divergences": [int(d) for d in post.divergences],
-        "summary": summary, "file": "posterior.csv"}
+        "temperatures": [float(b) for b in post.betas],
+        "swap_acceptance": np.asarray(post.swap_acceptance, float).round(4).tolist(),
+        "why": why, "summary": summary, "file": "posterior.csv"}
     panel, series, x, y = [], [], [], []
     for name, d in post.draws.items():
         d = np.asarray(d, float)
@@ -85,7 +113,17 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
                                         "series": np.asarray(series, dtype=object),
                                         "x": np.concatenate(x), "y": np.concatenate(y),
                                         "y_err": np.full(len(panel), np.nan)})
+    if why:
+        result.notes.append(f"posterior: {why}")
     result.notes.extend(mixing_notes(summary, post.draws))
     if sum(post.divergences):
         result.notes.append(f"posterior: {int(sum(post.divergences))} divergent transition(s)")
+        if result.cutoff and result.cutoff.get("active"):
+            # the one-sided penalty rows (w = 1e4) make the likelihood a near-vertical wall where
+            # an active constraint binds; a leapfrog step across it diverges
+            result.notes.append(
+                "posterior: the flow rule's cutoff constraints are active, and they enter the "
+                "likelihood as a near-vertical wall (one-sided penalty rows of weight 1e4): the "
+                "sampler cannot integrate across it, so the draws next to the wall are not to be "
+                "trusted (result.json cutoff.active: the constraints that bind at the fit)")
     return post

@@ -468,10 +468,11 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
     ``Posterior.swap_acceptance``, per chain and neighbouring pair, says where swaps are rare).
     Cost: ``K`` times the NUTS chains. The hot replicas draw from
     :math:`(L\,\pi)^{\beta} q^{1-\beta}`, with a reference :math:`q` that is uniform in
-    the bounded directions and, in those open on a side, a Gaussian in :math:`z` 100 times as
+    the bounded directions and, in those open on a side, a Gaussian in :math:`z` 10 times as
     wide as the least-squares approximation (which keeps them proper where a flat prior over an
-    open range is not); the draws at :math:`\beta = 1` do not depend on it. Note that R-hat does not see a mode that no
-    chain found: NUTS chains all started in one mode agree, with R-hat near 1.
+    open range is not; a parameter with a prior of its own gets none, so that prior must be
+    proper); the draws at :math:`\beta = 1` do not depend on it. Note that R-hat does not see
+    a mode that no chain found: NUTS chains all started in one mode agree, with R-hat near 1.
 
     ``key``: a JAX PRNG key or an int seed (default ``0``); the same key gives bit-identical
     draws. Returns a :class:`Posterior`.

@@ -88,7 +88,6 @@ written), 3 internal error, 130 interrupted.
 """
 
 
-
 def _temperatures(text):
     """``--posterior-temperatures``: ``auto`` or an integer >= 1."""
     import argparse
@@ -102,6 +101,7 @@ def _temperatures(text):
     if k < 1:
         raise argparse.ArgumentTypeError(f"expected auto or an integer >= 1, got {text!r}")
     return k
+
 
 def _parser():
     import argparse
@@ -222,8 +222,6 @@ def _run(args) -> int:
         post = ({"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples,
                  "temperatures": args.posterior_temperatures} if args.posterior else None)
         if post and any(t.multi for t in scene.tables.values()):
-            from ._errors import DataError
-
             raise DataError(f"--posterior samples one fit; the scene {args.scene} holds several profiles")
         res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post)
         path = res.write(out, figures=_figures(args))

@@ -89,3 +89,29 @@ def test_auto_temperatures_resample_with_replica_exchange_only_when_nuts_disagre
             assert post["why"] is None and post["temperatures"] == [1.0]
             assert "replica exchange" not in post["sampler"]
         assert max(s["r_hat"] for s in post["summary"].values()) < 1.01
+
+
+def test_divergences_at_an_active_cutoff_wall_are_explained(monkeypatch):
+    """Divergent transitions on a scene whose cutoff constraints bind get the note that names
+    the wall (its penalty weight) and the constraints in result.json."""
+    from pathlib import Path
+
+    import granjax.fit
+    from granjax.scene import _incline, _posterior, fit_scene
+
+    scene = Path(__file__).resolve().parents[1] / "fits" / "dem_chute_flows" / "scene.toml"
+    res = fit_scene(scene)
+    assert res.cutoff["active"]
+    mixed = np.random.default_rng(4).normal(size=(4, 200))
+
+    def fake(residuals, params, *, temperatures=1, **kw):
+        post = _fake_posterior(None, {n: mixed for n, p in params.items() if p.vary}, (1.0,))
+        post.divergent[0, :3] = True
+        return post
+
+    monkeypatch.setattr(granjax.fit, "sample", fake)
+    _posterior.attach_posterior(res, num_warmup=10, num_samples=200, temperatures=1)
+    assert "posterior: 3 divergent transition(s)" in res.notes
+    wall = [n for n in res.notes if "near-vertical wall" in n]
+    assert len(wall) == 1 and f"weight {_incline.PENALTY_WEIGHT:g}" in wall[0]
+    assert "cutoff.active" in wall[0]

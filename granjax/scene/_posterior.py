@@ -19,8 +19,11 @@ from .._errors import DataError
 
 __all__ = ["attach_posterior", "mixing_notes"]
 
+#: Chains agree where every parameter's R-hat is below this (the notes, and ``auto``'s switch).
+R_HAT_MAX = 1.01
 
-def mixing_notes(summary, draws, *, r_hat_max=1.01, outside=0.10):
+
+def mixing_notes(summary, draws, *, r_hat_max=R_HAT_MAX, outside=0.10):
     """Notes on parameters whose chains disagree (``r_hat >= r_hat_max``).
 
     A chain with more than ``outside`` of its draws beyond the central 99 % of the other chains'
@@ -87,7 +90,7 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     why = None
     if temperatures == "auto":
         worst = max(summary, key=lambda n: summary[n]["r_hat"])
-        if summary[worst]["r_hat"] >= 1.01:
+        if summary[worst]["r_hat"] >= R_HAT_MAX:
             why = (f"NUTS alone: r_hat {summary[worst]['r_hat']:.3f} for {worst}; sampled again "
                    f"with replica exchange, {AUTO_TEMPERATURES} replicas per chain")
             post, summary = draw(AUTO_TEMPERATURES)
@@ -119,11 +122,14 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     if sum(post.divergences):
         result.notes.append(f"posterior: {int(sum(post.divergences))} divergent transition(s)")
         if result.cutoff and result.cutoff.get("active"):
-            # the one-sided penalty rows (w = 1e4) make the likelihood a near-vertical wall where
-            # an active constraint binds; a leapfrog step across it diverges
+            from ._incline import PENALTY_WEIGHT
+
+            # the one-sided penalty rows make the likelihood a near-vertical wall where an
+            # active constraint binds; a leapfrog step across it diverges
             result.notes.append(
                 "posterior: the flow rule's cutoff constraints are active, and they enter the "
-                "likelihood as a near-vertical wall (one-sided penalty rows of weight 1e4): the "
-                "sampler cannot integrate across it, so the draws next to the wall are not to be "
-                "trusted (result.json cutoff.active: the constraints that bind at the fit)")
+                "likelihood as a near-vertical wall (one-sided penalty rows of weight "
+                f"{PENALTY_WEIGHT:g}): the sampler cannot integrate across it, so the draws next to "
+                "the wall are not to be trusted (result.json cutoff.active: the constraints that "
+                "bind at the fit)")
     return post

@@ -103,6 +103,20 @@ def _temperatures(text):
     return k
 
 
+def _width(text):
+    """``--posterior-cutoff-width``: a number > 0."""
+    import argparse
+    import math
+
+    try:
+        s = float(text)
+    except ValueError:
+        s = math.nan
+    if not (math.isfinite(s) and s > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return s
+
+
 def _parser():
     import argparse
 
@@ -141,6 +155,10 @@ def _parser():
                    help="replicas per chain for replica exchange (parallel tempering), which weighs "
                    "separated modes; 1: NUTS alone; auto (default): NUTS, and replica exchange "
                    "again if the NUTS chains disagree (R-hat >= 1.01)")
+    f.add_argument("--posterior-cutoff-width", type=_width, default=0.01, metavar="S",
+                   help="incline flow tables: the width in ln h of the cutoff constraints in the "
+                   "posterior (default 0.01: a run that flowed has h_stop(theta) < h to within 1 %% "
+                   "of h; the fit itself keeps them hard)")
     s = sub.add_parser("simulate", help="write model curves for the scene's parameter values",
                        description="Evaluate the model at the scene's parameter values (their "
                        "`value`s; no fit) and write DIR/result.json (status simulate) and CSV curves.")
@@ -220,7 +238,8 @@ def _run(args) -> int:
     if args.command == "fit":
         progress = False if args.no_progress or args.quiet else None
         post = ({"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples,
-                 "temperatures": args.posterior_temperatures} if args.posterior else None)
+                 "temperatures": args.posterior_temperatures,
+                 "cutoff_width": args.posterior_cutoff_width} if args.posterior else None)
         if post and any(t.multi for t in scene.tables.values()):
             raise DataError(f"--posterior samples one fit; the scene {args.scene} holds several profiles")
         res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post)

@@ -51,6 +51,24 @@ def test_bad_posterior_temperatures_are_usage_errors(value, couette_scene, tmp_p
     assert "--posterior-temperatures" in capsys.readouterr().err and not out.exists()
 
 
+@pytest.mark.parametrize("value", ["0", "-0.01", "wide", "nan", "inf"])
+def test_bad_posterior_cutoff_width_is_a_usage_error(value, couette_scene, tmp_path, capsys):
+    out = tmp_path / "never"
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", str(couette_scene), "--out", str(out), "--posterior", "--posterior-cutoff-width", value])
+    assert exit_.value.code == 2
+    assert "--posterior-cutoff-width" in capsys.readouterr().err and not out.exists()
+
+
+def test_posterior_cutoff_width_default_is_the_library_s():
+    from granjax.cli import _parser
+    from granjax.scene._posterior import CUTOFF_WIDTH
+
+    args = _parser().parse_args(["fit", "scene.toml"])
+    assert args.posterior_cutoff_width == CUTOFF_WIDTH
+    assert _parser().parse_args(["fit", "s.toml", "--posterior-cutoff-width", "0.05"]).posterior_cutoff_width == 0.05
+
+
 def test_fit_writes_result_and_figures_with_their_data(couette_scene, tmp_path, capsys):
     import jsonschema
     import numpy as np
@@ -159,6 +177,7 @@ def test_posterior_of_a_bundled_scene(tmp_path, capsys):
     assert sum(post["divergences"]) == 0 if isinstance(post["divergences"], list) else post["divergences"] == 0
     # auto: the NUTS chains agreed, so no replica exchange
     assert post["temperatures"] == [1.0] and post["why"] is None
+    assert post["cutoff_width"] is None  # no cutoff constraints in a Couette scene
 
 
 def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):

@@ -2,8 +2,10 @@
 named (more draws do not cure it); slow mixing says to draw more; mixed chains get no note."""
 
 import re
+import types
 
 import numpy as np
+import pytest
 
 from granjax.scene._posterior import mixing_notes
 
@@ -93,25 +95,54 @@ def test_auto_temperatures_resample_with_replica_exchange_only_when_nuts_disagre
 
 def test_divergences_at_an_active_cutoff_wall_are_explained(monkeypatch):
     """Divergent transitions on a scene whose cutoff constraints bind get the note that names
-    the wall (its penalty weight) and the constraints in result.json."""
+    the wall (its width) and the constraints in result.json; the sampler is handed the rows
+    of that width (1/s where the fit has 1e4)."""
     from pathlib import Path
 
     import granjax.fit
-    from granjax.scene import _incline, _posterior, fit_scene
+    from granjax.scene import _driver, _incline, _posterior, fit_scene
 
     scene = Path(__file__).resolve().parents[1] / "fits" / "dem_chute_flows" / "scene.toml"
     res = fit_scene(scene)
     assert res.cutoff["active"]
     mixed = np.random.default_rng(4).normal(size=(4, 200))
 
+    seen = {}
+
     def fake(residuals, params, *, temperatures=1, **kw):
+        seen["model"] = residuals.model
         post = _fake_posterior(None, {n: mixed for n, p in params.items() if p.vary}, (1.0,))
         post.divergent[0, :3] = True
         return post
 
     monkeypatch.setattr(granjax.fit, "sample", fake)
-    _posterior.attach_posterior(res, num_warmup=10, num_samples=200, temperatures=1)
+    _posterior.attach_posterior(res, num_warmup=10, num_samples=200, temperatures=1, cutoff_width=0.004)
     assert "posterior: 3 divergent transition(s)" in res.notes
-    wall = [n for n in res.notes if "near-vertical wall" in n]
-    assert len(wall) == 1 and f"weight {_incline.PENALTY_WEIGHT:g}" in wall[0]
-    assert "cutoff.active" in wall[0]
+    wall = [n for n in res.notes if "steep wall" in n]
+    assert len(wall) == 1 and "0.004 wide in ln h" in wall[0]
+    assert "cutoff.active" in wall[0] and "--posterior-cutoff-width" in wall[0]
+    assert res.extra["posterior"]["cutoff_width"] == 0.004
+    # the rows the sampler sees: (g + margin)/s where the fit's are 1e4 (g + margin)
+    assert res.outcome.problem.model.penalty_weight == _incline.PENALTY_WEIGHT == 1e4
+    assert seen["model"].penalty_weight == pytest.approx(250.0)
+    p = res.outcome.problem
+    data = _driver._data(p, _driver._sizes([p]), res.outcome.sigma)
+    values = dict(res.outcome.values, mu_0=res.outcome.values["mu_0"] + 1e-3)  # h_stop up past the 21 deg run
+    tables = tuple(b.table for b in p.blocks)
+    n_c = len(data["_c"]["mask"])  # the constraint rows come last (padded)
+    fit_rows = np.asarray(_driver.Residuals(p.model, tables)(values, data))[-n_c:]
+    post_rows = np.asarray(_driver.Residuals(seen["model"], tables)(values, data))[-n_c:]
+    assert np.any(fit_rows > 0)
+    np.testing.assert_allclose(post_rows, fit_rows * 250.0 / 1e4, rtol=1e-12)
+
+
+@pytest.mark.parametrize("width", [0.0, -0.01, float("nan"), float("inf"), "0.01"])
+def test_bad_cutoff_width_is_a_data_error(width):
+    from granjax import DataError
+    from granjax.scene import _posterior
+
+    class R:
+        outcome = types.SimpleNamespace(problem=None)
+
+    with pytest.raises(DataError, match="cutoff width"):
+        _posterior.attach_posterior(R(), cutoff_width=width)

@@ -452,7 +452,9 @@ def _posterior(result):
     if d is None:
         return None
     names = list(dict.fromkeys(d["panel"].tolist()))
-    fd = FigureData("posterior", f"{result.title or result.scene}: posterior (NUTS) and the least-squares fit",
+    replicas = len((result.extra.get("posterior") or {}).get("temperatures") or [1])
+    how = "NUTS" if replicas == 1 else f"NUTS, replica exchange of {replicas}"
+    fd = FigureData("posterior", f"{result.title or result.scene}: posterior ({how}) and the least-squares fit",
                     [Panel(n, n, "") for n in names], grid=(len(names), len(names)),
                     size=(2.3 * len(names) + 1.0, 2.3 * len(names) + 0.6))
     for n in names:

@@ -65,8 +65,9 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
     ``not_converged``, ``no_solution``). Bad input raises :class:`~granjax.DataError` (the CLI's
     exit code 2). ``fidelity`` overrides the scene's (Couette); ``progress``: tqdm bars for
     multi-profile tables (None: only on a terminal). ``posterior``: True, or a dict of
-    :func:`granjax.fit.sample`'s ``num_warmup``, ``num_samples``, ``num_chains`` and ``seed``,
-    also samples the posterior of the fitted model (:mod:`granjax.scene._posterior`).
+    :func:`granjax.fit.sample`'s ``num_warmup``, ``num_samples``, ``num_chains``, ``seed`` and
+    ``temperatures`` (or ``"auto"``), and ``cutoff_width`` (incline cutoff constraints), also
+    samples the posterior of the fitted model (:mod:`granjax.scene._posterior`).
     """
     sc = load_scene(scene, data, base_dir=base_dir)
     opts = _options(sc)

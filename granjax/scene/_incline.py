@@ -74,6 +74,7 @@ class InclineModel:
     cutoff: bool = False
     bead_diameter: float | None = 1.0
     solid_fraction: float = 0.6
+    penalty_weight: float = PENALTY_WEIGHT  # w of the cutoff rows (the posterior softens it)
 
     @property
     def has_family(self) -> bool:
@@ -226,7 +227,7 @@ class InclineModel:
         if self.cutoff and constraints is not None:
             g = self.constraint_logs(values, constraints)
             penalty = jnp.where(constraints["mask"],
-                                PENALTY_WEIGHT * jnp.maximum(g + PENALTY_MARGIN, 0.0), 0.0)
+                                self.penalty_weight * jnp.maximum(g + PENALTY_MARGIN, 0.0), 0.0)
         return out, jnp.asarray(True), penalty
 
     def quantities(self, values, x, grid, constraints=None):

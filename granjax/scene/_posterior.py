@@ -5,6 +5,21 @@ residual function the fit minimised (the driver's :class:`~granjax.scene._driver
 with the error bars the fit used, estimated scales included, and, for incline flow tables, the
 cutoff rows), started at the fit's optimum, flat priors inside the parameters' bounds.
 
+The cutoff rows are the one exception to "the same residual function". In the fit they are a
+near-hard wall (``w max(0, g + delta)`` with ``w = 1e4``, :mod:`granjax.scene._incline`): the
+best fit *within* the region where the law with its cutoff describes every run. A posterior on
+that wall is one NUTS cannot integrate: where a constraint binds, every leapfrog step that
+crosses it diverges (fits/dem_chute_flows: 2,015 divergent transitions of 4,000, r_hat 1.07).
+The posterior therefore gives each constraint a stated width ``s`` in ln h
+(:data:`CUTOFF_WIDTH`, ``--posterior-cutoff-width``): the rows become ``max(0, g + delta) / s``,
+the likelihood ``exp(-max(0, g)^2 / 2 s^2)`` of "this run flowed, so h_stop(theta) < h, to
+within a fraction s of h". The default, 1 % of h, is finer than a layer's thickness is known
+(a flowing layer dilates by several % against a stopped one) and makes no visible difference
+to the posterior: on fits/dem_chute_flows, quadrature of the posterior at s = 0.001, 0.003 and
+0.01 gives means within 0.1 sd of each other for every parameter
+(tests/test_posterior_cutoff.py holds the quadrature), while NUTS crosses a wall of that width
+without diverging.
+
 The draws go to ``posterior.csv`` in the long form of every figure's data (``panel`` = the
 parameter, ``series`` = the chain, ``x`` = the draw, ``y`` = the value), which is also exactly
 what the corner plot ``posterior.png`` draws; the summary (mean, sd, 3 % and 97 % quantiles,
@@ -21,6 +36,9 @@ __all__ = ["attach_posterior", "mixing_notes"]
 
 #: Chains agree where every parameter's R-hat is below this (the notes, and ``auto``'s switch).
 R_HAT_MAX = 1.01
+
+#: The width ``s`` (in ln h) of the cutoff constraints in the posterior (see the module doc).
+CUTOFF_WIDTH = 0.01
 
 
 def mixing_notes(summary, draws, *, r_hat_max=R_HAT_MAX, outside=0.10):
@@ -59,14 +77,18 @@ AUTO_TEMPERATURES = 8
 
 
 def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4, seed=0,
-                     temperatures="auto"):
+                     temperatures="auto", cutoff_width=CUTOFF_WIDTH):
     """Sample the posterior of a single-profile fit result; adds ``result.extra["posterior"]``
     (the summary) and ``result.curves["posterior"]`` (the draws, long form).
 
     ``temperatures``: replicas per chain of :func:`granjax.fit.sample` (``1``: NUTS alone), or
     ``"auto"``: NUTS alone, then, if its chains disagree (R-hat >= 1.01 for a parameter),
     replica exchange with :data:`AUTO_TEMPERATURES` replicas from the same seed, which is what
-    the result keeps (and says)."""
+    the result keeps (and says). ``cutoff_width``: the width s in ln h of the incline cutoff
+    constraints (the module doc; > 0, no effect on scenes without them)."""
+    import dataclasses
+    import math
+
     from ..fit import Param, sample
     from . import _driver as D
     from ._result import Frame
@@ -76,7 +98,13 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
         raise DataError("--posterior samples one fit: it needs a scene of one profile (this one holds "
                         f"{0 if result.profiles is None else len(result.profiles)} profiles)")
     p = o.problem
-    residuals = D.Residuals(p.model, tuple(b.table for b in p.blocks))
+    if not (isinstance(cutoff_width, (int, float)) and math.isfinite(cutoff_width) and cutoff_width > 0):
+        raise DataError(f"the posterior's cutoff width must be a number > 0, got {cutoff_width!r}")
+    model, width = p.model, None
+    if getattr(model, "cutoff", False) and p.constraints is not None:
+        width = float(cutoff_width)
+        model = dataclasses.replace(model, penalty_weight=1.0 / width)
+    residuals = D.Residuals(model, tuple(b.table for b in p.blocks))
     data = D._data(p, D._sizes([p]), o.sigma)
     params = {k: Param(o.values[k], min=s.min, max=s.max, vary=s.vary) for k, s in p.specs.items()}
 
@@ -97,11 +125,12 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     exchange = len(post.betas) > 1
     sampler = ("NUTS with window adaptation (blackjax)" + (
         f", replica exchange of {len(post.betas)} tempered replicas per chain" if exchange else "")
-        + ", the fit's own Gaussian likelihood, flat priors inside the bounds")
+        + ", the fit's own Gaussian likelihood, flat priors inside the bounds" + (
+            f"; the cutoff constraints as one-sided walls {width:g} wide in ln h" if width else ""))
     result.extra["posterior"] = {
         "sampler": sampler, "num_chains": num_chains, "num_warmup": num_warmup,
         "num_samples": num_samples, "seed": seed, "divergences": [int(d) for d in post.divergences],
-        "temperatures": [float(b) for b in post.betas],
+        "temperatures": [float(b) for b in post.betas], "cutoff_width": width,
         "swap_acceptance": np.asarray(post.swap_acceptance, float).round(4).tolist(),
         "why": why, "summary": summary, "file": "posterior.csv"}
     panel, series, x, y = [], [], [], []
@@ -121,15 +150,13 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     result.notes.extend(mixing_notes(summary, post.draws))
     if sum(post.divergences):
         result.notes.append(f"posterior: {int(sum(post.divergences))} divergent transition(s)")
-        if result.cutoff and result.cutoff.get("active"):
-            from ._incline import PENALTY_WEIGHT
-
-            # the one-sided penalty rows make the likelihood a near-vertical wall where an
-            # active constraint binds; a leapfrog step across it diverges
+        if width and result.cutoff and result.cutoff.get("active"):
+            # the one-sided rows make the likelihood a steep wall where an active constraint
+            # binds; a leapfrog step across it diverges when the wall is narrow
             result.notes.append(
                 "posterior: the flow rule's cutoff constraints are active, and they enter the "
-                "likelihood as a near-vertical wall (one-sided penalty rows of weight "
-                f"{PENALTY_WEIGHT:g}): the sampler cannot integrate across it, so the draws next to "
-                "the wall are not to be trusted (result.json cutoff.active: the constraints that "
-                "bind at the fit)")
+                f"likelihood as a steep wall (one-sided rows {width:g} wide in ln h): the sampler "
+                "cannot integrate across it, so the draws next to the wall are not to be trusted "
+                "(result.json cutoff.active: the constraints that bind at the fit; a wider "
+                "--posterior-cutoff-width softens the wall)")
     return post

@@ -61,8 +61,9 @@ def report(r) -> str:
                      f"{len(c['active'])} active, {len(c['unreconciled'])} unreconciled")
         if "scale_bracket" in c:
             b = c["scale_bracket"]
-            lines.append(f"    the runs allow {b['parameter']} in [{b['min']:.4g}, {b['max']:.4g}) at the fitted "
-                         f"beta/{b['parameter']}")
+            k = next((k for k in range(4, 13) if f"{b['min']:.{k}g}" != f"{b['max']:.{k}g}"), 13)
+            lines.append(f"    the runs allow {b['parameter']} in [{b['min']:.{k}g}, {b['max']:.{k}g}) at the "
+                         f"fitted beta/{b['parameter']}")
     if r.profiles is not None:
         fr = r.profiles
         lines.append(f"  [[profiles]] {len(fr)} profiles (profiles.csv)")

@@ -180,6 +180,36 @@ def test_posterior_of_a_bundled_scene(tmp_path, capsys):
     assert post["cutoff_width"] is None  # no cutoff constraints in a Couette scene
 
 
+def test_posterior_of_a_batch_is_refused_but_a_joint_incline_fit_is_sampled(tmp_path, capsys):
+    """A Couette table of several profiles is a batch of separate fits: ``--posterior`` exits 2
+    before fitting, nothing written. An incline scene fits its profiles jointly (one fit), so
+    fits/pouliquen_collapse_joint (flow and h_stop tables, cutoff constraints) gets one posterior."""
+    import csv
+
+    rows = (GOOD / "velocity.csv").read_text().splitlines()
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    (batch / "velocity.csv").write_text("\n".join([rows[0] + ",profile_id"] + [r + ",A" for r in rows[1:]]
+                                                  + [r + ",B" for r in rows[1:]]) + "\n")
+    (batch / "scene.toml").write_text('scene = "couette"\nfidelity = "one_sided"\n'
+                                      '[data.velocity]\npath = "velocity.csv"\n')
+    out = tmp_path / "never"
+    assert main(["fit", str(batch / "scene.toml"), "--out", str(out), "--posterior", "-q"]) == 2
+    assert "each fitted on its own" in capsys.readouterr().err and not out.exists()
+
+    scene = Path(__file__).resolve().parents[1] / "fits" / "pouliquen_collapse_joint" / "scene.toml"
+    out = tmp_path / "joint"
+    assert main(["fit", str(scene), "--out", str(out), "--posterior", "--no-plots", "-q"]) == 0
+    res = json.loads((out / "result.json").read_text())
+    post = res["posterior"]
+    free = {k for k, p in res["parameters"].items() if p["vary"]}
+    assert set(post["summary"]) == free == {"mu_1", "mu_2", "L", "beta"}
+    assert post["cutoff_width"] == 0.01 and sum(post["divergences"]) == 0
+    assert all(s["r_hat"] < 1.01 for s in post["summary"].values()), post["summary"]
+    with open(out / "posterior.csv", newline="", encoding="utf-8") as f:
+        assert {r["panel"] for r in csv.DictReader(f)} == free
+
+
 def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
     """fits/dem_shear_U0.5 under flat priors has two modes (lam at its bound 200 with lam_star
     ~0.7; lam ~1.6 with lam_star from 2 up to its bound): the NUTS chains disagree, ``auto``

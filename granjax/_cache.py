@@ -224,6 +224,32 @@ def _signature(args) -> str:
                                         for x in leaves)
 
 
+def _compile_fresh(lowered):
+    """``lowered.compile()`` past JAX's persistent compilation cache.
+
+    Why: an executable that JAX's cache served (deserialised from its folder) serialises, with
+    jaxlib 0.10.2 on CPU, without its kernels. The entry written from it fails in the next
+    process with NOT_FOUND "Function <kernel> not found"; that process compiles the program
+    again, which JAX's cache serves again, and the broken entry is written again: every process
+    recompiled (measured on fits/dem_shear_U0.1 from a notebook, where
+    :func:`enable_compilation_cache` is on: 7 of 7 programs broken in every run, 25 s for the
+    fit instead of 13 s). A fresh XLA compilation serialises whole. The cache is switched off
+    and its state reset for this one compilation (JAX reads the setting once per process, so
+    the reset is needed), then switched on again."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    if not jax.config.jax_enable_compilation_cache or jax.config.jax_compilation_cache_dir is None:
+        return lowered.compile()
+    jax.config.update("jax_enable_compilation_cache", False)
+    cc.reset_cache()
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", True)
+        cc.reset_cache()
+
+
 class Program:
     """A function jitted and compiled once per argument signature, with the executable kept in
     memory and (where the cache is on) on disk.
@@ -282,10 +308,11 @@ class Program:
         except Exception as exc:  # noqa: BLE001 - only a loaded program's missing kernel is handled
             if not _missing_kernel(exc):
                 raise
-        # jaxlib 0.10's CPU executables are serialised without the kernels they share with
-        # programs compiled earlier in the writing process, now and then: calling such an entry
-        # fails with NOT_FOUND "Function <kernel> not found" (the call did nothing). The entry is
-        # dropped and the program compiled here (the functions are pure: calling again is safe).
+        # jaxlib 0.10's CPU executables can be serialised without some of their kernels (one
+        # cause found and avoided: an executable JAX's persistent cache served, see
+        # _compile_fresh): calling such an entry fails with NOT_FOUND "Function <kernel> not
+        # found" (the call did nothing). The entry is dropped and the program compiled here
+        # (the functions are pure: calling again is safe).
         ident = self._id(args)
         path = self._path(ident)
         with _lock:
@@ -338,7 +365,7 @@ class Program:
         # (XLA's CPU option xla_cpu_use_fusion_emitters=False compiles these programs a quarter
         # faster, but jaxlib 0.10.2 then serialises executables that miss kernels: "Function
         # iota.231_kernel not found" when a later process calls one. Not used.)
-        exe = lowered.compile()
+        exe = _compile_fresh(lowered)
         dt = time.perf_counter() - t
         compile_stats["compiled"] += 1
         compile_stats["compile_s"] += dt

@@ -170,3 +170,56 @@ def test_maps_held_elsewhere_do_not_make_every_call_trim(monkeypatch):
 def test_no_trim_where_the_map_limit_is_unknown(monkeypatch):
     monkeypatch.setattr(_cache, "_MAP_LIMIT", 0)
     assert not _cache.trim_compiled(0.0)
+
+
+_PROBE = '''
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import granjax
+from granjax import _cache
+granjax.enable_compilation_cache()  # JAX's persistent cache on, as in the CLI and the notebooks
+
+def fn(x, y):
+    def body(c, _):
+        return jnp.tanh(c @ y) + jnp.sort(c, axis=0) * 0.1, None
+    z, _ = jax.lax.scan(body, x, None, length=5)
+    return jnp.linalg.solve(y @ y.T + 3 * jnp.eye(y.shape[0]), z).sum() + jnp.cumsum(z).max()
+
+args = (jnp.asarray(np.linspace(0, 1, 64).reshape(8, 8)), jnp.asarray(np.eye(8) + 0.1))
+if sys.argv[1] == "jit":  # the same program compiled by plain jax.jit: JAX's cache holds it
+    out = jax.jit(fn).lower(*args).compile()(*args)
+else:
+    out = _cache.Program("probe", fn, "probe-v1")(*args)
+stats = {k: v for k, v in _cache.compile_stats.items() if k != "programs"}
+print(json.dumps({"out": float(out), **stats}))
+'''
+
+
+def test_a_program_that_jax_s_cache_holds_is_written_whole(tmp_path):
+    """A program compiled while JAX's persistent cache already holds it (a granjax upgrade that
+    leaves the program unchanged, a deleted programs/ folder) is written so that the next
+    process loads and runs it: no NOT_FOUND "Function ... not found", no compiling again.
+
+    Before _compile_fresh, jaxlib 0.10.2 serialised the executable JAX's cache served without
+    its kernels; every later process found the entry broken and compiled again (this probe:
+    "broken": 1 in the third process)."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, GRANJAX_CACHE_DIR=str(tmp_path))
+    probe = tmp_path / "probe.py"
+    probe.write_text(_PROBE)
+
+    def run(mode):
+        out = subprocess.run([sys.executable, str(probe), mode], env=env, capture_output=True, text=True,
+                             check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first = run("jit")
+    assert list((tmp_path / "jax").iterdir()), "JAX's persistent cache wrote nothing"
+    second = run("program")  # JAX's cache could serve it; granjax compiles it afresh
+    assert second["compiled"] == 1 and second["loaded"] == 0
+    third = run("program")
+    assert third["loaded"] == 1 and third["compiled"] == 0 and third.get("broken", 0) == 0, third
+    assert first["out"] == second["out"] == third["out"]

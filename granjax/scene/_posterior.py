@@ -16,7 +16,7 @@ the likelihood ``exp(-max(0, g)^2 / 2 s^2)`` of "this run flowed, so h_stop(thet
 within a fraction s of h". The default, 1 % of h, is finer than a layer's thickness is known
 (a flowing layer dilates by several % against a stopped one) and makes no visible difference
 to the posterior: on fits/dem_chute_flows, quadrature of the posterior at s = 0.001, 0.003 and
-0.01 gives means within 0.1 sd of each other for every parameter
+0.01 gives means within 0.11 sd of each other for every parameter
 (tests/test_posterior_cutoff.py holds the quadrature), while NUTS crosses a wall of that width
 without diverging.
 

@@ -118,3 +118,16 @@ def test_posterior_on_binding_cutoff_matches_quadrature(fitted):
         d = np.asarray(post.draws[name], float)
         assert abs(d.mean() - mean) < 3 * float(se_mean[name]), (name, d.mean(), mean)
         assert abs(d.std() - sd) < 3 * float(se_sd[name]), (name, d.std(), sd)
+
+
+def test_report_prints_the_scale_bracket_resolved(fitted):
+    """The bracket the runs allow for xi_0 is 1e-5 wide here: the report prints both ends with
+    digits enough to tell them apart and from 1 (it printed "[1, 1)")."""
+    import re
+
+    b = fitted.cutoff["scale_bracket"]
+    assert b["min"] < 1.0 < b["max"] and b["max"] - b["min"] < 1e-4
+    (line,) = [ln for ln in fitted.report().splitlines() if "the runs allow xi_0" in ln]
+    lo, hi = (float(v) for v in re.search(r"\[([^,]+), ([^)]+)\)", line).groups())
+    assert lo < 1.0 < hi
+    assert abs(lo - b["min"]) < 0.05 * (b["max"] - b["min"]) and abs(hi - b["max"]) < 0.05 * (b["max"] - b["min"])

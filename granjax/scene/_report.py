@@ -61,7 +61,9 @@ def report(r) -> str:
                      f"{len(c['active'])} active, {len(c['unreconciled'])} unreconciled")
         if "scale_bracket" in c:
             b = c["scale_bracket"]
-            k = next((k for k in range(4, 13) if f"{b['min']:.{k}g}" != f"{b['max']:.{k}g}"), 13)
+            # digits enough to resolve the bracket's width (two beyond it): [0.9999931, 1.000006)
+            span, top = b["max"] - b["min"], max(abs(b["max"]), abs(b["min"]))
+            k = 4 if not (span > 0 and top > 0) else min(12, max(4, 2 + math.ceil(-math.log10(span / top))))
             lines.append(f"    the runs allow {b['parameter']} in [{b['min']:.{k}g}, {b['max']:.{k}g}) at the "
                          f"fitted beta/{b['parameter']}")
     if r.profiles is not None:

@@ -78,7 +78,8 @@ AUTO_TEMPERATURES = 8
 
 def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4, seed=0,
                      temperatures="auto", cutoff_width=CUTOFF_WIDTH):
-    """Sample the posterior of a single-profile fit result; adds ``result.extra["posterior"]``
+    """Sample the posterior of a result of one fit (a Couette profile, or an incline scene,
+    whose tables are fitted jointly); adds ``result.extra["posterior"]``
     (the summary) and ``result.curves["posterior"]`` (the draws, long form).
 
     ``temperatures``: replicas per chain of :func:`granjax.fit.sample` (``1``: NUTS alone), or
@@ -95,7 +96,7 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
 
     o = result.outcome
     if o is None:
-        raise DataError("--posterior samples one fit: it needs a scene of one profile (this one holds "
+        raise DataError("--posterior samples one fit: a Couette scene needs one profile (this one holds "
                         f"{0 if result.profiles is None else len(result.profiles)} profiles)")
     p = o.problem
     if not (isinstance(cutoff_width, (int, float)) and math.isfinite(cutoff_width) and cutoff_width > 0):

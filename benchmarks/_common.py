@@ -71,7 +71,7 @@ def machine() -> dict:
         "python": sys.version.split()[0],
         "jax_backend": jax.default_backend(),
         "devices": ", ".join(str(d) for d in jax.devices()),
-        **{pkg: _version(pkg) for pkg in ("jax", "jaxlib", "numpy", "scipy", "lmfit", "optax")},
+        **{pkg: _version(pkg) for pkg in ("jax", "jaxlib", "ml_dtypes", "numpy", "scipy", "lmfit", "optax")},
     }
 
 

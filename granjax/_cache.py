@@ -35,6 +35,9 @@ _OFF = {"", "0", "off", "none", "false", "no"}
 _enabled: Path | None = None
 _lock = threading.Lock()
 _memory: dict = {}
+#: loads started by :meth:`Program.prefetch`: program id -> Future of the executable (or None)
+_pending: dict = {}
+_loader = None  # the one background thread that prefetches run on
 #: counts of program loads: ``compiled`` in this process, ``loaded`` from disk, ``reused`` in memory;
 #: ``programs``: name, compile seconds (trace, lowering, XLA) and executable bytes of each compiled
 #: one. With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
@@ -279,10 +282,40 @@ class Program:
         path = self._path(ident)
         return path is not None and path.is_file()
 
+    def prefetch(self, *args) -> None:
+        """Start loading this program's executable for ``args`` (their shapes and dtypes) from
+        disk in a background thread, so that the call that needs it later finds it loaded.
+        Nothing happens where it is in memory already, not on disk, or on its way.
+
+        Why: a warm process spends a few tenths of a second in each load (parsing the program's
+        HLO; fits/dem_shear_U0.1 loads seven, 3.4 s), and the scene layer knows which programs
+        it will call before it calls them: loaded on the other core while the fits run, the time
+        is hidden. (Own code: one standard-library worker thread is all it takes.)"""
+        global _loader
+        ident = self._id(args)
+        path = self._path(ident)
+        with _lock:
+            if ident in _memory or ident in _pending or path is None or not path.is_file():
+                return
+            if _loader is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                _loader = ThreadPoolExecutor(1, thread_name_prefix="granjax-load")
+            _pending[ident] = _loader.submit(self._load, path)
+
     def executable(self, *args):
         ident = self._id(args)
         if ident not in _memory:
             trim_compiled()
+        with _lock:
+            pending = _pending.get(ident)
+        if pending is not None:  # every thread that needs it waits for the one load
+            exe = pending.result()  # never raises: _load returns None where it cannot load
+            with _lock:
+                if _pending.get(ident) is pending:
+                    del _pending[ident]
+                    if exe is not None:
+                        _memory.setdefault(ident, exe)
         with _lock:
             exe = _memory.get(ident)
             if exe is not None:

@@ -31,6 +31,38 @@ def test_a_later_process_loads_what_was_compiled(tmp_path, monkeypatch):
     np.testing.assert_array_equal(first, np.cumsum(np.sin(x)) * 2.0)
 
 
+def test_a_prefetched_program_is_loaded_once_for_every_thread_that_needs_it(tmp_path, monkeypatch):
+    """``Program.prefetch`` loads an executable in the background; every caller that comes while
+    the load is under way waits for it (one load, no compile); a program not on disk is not
+    prefetched."""
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    x = np.linspace(0.0, 1.0, 9)
+    first = np.asarray(_program("prefetch")(x))
+    monkeypatch.setattr(_cache, "_memory", {})  # as in a new process: only the file is left
+    slow_load = _cache.Program._load
+
+    def load(path):
+        time.sleep(0.5)  # every caller below arrives while this load is under way
+        return slow_load(path)
+
+    monkeypatch.setattr(_cache.Program, "_load", staticmethod(load))
+    loaded, compiled = _cache.compile_stats["loaded"], _cache.compile_stats["compiled"]
+    _program("prefetch").prefetch(x)
+    _program("prefetch").prefetch(x)  # already on its way: nothing more
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda _: np.asarray(_program("prefetch")(x)), range(4)))
+    assert _cache.compile_stats["loaded"] == loaded + 1
+    assert _cache.compile_stats["compiled"] == compiled
+    assert not _cache._pending
+    for out in outs:
+        np.testing.assert_array_equal(out, first)
+    _program("never-compiled").prefetch(x)
+    assert not _cache._pending
+
+
 class _Pending:
     """An asynchronously dispatched result whose program fails when it is waited for."""
 

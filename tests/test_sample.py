@@ -173,6 +173,37 @@ def test_without_arviz(linear, monkeypatch):
         linear.to_arviz()
 
 
+def test_average_ranks_are_scipy_s_with_ties():
+    """The rank normalisation's own ranks (granjax.fit._diagnostics, no scipy.stats) against
+    scipy.stats.rankdata(method="average"), on draws with many ties and on distinct ones."""
+    from granjax.fit._diagnostics import _average_ranks
+
+    rng = np.random.default_rng(3)
+    for x in (rng.integers(0, 7, size=(4, 251)).astype(float), rng.normal(size=(2, 100)),
+              np.array([[2.0, 2.0, 2.0], [2.0, 1.0, 3.0]])):
+        np.testing.assert_array_equal(_average_ranks(x), stats.rankdata(x, method="average").reshape(x.shape))
+
+
+def test_a_scene_posterior_imports_neither_arviz_nor_scipy_stats():
+    """The scene layer's posterior summary uses granjax's estimators (the same numbers as
+    ArviZ's, above): its result does not depend on whether arviz is installed, and the process
+    does not pay for importing it."""
+    code = ("import sys, granjax\n"
+            "from granjax.fit import sample\n"
+            "import jax.numpy as jnp\n"
+            "p = sample(lambda v, y: (v['a'] - y) / 0.1, {'a': 0.0}, args=(jnp.zeros(3),), num_warmup=50,\n"
+            "           num_samples=50, key=0)\n"
+            "p.summary(diagnostics='granjax')\n"
+            "print(sorted(m for m in ('arviz', 'scipy.stats') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+    import inspect
+
+    from granjax.scene import _posterior
+
+    assert 'summary(diagnostics="granjax")' in inspect.getsource(_posterior)
+
+
 def test_import_loads_no_sampler():
     code = ("import sys, granjax, granjax.fit; "
             "print(sorted(m for m in ('blackjax', 'arviz', 'numpyro') if m in sys.modules))")

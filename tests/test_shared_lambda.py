@@ -115,3 +115,15 @@ def test_bootstrap_draws_option():
                            "data": {"flow": {}}},
                           data={"flow": pd.DataFrame({"theta_deg": [25.0, 26.0], "h": [10.0, 12.0],
                                                       "u": [1.0, 1.5]})})
+
+
+def test_a_draw_is_settled_when_its_likelihood_no_longer_moves():
+    """The bootstrap stops a draw whose -2 ln L moved by at most 1e-9 (relative, at least
+    absolute) over a pass (_shared_lambda._settled): its T* is then known to that accuracy."""
+    from granjax.scene._shared_lambda import _SETTLED, _settled
+
+    assert _SETTLED == 1e-9
+    assert _settled(45.0, 45.0 + 4e-8) and not _settled(45.0, 45.0 + 5e-8)
+    assert _settled(0.0, 1e-9) and not _settled(0.0, 2e-9)  # absolute near 0
+    assert _settled(-45.0, -45.0 - 4e-8)
+    assert not _settled(float("nan"), 1.0) and not _settled(1.0, float("inf"))

@@ -37,12 +37,24 @@ def _split(draws):
     return np.concatenate([draws[:, :half], draws[:, draws.shape[1] - half:]], axis=0)
 
 
+def _average_ranks(x):
+    """The ranks 1..S of all values of ``x``, ties given the mean of their ranks (as
+    ``scipy.stats.rankdata(x, method="average")``), in the shape of ``x``. Own code: importing
+    scipy.stats for it took 0.7 s of every process that summarises a posterior."""
+    flat = np.asarray(x, float).ravel()
+    order = np.argsort(flat, kind="stable")
+    s = flat[order]
+    first = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])  # where each run of equal values starts
+    end = np.r_[first[1:], s.size]  # and where it stops (exclusive)
+    ranks = np.empty(s.size)
+    ranks[order] = np.repeat((first + 1 + end) / 2.0, end - first)  # mean of first+1 .. end
+    return ranks.reshape(np.shape(x))
+
+
 def _z_scores(draws):
     from scipy.special import ndtri
-    from scipy.stats import rankdata
 
-    ranks = rankdata(draws, method="average").reshape(draws.shape)
-    return ndtri((ranks - 0.375) / (draws.size + 0.25))
+    return ndtri((_average_ranks(draws) - 0.375) / (draws.size + 0.25))
 
 
 def _rhat_plain(chains):

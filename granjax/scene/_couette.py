@@ -469,8 +469,12 @@ def fit(scene, p: CouettePlan, opts, progress=None):
     from . import _driver as D
 
     fits: dict = {}
+    problems = {fid: _problems(scene, p, fid) for fid in p.candidates}
+    if not p.multi:
+        for fid in p.candidates:  # each fidelity's program loads while the one before it fits
+            D.prefetch(problems[fid][0], opts)
     for fid in p.candidates:
-        probs = _problems(scene, p, fid)
+        probs = problems[fid]
         previous = [fits[f] for f in fits]
         if not p.multi:
             st = None if not previous else _warm_starts(probs[0].specs, [o[0] for o in previous])

@@ -32,7 +32,7 @@ import numpy as np
 from .._cache import Program
 from ._spec import bucket
 
-__all__ = ["Problem", "Outcome", "fit_one", "fit_many", "evaluate", "STATUSES", "FitOptions"]
+__all__ = ["Problem", "Outcome", "fit_one", "fit_many", "prefetch", "evaluate", "STATUSES", "FitOptions"]
 
 STATUSES = ("converged", "at_bound", "not_converged", "no_solution")
 NONFINITE = 1.0e6  # residual of a point where the model is not finite (e.g. h_stop = 0)
@@ -448,6 +448,25 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
     return _finish(problem, best, sigma, scales)
 
 
+def prefetch(problem: Problem, opts: FitOptions = FitOptions(), *, members: int | None = None) -> None:
+    """Start loading, in the background, the compiled fit program that ``fit_one(problem, opts)``
+    (``members`` None) or a ``fit_many`` with ``opts`` of ``members`` (data set, start) members
+    shaped like ``problem`` will call (see ``Program.prefetch``). With several devices a batch is
+    sharded over them (another program): nothing is prefetched for it."""
+    sizes = _sizes([problem])
+    x0, data = _x0(problem.starts[0]), _data(problem, sizes)
+    if members is None:
+        _fit_program(problem, opts, batched=False).prefetch(x0, data, problem.grid)
+        return
+    import jax
+
+    if jax.device_count() > 1:
+        return
+    prog = _fit_program(problem, opts, batched=True)
+    for size in sorted({size for _, _, size in _segments(members)}):
+        prog.prefetch(np.stack([x0] * size), _stack([data] * size), problem.grid)
+
+
 def evaluate(problem: Problem, values: dict) -> Outcome:
     """The model at given parameter values (no fit): ``granjax simulate``."""
     sizes = _sizes([problem])
@@ -544,8 +563,8 @@ def _run_chunks(prog, members, size, grid, problem, progress):
     mesh = _mesh(-(-len(members) // size))
     step = size * (1 if mesh is None else mesh.devices.size)
     run = prog if mesh is None else _sharded(prog, mesh)
-    results = []
-    for c in range(0, len(members), step):
+
+    def one(c):
         chunk = members[c:c + step]
         chunk = chunk + [chunk[-1]] * (step - len(chunk))
         x0, data = np.stack([m[0] for m in chunk]), _stack([m[1] for m in chunk])
@@ -555,12 +574,44 @@ def _run_chunks(prog, members, size, grid, problem, progress):
             from ..fit._batch import BATCH_AXIS
 
             x0, data = jax.device_put((x0, data), NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))
-        res = jax.device_get(run(x0, data, grid))
-        n = min(step, len(members) - c)
-        results.extend(_host(_member(res, i), problem) for i in range(n))
-        if progress is not None:
-            progress(n)
+        return jax.device_get(run(x0, data, grid))
+
+    offsets = range(0, len(members), step)
+    workers = _chunk_workers(mesh, len(offsets))
+    pool = None
+    if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="granjax-chunk")
+    results = []
+    try:
+        for c, res in zip(offsets, map(one, offsets) if pool is None else pool.map(one, offsets)):
+            n = min(step, len(members) - c)
+            results.extend(_host(_member(res, i), problem) for i in range(n))
+            if progress is not None:
+                progress(n)
+    finally:
+        if pool is not None:  # on Ctrl-C: the chunks not yet started are dropped, not waited for
+            pool.shutdown(wait=True, cancel_futures=True)
     return results
+
+
+def _chunk_workers(mesh, n_chunks: int) -> int:
+    """How many chunks run at once: on a CPU (one device), as many as there are cores.
+
+    XLA:CPU runs one of these small vmapped programs on one core, and the call releases the GIL,
+    so independent chunks in threads use the others; each chunk is the same program on the same
+    members as in a loop, so the results are bit for bit the loop's. (Own code, not dask: a
+    thread pool of the standard library is all it takes.) With several devices the chunks are
+    sharded over them instead (see :func:`_mesh`), and on an accelerator one runs at a time."""
+    import os
+
+    import jax
+
+    if mesh is not None or jax.default_backend() != "cpu":
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, n_chunks))
 
 
 def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None, progress=None) -> list:

@@ -112,7 +112,10 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     def draw(k):
         post = sample(residuals, params, args=(data,), num_warmup=num_warmup,
                       num_samples=num_samples, num_chains=num_chains, key=seed, temperatures=k)
-        table = post.summary()
+        # granjax's estimators, not ArviZ's: a scene's result then does not depend on whether
+        # arviz is installed (they agree to 1e-10, tests/test_sample.py), and the process does
+        # not import it (2 s here)
+        table = post.summary(diagnostics="granjax")
         return post, {name: {c: float(v) for c, v in row.items()} for name, row in table.iterrows()}
 
     post, summary = draw(1 if temperatures == "auto" else temperatures)

@@ -44,6 +44,7 @@ _NEAR = 1e-3  # relative distance to a bound that counts as "next to" it
 DETECTION = 2.0
 _SEED = 20_000  # the bootstrap's draws are reproducible
 _SHORT_STEPS, _FULL_STEPS = 100, 2000  # the bootstrap's passes and its budget (see _fit_draws)
+_SETTLED = 1e-9  # a draw whose -2 ln L moves less than this (relative) over a pass is done (_settled)
 #: the upper quantiles of chi-square with one degree of freedom: (Phi^-1(1 - level/2))^2
 _CHI2_1 = {0.05: 3.841458820694124, 0.01: 6.6348966010212145}
 
@@ -123,7 +124,8 @@ def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap
 def _fit_draws(draws, opts):
     """Fit the bootstrap draws with a short step budget, then go on, from where they stopped,
     with only the draws that did not converge in it (in groups of the small batch size), until
-    all have or the full budget is spent.
+    each has converged or settled (its -2 ln L no longer moves, :func:`_settled`) or the full
+    budget is spent.
 
     Why: most draws converge in tens of steps, but a few crawl towards a bound (``lam`` at its
     maximum) for a thousand; in one batch those few hold every member's loop (a vmapped loop
@@ -135,11 +137,12 @@ def _fit_draws(draws, opts):
     from . import _driver as D
 
     budget = opts.max_steps or _FULL_STEPS
-    short = dataclasses.replace(opts, max_steps=min(_SHORT_STEPS, budget))
+    short = _short(opts)
     out = D.fit_many(draws, short)
     spent = short.max_steps
     slow = [i for i, o in enumerate(out) if not o.engine_converged]
     while slow and spent < budget:
+        before = {i: out[i].m2loglike for i in slow}
         for g in range(0, len(slow), D.SMALL_CHUNK):
             group = slow[g:g + D.SMALL_CHUNK]
             again = [dataclasses.replace(draws[i], starts=(_with_values(draws[i].specs, out[i].values),))
@@ -147,8 +150,26 @@ def _fit_draws(draws, opts):
             for i, o in zip(group, D.fit_many(again, short)):
                 out[i] = o
         spent += short.max_steps
-        slow = [i for i in slow if not out[i].engine_converged]
+        slow = [i for i in slow if not out[i].engine_converged and not _settled(before[i], out[i].m2loglike)]
     return out
+
+
+def _short(opts):
+    """The options of the bootstrap's passes (see :func:`_fit_draws`)."""
+    return dataclasses.replace(opts, max_steps=min(_SHORT_STEPS, opts.max_steps or _FULL_STEPS))
+
+
+def _settled(before: float, after: float) -> bool:
+    """A draw whose -2 ln L moved by at most :data:`_SETTLED` (relative) over a whole pass is
+    done: the bootstrap needs its T*, not its parameters.
+
+    Such draws crawl along a direction the likelihood does not see (on fits/dem_shear_U0.1, lam
+    at its bound 200 with a at 0, where lam_rho has no effect): their -2 ln L changed by 1e-14 to
+    2e-9 per pass of 100 steps (about 45 in size), and went on like that to the full budget
+    of 2,000 steps (19 passes, 4 s of the 12 s fit). T* is then known to 1e-9 relative; the
+    p-value counts T* >= T and was unchanged."""
+    return math.isfinite(before) and math.isfinite(after) and (
+        abs(after - before) <= _SETTLED * max(1.0, abs(before), abs(after)))
 
 
 def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP, profile_points=21,
@@ -175,6 +196,14 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     # there: start the density part also from the data's hints, over a range of lam_rho
     grid += [dict(sep_specs, a=hints["a"], rho_cp=hints["rho_cp"], lam_rho=sep_specs["lam_rho"].with_value(lr))
              for lr in (0.5, 1.0, 2.0, 5.0, 20.0)]
+    if method not in (None, "chi2", "bootstrap"):
+        raise ValueError(f"method must be None, 'chi2' or 'bootstrap', got {method!r}")
+    # the programs this test calls load in the background while the separate fit runs
+    D.prefetch(prob, opts)
+    if n_bootstrap > 0 and (method == "bootstrap" or (method is None and _near_bound(shared))):
+        D.prefetch(shared.problem, _short(opts), members=n_bootstrap)
+        D.prefetch(prob, _short(opts), members=2 * n_bootstrap)
+    D.prefetch(_profile_problem(scene, sep_plan, sep_specs, fid), opts)
     sep = D.fit_one(prob, opts, starts=grid + starts(sep_specs)[1:])
     stat = max(shared.m2loglike - sep.m2loglike, 0.0)
     p_chi2 = math.erfc(math.sqrt(stat / 2.0))
@@ -185,8 +214,6 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
             "lam_rho": {"value": sep.values["lam_rho"], "stderr": sep.stderr.get("lam_rho")},
             "separate": {"status": sep.status, "chi2": sep.chi2, "aic": sep.aic},
             "parameters_at_bounds": boundary}
-    if method not in (None, "chi2", "bootstrap"):
-        raise ValueError(f"method must be None, 'chi2' or 'bootstrap', got {method!r}")
     if n_bootstrap > 0 and (method == "bootstrap" or (method is None and boundary)):
         t_star = bootstrap_statistics(shared, sep, prob, sep_specs, start, n_bootstrap, opts)
         ok = np.isfinite(t_star)
@@ -240,7 +267,7 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
 def _profile(scene, sep_plan, sep, fid, opts, points):
     """-2 ln L of the separate model with lam_v at its best fit and lam_rho held on a grid."""
     from . import _driver as D
-    from ._couette import LAYER_BOUNDS, _problems
+    from ._couette import LAYER_BOUNDS
     from ._result import Frame
 
     lo, hi = LAYER_BOUNDS
@@ -249,10 +276,8 @@ def _profile(scene, sep_plan, sep, fid, opts, points):
     span = 4 * err if err is not None and math.isfinite(err) and err > 0 else 0.5 * lr
     vals = np.linspace(max(lo, lr - span), min(hi, lr + span), points)
     vals = np.unique(np.clip(np.concatenate([vals, [lv]]), lo, hi))
-    specs = sep.problem.specs
-    held = {k: dataclasses.replace(s, vary=k not in ("lam_v", "lam_rho")) for k, s in specs.items()}
-    held = _with_values(held, sep.values)
-    prob = _problems(scene, dataclasses.replace(sep_plan, specs=(held,)), fid)[0]
+    prob = _profile_problem(scene, sep_plan, _with_values(sep.problem.specs, sep.values), fid)
+    held = prob.specs
     rows = []
     for v in vals:
         st = dict(held, lam_rho=held["lam_rho"].with_value(v))
@@ -260,3 +285,11 @@ def _profile(scene, sep_plan, sep, fid, opts, points):
         rows.append(o.m2loglike)
     m2 = np.asarray(rows) - sep.m2loglike
     return Frame({"lam_rho": vals, "delta_m2lnL": m2, "lam_v": np.full(len(vals), lv)})
+
+
+def _profile_problem(scene, sep_plan, specs, fid):
+    """The separate model with ``lam_v`` and ``lam_rho`` held at their values in ``specs``."""
+    from ._couette import _problems
+
+    held = {k: dataclasses.replace(s, vary=k not in ("lam_v", "lam_rho")) for k, s in specs.items()}
+    return _problems(scene, dataclasses.replace(sep_plan, specs=(held,)), fid)[0]

@@ -6,6 +6,7 @@ variance var * sqrt(2 / ESS)); the keys are fixed, so each check passes or fails
 every run.
 """
 
+import dataclasses
 import subprocess
 import sys
 
@@ -202,6 +203,35 @@ def test_a_scene_posterior_imports_neither_arviz_nor_scipy_stats():
     from granjax.scene import _posterior
 
     assert 'summary(diagnostics="granjax")' in inspect.getsource(_posterior)
+
+
+@dataclasses.dataclass(frozen=True)
+class _NamedPoly:
+    """The quadratic's residuals as an object whose repr names them (as the scene layer's)."""
+
+    def __call__(self, values, t, y, sigma):
+        return _poly(values, t, y, sigma)
+
+
+def test_the_cached_sampler_is_a_program_a_later_process_loads(tmp_path, monkeypatch):
+    """``sample(..., _cached=True)`` (the scene layer's posteriors) runs the sampler as a
+    ``granjax._cache.Program``: its executable is written to the cache, a later process loads
+    it instead of tracing and compiling, and the draws are bit for bit those of the plain jit."""
+    from granjax import _cache
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    kw = dict(args=ARGS, num_warmup=100, num_samples=100, num_chains=2, key=4)
+    plain = sample(_NamedPoly(), {"a": 0.0, "b": 0.0, "c": 0.0}, **kw)
+    cached = sample(_NamedPoly(), {"a": 0.0, "b": 0.0, "c": 0.0}, _cached=True, **kw)
+    assert len(list((tmp_path / "programs").glob("sample-*.bin"))) == 1
+    monkeypatch.setattr(_cache, "_memory", {})  # as in a new process: only the file is left
+    loaded, compiled = _cache.compile_stats["loaded"], _cache.compile_stats["compiled"]
+    again = sample(_NamedPoly(), {"a": 0.0, "b": 0.0, "c": 0.0}, _cached=True, **kw)
+    assert _cache.compile_stats["loaded"] == loaded + 1 and _cache.compile_stats["compiled"] == compiled
+    for name in "abc":
+        np.testing.assert_array_equal(cached.draws[name], plain.draws[name])
+        np.testing.assert_array_equal(again.draws[name], plain.draws[name])
+    np.testing.assert_array_equal(again.divergent, plain.divergent)
 
 
 def test_import_loads_no_sampler():

@@ -164,9 +164,31 @@ def _start(kind, lo, hi, x, sd):
 
 
 @functools.lru_cache(maxsize=64)
-def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_samples,
-                    num_chains, betas=(1.0,)):
-    """The jitted sampler for one set of static inputs (as ``_least_squares._jitted_core``):
+def _jitted_sampler(*config):
+    """The jitted sampler for one set of static inputs (as ``_least_squares._jitted_core``;
+    ``config`` as for :func:`_sampler_fn`)."""
+    return jax.jit(_sampler_fn(*config))
+
+
+def _program_sampler(*config):
+    """The sampler as a ``granjax._cache.Program``: compiled once and kept on disk, so that a
+    later process loads it instead of tracing blackjax's NUTS and its window adaptation again
+    (2 to 3 s on a 2-core CPU). Only for residuals whose ``repr`` names them (the scene layer's);
+    the PRNG key goes in as its raw data (a serialised executable takes plain arrays)."""
+    from .._cache import Program
+
+    run = _sampler_fn(*config)
+
+    def from_key_data(key_data, x_all, dynamic):
+        return run(jax.random.wrap_key_data(key_data), x_all, dynamic)
+
+    prog = Program("sample", from_key_data, config)
+    return lambda key, x_all, dynamic: prog(jax.random.key_data(key), x_all, dynamic)
+
+
+def _sampler_fn(residuals, layout, treedef, static, priors, num_warmup, num_samples,
+                num_chains, betas=(1.0,)):
+    """The sampler for one set of static inputs:
     ``run(key, x_all, dynamic) -> (draws, divergent, n_leapfrog, step_size, swaps)``.
 
     ``betas``: the inverse temperatures of the replicas of each chain, ``betas[0] == 1`` the
@@ -355,7 +377,7 @@ def _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_
 
         return jax.vmap(chain)(jax.random.split(key, num_chains))
 
-    return jax.jit(run)
+    return run
 
 
 TARGET_ACCEPTANCE = 0.9
@@ -426,7 +448,7 @@ def _priors(priors, layout):
 
 
 def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num_chains=4,
-           key=None, priors=None, temperatures=1) -> Posterior:
+           key=None, priors=None, temperatures=1, _cached=False) -> Posterior:
     r"""Draws from the posterior of ``params`` under the Gaussian likelihood of ``residuals``.
 
     ``residuals(values, *args)`` and ``params`` are those of :func:`least_squares` (residuals
@@ -489,8 +511,9 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
         raise FitError(f"sample: the least-squares start is not finite ({fit.message})")
     dynamic, treedef, static = split_args(args)
     betas = _ladder(temperatures)
-    run = _jitted_sampler(residuals, layout, treedef, static, priors, num_warmup, num_samples,
-                          num_chains, betas)
+    # _cached (the scene layer, whose residuals have a stable repr): the program cache on disk
+    run = (_program_sampler if _cached else _jitted_sampler)(
+        residuals, layout, treedef, static, priors, num_warmup, num_samples, num_chains, betas)
     draws, divergent, n_leapfrog, step_size, swaps = jax.device_get(run(key, x_all, dynamic))
     return Posterior(
         draws={n: draws[..., k] for k, n in enumerate(layout.free_names)},

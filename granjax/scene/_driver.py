@@ -433,8 +433,9 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
     prog = _fit_program(problem, opts, batched=False)
     data = _data(problem, sizes)
     best = r = None
-    for st in (problem.starts if starts is None else starts):
-        r = _host(prog(_x0(st), data, problem.grid), problem)
+    todo = problem.starts if starts is None else starts
+    for res in _calls(lambda st: prog(_x0(st), data, problem.grid), todo, _workers(None, len(todo))):
+        r = _host(res, problem)
         if _better(r, best):
             best = r
     best = r if best is None else best  # every start gave non-finite residuals
@@ -577,33 +578,40 @@ def _run_chunks(prog, members, size, grid, problem, progress):
         return jax.device_get(run(x0, data, grid))
 
     offsets = range(0, len(members), step)
-    workers = _chunk_workers(mesh, len(offsets))
-    pool = None
-    if workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="granjax-chunk")
     results = []
-    try:
-        for c, res in zip(offsets, map(one, offsets) if pool is None else pool.map(one, offsets)):
-            n = min(step, len(members) - c)
-            results.extend(_host(_member(res, i), problem) for i in range(n))
-            if progress is not None:
-                progress(n)
-    finally:
-        if pool is not None:  # on Ctrl-C: the chunks not yet started are dropped, not waited for
-            pool.shutdown(wait=True, cancel_futures=True)
+    for c, res in zip(offsets, _calls(one, offsets, _workers(mesh, len(offsets)))):
+        n = min(step, len(members) - c)
+        results.extend(_host(_member(res, i), problem) for i in range(n))
+        if progress is not None:
+            progress(n)
     return results
 
 
-def _chunk_workers(mesh, n_chunks: int) -> int:
-    """How many chunks run at once: on a CPU (one device), as many as there are cores.
+def _calls(fn, items, workers: int):
+    """``fn(item)`` for every item, in order, yielded as they come; ``workers`` at once in
+    threads where it is more than 1. On Ctrl-C (or any error) the calls not yet started are
+    dropped, not waited for."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
 
-    XLA:CPU runs one of these small vmapped programs on one core, and the call releases the GIL,
-    so independent chunks in threads use the others; each chunk is the same program on the same
-    members as in a loop, so the results are bit for bit the loop's. (Own code, not dask: a
-    thread pool of the standard library is all it takes.) With several devices the chunks are
-    sharded over them instead (see :func:`_mesh`), and on an accelerator one runs at a time."""
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="granjax-call")
+    try:
+        yield from pool.map(fn, items)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _workers(mesh, n_chunks: int) -> int:
+    """How many compiled calls (chunks of a batch, starts of a fit) run at once: on a CPU (one
+    device), as many as there are cores.
+
+    XLA:CPU runs one of these small programs on one core, and the call releases the GIL, so
+    independent calls in threads use the others; each is the same program on the same inputs as
+    in a loop, so the results are bit for bit the loop's. (Own code, not dask: a thread pool of
+    the standard library is all it takes.) With several devices a batch's chunks are sharded
+    over them instead (see :func:`_mesh`), and on an accelerator one runs at a time."""
     import os
 
     import jax

@@ -111,7 +111,8 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
 
     def draw(k):
         post = sample(residuals, params, args=(data,), num_warmup=num_warmup,
-                      num_samples=num_samples, num_chains=num_chains, key=seed, temperatures=k)
+                      num_samples=num_samples, num_chains=num_chains, key=seed, temperatures=k,
+                      _cached=True)
         # granjax's estimators, not ArviZ's: a scene's result then does not depend on whether
         # arviz is installed (they agree to 1e-10, tests/test_sample.py), and the process does
         # not import it (2 s here)

@@ -100,6 +100,7 @@ def startup(quick: bool, fig_dir) -> Section:
     times: dict = {}
     rss: dict = {}
     ratios: dict = {k: [] for k in TARGETS}
+    after: list = []  # the 200-profile process less the import process, per round
     fails = []
     compile_rows = []
     with tempfile.TemporaryDirectory(prefix="granjax_startup_") as tmp:
@@ -154,8 +155,7 @@ def startup(quick: bool, fig_dir) -> Section:
             ratios.setdefault("fit_warm_vs_scipy", []).append(this["fit_warm"] / this["scipy_script"])
             ratios.setdefault("floor_vs_scipy_loop", []).append(this["floor"] / this["scipy_loop"])
             ratios.setdefault("import_fit_vs_scipy_loop", []).append(this["import_fit"] / this["scipy_loop"])
-            ratios.setdefault("batch_rest_s", []).append(this["batch_warm"] - this["import_fit"]
-                                                         - this["validate_batch"])
+            after.append(this["batch_warm"] - this["import_fit"])
         agree = _agreement(tmp)
     med = {k: st.median(v) for k, v in times.items()}
     rmed = {k: st.median(v) for k, v in ratios.items()}
@@ -187,11 +187,12 @@ def startup(quick: bool, fig_dir) -> Section:
     sec.text(
         "The floor of the 200-profile target: a process that only imports JAX takes "
         f"{rmed['floor_vs_scipy_loop']:.2f}x the scipy loop process (which imports only numpy and scipy), "
-        f"one that imports what `granjax fit` loads {rmed['import_fit_vs_scipy_loop']:.2f}x. Reading and "
-        f"checking the table takes {fmt_time(med['validate_batch'])} on its own (`granjax validate`, no JAX); "
-        "loading the compiled batch program, the 200 fits and writing result.json and the CSVs take "
-        f"about {fmt_time(rmed['batch_rest_s'])} more (median of rounds; the interpreter start is in "
-        "both). For 1.0x the whole process would have to "
+        f"one that imports what `granjax fit` loads {rmed['import_fit_vs_scipy_loop']:.2f}x. Everything "
+        "after those imports (reading and checking the table, loading the compiled batch program, the "
+        f"200 fits, writing result.json and the CSVs) takes about {fmt_time(st.median(after))} (median "
+        "over rounds of the 200-profile process less the import process); reading and checking the "
+        f"table alone, as a process of its own without JAX, takes {fmt_time(med['validate_batch'])}, "
+        "the interpreter start and pandas included. For 1.0x the whole process would have to "
         f"end within the scipy loop's {fmt_time(med['scipy_loop'])}: {budget}. The in-process batch "
         "throughput against a scipy loop is section 3.")
     if compile_rows:
@@ -204,6 +205,7 @@ def startup(quick: bool, fig_dir) -> Section:
         sec.text("Problems: " + "; ".join(fails))
     sec.headline.update({f"{k}_s": v for k, v in med.items()})
     sec.headline.update({f"ratio_{k}": v for k, v in rmed.items()})
+    sec.headline["batch_after_imports_s"] = st.median(after)
     return sec
 
 

@@ -472,7 +472,11 @@ def fit(scene, p: CouettePlan, opts, progress=None):
     problems = {fid: _problems(scene, p, fid) for fid in p.candidates}
     if not p.multi:
         for fid in p.candidates:  # each fidelity's program loads while the one before it fits
-            D.prefetch(problems[fid][0], opts)
+            D.prefetch(problems[fid][:1], opts)
+    else:  # the first fidelity's batch: every profile from its first start(s), see _fit_batch
+        first = problems[p.candidates[0]]
+        joint = len(p.tables) == 2
+        D.prefetch(first, opts, members=sum(len(q.starts) if joint else 1 for q in first))
     for fid in p.candidates:
         probs = problems[fid]
         previous = [fits[f] for f in fits]

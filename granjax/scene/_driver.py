@@ -449,12 +449,13 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
     return _finish(problem, best, sigma, scales)
 
 
-def prefetch(problem: Problem, opts: FitOptions = FitOptions(), *, members: int | None = None) -> None:
-    """Start loading, in the background, the compiled fit program that ``fit_one(problem, opts)``
-    (``members`` None) or a ``fit_many`` with ``opts`` of ``members`` (data set, start) members
-    shaped like ``problem`` will call (see ``Program.prefetch``). With several devices a batch is
-    sharded over them (another program): nothing is prefetched for it."""
-    sizes = _sizes([problem])
+def prefetch(problems: list, opts: FitOptions = FitOptions(), *, members: int | None = None) -> None:
+    """Start loading, in the background, the compiled fit program that ``fit_one(problems[0],
+    opts)`` (``members`` None) or ``fit_many(problems, opts)`` with ``members`` (data set, start)
+    members will call (see ``Program.prefetch``). With several devices a batch is sharded over
+    them (another program): nothing is prefetched for it."""
+    problem = problems[0]
+    sizes = _sizes(problems)  # the buckets of the whole batch, as fit_many pads it
     x0, data = _x0(problem.starts[0]), _data(problem, sizes)
     if members is None:
         _fit_program(problem, opts, batched=False).prefetch(x0, data, problem.grid)

@@ -175,16 +175,23 @@ class Frame:
         return pd.DataFrame(self.columns)
 
     def to_csv(self, path) -> None:
+        """Floats as their shortest repr (read back bit for bit), non-finite ones as empty cells."""
         with open(path, "w", newline="", encoding="utf-8") as f:
             w = csv.writer(f)
             w.writerow(self.names)
-            cols = [v.tolist() for v in self.columns.values()]
-            for i in range(len(self)):
-                w.writerow(["" if (isinstance(c[i], float) and not math.isfinite(c[i])) else
-                            (repr(c[i]) if isinstance(c[i], float) else c[i]) for c in cols])
+            w.writerows(zip(*(_csv_cells(v) for v in self.columns.values())))
 
     def __repr__(self) -> str:  # pragma: no cover - display
         return f"Frame({len(self)} rows: {', '.join(self.names)})"
+
+
+def _csv_cells(column) -> list:
+    """One column's CSV cells, a whole column at a time (a 200-profile table's CSVs took 0.2 s
+    written cell by cell)."""
+    cells = column.tolist()
+    if getattr(column, "dtype", None) is not None and column.dtype.kind == "f":
+        return [repr(x) if math.isfinite(x) else "" for x in cells]
+    return [("" if not math.isfinite(x) else repr(x)) if isinstance(x, float) else x for x in cells]
 
 
 @dataclasses.dataclass

@@ -199,11 +199,11 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     if method not in (None, "chi2", "bootstrap"):
         raise ValueError(f"method must be None, 'chi2' or 'bootstrap', got {method!r}")
     # the programs this test calls load in the background while the separate fit runs
-    D.prefetch(prob, opts)
+    D.prefetch([prob], opts)
     if n_bootstrap > 0 and (method == "bootstrap" or (method is None and _near_bound(shared))):
-        D.prefetch(shared.problem, _short(opts), members=n_bootstrap)
-        D.prefetch(prob, _short(opts), members=2 * n_bootstrap)
-    D.prefetch(_profile_problem(scene, sep_plan, sep_specs, fid), opts)
+        D.prefetch([shared.problem], _short(opts), members=n_bootstrap)
+        D.prefetch([prob], _short(opts), members=2 * n_bootstrap)
+    D.prefetch([_profile_problem(scene, sep_plan, sep_specs, fid)], opts)
     sep = D.fit_one(prob, opts, starts=grid + starts(sep_specs)[1:])
     stat = max(shared.m2loglike - sep.m2loglike, 0.0)
     p_chi2 = math.erfc(math.sqrt(stat / 2.0))

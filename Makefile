@@ -10,10 +10,13 @@ STAMP   = $(VENV)/.installed
 
 venv: $(STAMP)
 
+# compileall: granjax's bytecode written once; where PYTHONDONTWRITEBYTECODE is set, every
+# process would compile granjax's modules from source again (0.1 s of each granjax command here)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m compileall -q granjax
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -161,7 +161,8 @@ def startup(quick: bool, fig_dir) -> Section:
     rmed = {k: st.median(v) for k, v in ratios.items()}
     sec.text(
         f"Whole processes on this machine, {rounds} interleaved rounds (each round runs every command "
-        "once, ratios taken within a round; medians shown). The floor is `python -c \"import jax; "
+        "once, ratios taken within a round; medians shown, with the lowest and highest round: the median of "
+        "the ratios need not be the ratio of the medians). The floor is `python -c \"import jax; "
         "jax.numpy.zeros(1).block_until_ready()\"`. The scene is a 40-layer symmetric Couette profile "
         "with error bars (fixed seed); the batch one table of 200 profiles of 30 layers. `cold` runs "
         "with a fresh `GRANJAX_CACHE_DIR` every round; `warm` reuses one. The scipy script fits the "
@@ -176,8 +177,8 @@ def startup(quick: bool, fig_dir) -> Section:
     rows = []
     for k, label in names.items():
         target = TARGETS.get(k)
-        ratio = f"{rmed[k]:.2f}x {target[0]} (target <= {target[1]:g}x: {'met' if rmed[k] <= target[1] else 'MISSED'})" \
-            if target else ""
+        ratio = (f"{rmed[k]:.2f}x {target[0]}, rounds {min(ratios[k]):.2f}-{max(ratios[k]):.2f} "
+                 f"(target <= {target[1]:g}x: {'met' if rmed[k] <= target[1] else 'MISSED'})") if target else ""
         rows.append([label, fmt_time(med[k]), f"{rss[k]:.0f} MB", ratio])
     sec.table(["process", "wall time (median)", "peak RSS", "ratio (median of rounds)"], rows)
     sec.text(f"granjax fit, warm, against the scipy script: {rmed['fit_warm_vs_scipy']:.2f}x.")

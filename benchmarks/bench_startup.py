@@ -200,6 +200,13 @@ def startup(quick: bool, fig_dir) -> Section:
         sec.text("Programs compiled by a cold process (`GRANJAX_COMPILE_STATS`): trace, lowering and XLA "
                  "compilation of each, and the size of its serialised executable (what a warm process loads).")
         sec.table(["process", "program", "compile", "executable"], compile_rows)
+        fit_compile = sum(float(r[2].split()[0]) for r in compile_rows if r[0] == "fit scene")
+        if fit_compile:
+            sec.text(
+                f"The cold fit's floor: compiling its one program takes {fit_compile:.2f} s, "
+                f"{fit_compile / med['floor']:.2f}x the floor on its own, against the target's 5x for the "
+                "whole process. That is XLA's time for one program; the floor itself is the import of JAX "
+                "(with ml_dtypes 0.7.0, which granjax no longer installs, that import took 0.9 s longer).")
     if agree is not None:
         sec.text(f"granjax's and the scipy script's best-fit values agree to {agree:.1e} (relative).")
     if fails:

@@ -349,14 +349,18 @@ class Program:
         ident = self._id(args)
         path = self._path(ident)
         with _lock:
-            _memory.pop(ident, None)
-            if path is not None:
-                try:
-                    path.unlink()
-                except OSError:
-                    pass
-            compile_stats["broken"] = compile_stats.get("broken", 0) + 1
-            exe = _memory[ident] = self._compile(args, path)
+            current = _memory.get(ident)
+            if current is not None and current is not exe:
+                exe = current  # another thread (the chunks of a batch) compiled it already
+            else:
+                _memory.pop(ident, None)
+                if path is not None:
+                    try:
+                        path.unlink()
+                    except OSError:
+                        pass
+                compile_stats["broken"] = compile_stats.get("broken", 0) + 1
+                exe = _memory[ident] = self._compile(args, path)
         return exe(*args)
 
     @staticmethod

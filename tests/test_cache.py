@@ -100,6 +100,43 @@ def test_an_entry_missing_a_kernel_is_compiled_again(tmp_path, monkeypatch, when
     assert len(list((tmp_path / "programs").glob("test-broken-*.bin"))) == 1  # written anew
 
 
+def test_threads_that_meet_one_broken_entry_compile_it_once(tmp_path, monkeypatch):
+    """The chunks of a batch call one program from several threads: where its loaded entry is
+    missing a kernel, the first thread compiles it again and the others use that."""
+    import threading
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    x = np.linspace(0.0, 1.0, 6)
+    monkeypatch.setattr(_cache, "_memory", {})
+    expected = np.asarray(_program("broken-threads")(x))
+    monkeypatch.setattr(_cache, "_memory", {})
+    gate = threading.Barrier(3)
+
+    def broken(*args):
+        gate.wait(timeout=30)  # all three threads hold the broken entry before any compiles
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function broadcast_copy_fusion not found (type id: 1)")
+
+    def load(path):
+        _cache._from_disk.add(id(broken))
+        return broken
+
+    monkeypatch.setattr(_cache.Program, "_load", staticmethod(load))
+    compiled = _cache.compile_stats["compiled"]
+    out = [None] * 3
+
+    def call(i):
+        out[i] = np.asarray(_program("broken-threads")(x))
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert _cache.compile_stats["compiled"] == compiled + 1
+    for got in out:
+        np.testing.assert_array_equal(got, expected)
+
+
 def test_other_runtime_errors_are_not_swallowed(tmp_path, monkeypatch):
     monkeypatch.setenv("GRANJAX_CACHE_DIR", "off")
     prog = _cache.Program("test-raise", lambda x: x, ("test", "raise"))

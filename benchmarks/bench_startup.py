@@ -103,6 +103,7 @@ def startup(quick: bool, fig_dir) -> Section:
     after: list = []  # the 200-profile process less the import process, per round
     fails = []
     compile_rows = []
+    fit_compile = 0.0  # seconds the cold single-scene process spent compiling
     with tempfile.TemporaryDirectory(prefix="granjax_startup_") as tmp:
         tmp = Path(tmp)
         inp = write_inputs(tmp)
@@ -135,6 +136,8 @@ def startup(quick: bool, fig_dir) -> Section:
                 for prog in json.loads(stats.read_text()).get("programs", []):
                     compile_rows.append([f"{name} scene", prog["name"], f"{prog['compile_s']:.2f} s",
                                          f"{prog['bytes'] / 1e6:.2f} MB"])
+                    if name == "fit":
+                        fit_compile += prog["compile_s"]
         for r in range(rounds):
             this = {}
             for name, spec in cmds.items():
@@ -200,7 +203,6 @@ def startup(quick: bool, fig_dir) -> Section:
         sec.text("Programs compiled by a cold process (`GRANJAX_COMPILE_STATS`): trace, lowering and XLA "
                  "compilation of each, and the size of its serialised executable (what a warm process loads).")
         sec.table(["process", "program", "compile", "executable"], compile_rows)
-        fit_compile = sum(float(r[2].split()[0]) for r in compile_rows if r[0] == "fit scene")
         if fit_compile:
             sec.text(
                 f"The cold fit's floor: compiling its one program takes {fit_compile:.2f} s, "

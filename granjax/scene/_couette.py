@@ -470,13 +470,9 @@ def fit(scene, p: CouettePlan, opts, progress=None):
 
     fits: dict = {}
     problems = {fid: _problems(scene, p, fid) for fid in p.candidates}
-    if not p.multi:
+    if not p.multi:  # (a batch's fit_many prefetches its own program)
         for fid in p.candidates:  # each fidelity's program loads while the one before it fits
             D.prefetch(problems[fid][:1], opts)
-    else:  # the first fidelity's batch: every profile from its first start(s), see _fit_batch
-        first = problems[p.candidates[0]]
-        joint = len(p.tables) == 2
-        D.prefetch(first, opts, members=sum(len(q.starts) if joint else 1 for q in first))
     for fid in p.candidates:
         probs = problems[fid]
         previous = [fits[f] for f in fits]

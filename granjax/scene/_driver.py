@@ -452,21 +452,27 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
 def prefetch(problems: list, opts: FitOptions = FitOptions(), *, members: int | None = None) -> None:
     """Start loading, in the background, the compiled fit program that ``fit_one(problems[0],
     opts)`` (``members`` None) or ``fit_many(problems, opts)`` with ``members`` (data set, start)
-    members will call (see ``Program.prefetch``). With several devices a batch is sharded over
-    them (another program): nothing is prefetched for it."""
+    members will call (see ``Program.prefetch``), for a caller that knows it before it gets there
+    (``fit_many`` itself prefetches its program while it builds the members)."""
     problem = problems[0]
     sizes = _sizes(problems)  # the buckets of the whole batch, as fit_many pads it
-    x0, data = _x0(problem.starts[0]), _data(problem, sizes)
+    x0 = _x0(problem.starts[0])
     if members is None:
-        _fit_program(problem, opts, batched=False).prefetch(x0, data, problem.grid)
-        return
+        _fit_program(problem, opts, batched=False).prefetch(x0, _data(problem, sizes), problem.grid)
+    else:
+        _prefetch_batch(_fit_program(problem, opts, batched=True), x0, _data(problem, sizes), problem.grid,
+                        members)
+
+
+def _prefetch_batch(prog: Program, x0, data, grid, members: int) -> None:
+    """Prefetch the batched ``prog`` at the chunk sizes that ``members`` members run in. With
+    several devices a batch is sharded over them (another program): nothing is prefetched."""
     import jax
 
     if jax.device_count() > 1:
         return
-    prog = _fit_program(problem, opts, batched=True)
     for size in sorted({size for _, _, size in _segments(members)}):
-        prog.prefetch(np.stack([x0] * size), _stack([data] * size), problem.grid)
+        prog.prefetch(np.stack([x0] * size), _stack([data] * size), grid)
 
 
 def evaluate(problem: Problem, values: dict) -> Outcome:
@@ -631,10 +637,15 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
     sizes = _sizes(problems)
     prog = _fit_program(problems[0], opts, batched=True)
     grid = problems[0].grid
+    starts = [starts_of(i) if starts_of is not None else p.starts for i, p in enumerate(problems)]
+    first = next((i for i, st in enumerate(starts) if st), None)
+    if first is not None:  # the program loads while the members are built
+        _prefetch_batch(prog, _x0(starts[first][0]), _data(problems[first], sizes), grid,
+                        sum(len(st) for st in starts))
     members, owner = [], []
     for i, p in enumerate(problems):
         data = _data(p, sizes)
-        for st in (starts_of(i) if starts_of is not None else p.starts):
+        for st in starts[i]:
             members.append((_x0(st), data))
             owner.append(i)
     results = _run_members(prog, members, grid, problems[0], progress)

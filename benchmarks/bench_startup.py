@@ -103,7 +103,7 @@ def startup(quick: bool, fig_dir) -> Section:
     after: list = []  # the 200-profile process less the import process, per round
     fails = []
     compile_rows = []
-    fit_compile = 0.0  # seconds the cold single-scene process spent compiling
+    fit_compile = []  # (start, end) of each program the cold single-scene process compiled
     with tempfile.TemporaryDirectory(prefix="granjax_startup_") as tmp:
         tmp = Path(tmp)
         inp = write_inputs(tmp)
@@ -137,7 +137,7 @@ def startup(quick: bool, fig_dir) -> Section:
                     compile_rows.append([f"{name} scene", prog["name"], f"{prog['compile_s']:.2f} s",
                                          f"{prog['bytes'] / 1e6:.2f} MB"])
                     if name == "fit":
-                        fit_compile += prog["compile_s"]
+                        fit_compile.append((prog["start"], prog["end"]))
         for r in range(rounds):
             this = {}
             for name, spec in cmds.items():
@@ -204,11 +204,16 @@ def startup(quick: bool, fig_dir) -> Section:
                  "compilation of each, and the size of its serialised executable (what a warm process loads).")
         sec.table(["process", "program", "compile", "executable"], compile_rows)
         if fit_compile:
+            span = max(e for _, e in fit_compile) - min(s for s, _ in fit_compile)
+            total = sum(e - s for s, e in fit_compile)
             sec.text(
-                f"The cold fit's floor: compiling its one program takes {fit_compile:.2f} s, "
-                f"{fit_compile / med['floor']:.2f}x the floor on its own, against the target's 5x for the "
-                "whole process. That is XLA's time for one program; the floor itself is the import of JAX "
-                "(with ml_dtypes 0.7.0, which granjax no longer installs, that import took 0.9 s longer).")
+                f"The cold fit's floor: its {len(fit_compile)} programs (the solver and the post-fit "
+                f"quantities) compile at once on the two cores, in {span:.2f} s of wall time ({total:.2f} s "
+                f"one after the other), {span / med['floor']:.2f}x the floor on their own, against the "
+                "target's 5x for the whole process. That is XLA's time for the programs' few hundred small "
+                "kernels (XLA:CPU lowers and compiles each fusion on its own, 10-20 ms of CPU each); the floor "
+                "itself is the import of JAX (with ml_dtypes 0.7.0, which granjax no longer installs, "
+                "that import took 0.9 s longer).")
     if agree is not None:
         sec.text(f"granjax's and the scipy script's best-fit values agree to {agree:.1e} (relative).")
     if fails:

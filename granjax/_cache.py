@@ -37,10 +37,19 @@ _lock = threading.Lock()
 _memory: dict = {}
 #: loads started by :meth:`Program.prefetch`: program id -> Future of the executable (or None)
 _pending: dict = {}
-_loader = None  # the one background thread that prefetches run on
+_workers: dict = {}  # kind of job ("load", "compile") -> the one background thread it runs on
+
+
+def _worker(kind: str):
+    """The background thread for ``kind`` (created on first use; the caller holds ``_lock``)."""
+    if kind not in _workers:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _workers[kind] = ThreadPoolExecutor(1, thread_name_prefix=f"granjax-{kind}")
+    return _workers[kind]
 #: counts of program loads: ``compiled`` in this process, ``loaded`` from disk, ``reused`` in memory;
-#: ``programs``: name, compile seconds (trace, lowering, XLA) and executable bytes of each compiled
-#: one. With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
+#: ``programs``: name, compile seconds (trace, lowering, XLA), executable bytes and the start and
+#: end (``time.time()``; two may overlap, see :meth:`Program.prefetch`) of each compiled one. With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
 compile_stats = {"compiled": 0, "loaded": 0, "reused": 0, "compile_s": 0.0, "programs": []}
 
 
@@ -227,6 +236,10 @@ def _signature(args) -> str:
                                         for x in leaves)
 
 
+_fresh = [0, False]  # compilations in flight past JAX's cache; whether to switch it on after them
+_fresh_lock = threading.Lock()
+
+
 def _compile_fresh(lowered):
     """``lowered.compile()`` past JAX's persistent compilation cache.
 
@@ -237,20 +250,28 @@ def _compile_fresh(lowered):
     recompiled (measured on fits/dem_shear_U0.1 from a notebook, where
     :func:`enable_compilation_cache` is on: 7 of 7 programs broken in every run, 25 s for the
     fit instead of 13 s). A fresh XLA compilation serialises whole. The cache is switched off
-    and its state reset for this one compilation (JAX reads the setting once per process, so
-    the reset is needed), then switched on again."""
+    and its state reset while any such compilation runs (JAX reads the setting once per
+    process, so the reset is needed; two threads may compile at once, see
+    :meth:`Program.prefetch`, and the last to finish switches it on again)."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache as cc
 
-    if not jax.config.jax_enable_compilation_cache or jax.config.jax_compilation_cache_dir is None:
-        return lowered.compile()
-    jax.config.update("jax_enable_compilation_cache", False)
-    cc.reset_cache()
+    with _fresh_lock:
+        if _fresh[0] == 0:
+            _fresh[1] = bool(jax.config.jax_enable_compilation_cache
+                             and jax.config.jax_compilation_cache_dir is not None)
+            if _fresh[1]:
+                jax.config.update("jax_enable_compilation_cache", False)
+                cc.reset_cache()
+        _fresh[0] += 1
     try:
         return lowered.compile()
     finally:
-        jax.config.update("jax_enable_compilation_cache", True)
-        cc.reset_cache()
+        with _fresh_lock:
+            _fresh[0] -= 1
+            if _fresh[0] == 0 and _fresh[1]:
+                jax.config.update("jax_enable_compilation_cache", True)
+                cc.reset_cache()
 
 
 class Program:
@@ -282,26 +303,27 @@ class Program:
         path = self._path(ident)
         return path is not None and path.is_file()
 
-    def prefetch(self, *args) -> None:
+    def prefetch(self, *args, compile: bool = False) -> None:
         """Start loading this program's executable for ``args`` (their shapes and dtypes) from
-        disk in a background thread, so that the call that needs it later finds it loaded.
-        Nothing happens where it is in memory already, not on disk, or on its way.
+        disk in a background thread, so that the call that needs it later finds it loaded; with
+        ``compile``, one that is not on disk is compiled in a background thread instead.
+        Nothing happens where it is in memory already or on its way.
 
         Why: a warm process spends a few tenths of a second in each load (parsing the program's
         HLO; fits/dem_shear_U0.1 loads seven, 3.4 s), and the scene layer knows which programs
         it will call before it calls them: loaded on the other core while the fits run, the time
-        is hidden. (Own code: one standard-library worker thread is all it takes.)"""
-        global _loader
+        is hidden. A cold process compiles a fit's post-fit quantities (2-3 s of XLA) while it
+        compiles the solver: XLA's compilation releases the GIL. (Own code: a standard-library
+        worker thread for each kind of job is all it takes.)"""
         ident = self._id(args)
         path = self._path(ident)
         with _lock:
-            if ident in _memory or ident in _pending or path is None or not path.is_file():
+            if ident in _memory or ident in _pending:
                 return
-            if _loader is None:
-                from concurrent.futures import ThreadPoolExecutor
-
-                _loader = ThreadPoolExecutor(1, thread_name_prefix="granjax-load")
-            _pending[ident] = _loader.submit(self._load, path)
+            if path is not None and path.is_file():
+                _pending[ident] = _worker("load").submit(self._load, path)
+            elif compile:
+                _pending[ident] = _worker("compile").submit(self._compile, args, path)
 
     def executable(self, *args):
         ident = self._id(args)
@@ -309,8 +331,11 @@ class Program:
             trim_compiled()
         with _lock:
             pending = _pending.get(ident)
-        if pending is not None:  # every thread that needs it waits for the one load
-            exe = pending.result()  # never raises: _load returns None where it cannot load
+        if pending is not None:  # every thread that needs it waits for the one load (or compile)
+            try:
+                exe = pending.result()  # a load that cannot load gives None
+            except Exception:  # noqa: BLE001 - a failed background compile is done again here
+                exe = None
             with _lock:
                 if _pending.get(ident) is pending:
                     del _pending[ident]
@@ -397,7 +422,7 @@ class Program:
 
         import jax
 
-        t = time.perf_counter()
+        started, t = time.time(), time.perf_counter()
         lowered = jax.jit(self.fn).lower(*args)
         # (XLA's CPU option xla_cpu_use_fusion_emitters=False compiles these programs a quarter
         # faster, but jaxlib 0.10.2 then serialises executables that miss kernels: "Function
@@ -421,7 +446,8 @@ class Program:
                 os.replace(tmp, path)
             except Exception:  # noqa: BLE001 - caching is an optimisation, never an error
                 pass
-        compile_stats["programs"].append({"name": self.name, "compile_s": dt, "bytes": size})
+        compile_stats["programs"].append({"name": self.name, "compile_s": dt, "bytes": size,
+                                          "start": started, "end": started + dt})
         report = os.environ.get("GRANJAX_COMPILE_STATS")
         if report:
             import json

@@ -63,6 +63,57 @@ def test_a_prefetched_program_is_loaded_once_for_every_thread_that_needs_it(tmp_
     assert not _cache._pending
 
 
+def test_a_program_prefetched_to_compile_is_compiled_once_in_the_background(tmp_path, monkeypatch):
+    """``prefetch(..., compile=True)`` of a program that is not on disk compiles it in a thread
+    of its own while this thread compiles another; the call that needs it waits for that one
+    compile (no second one), and JAX's persistent cache, switched off around every fresh
+    compile, is on again once both are done."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_cache, "_memory", {})
+    before = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
+    jax.config.update("jax_enable_compilation_cache", True)
+    try:
+        _compiled_in_the_background(tmp_path, monkeypatch)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_enable_compilation_cache", before[1])
+        cc.reset_cache()
+
+
+def _compiled_in_the_background(tmp_path, monkeypatch):
+    import threading
+    import time
+
+    started, threads = [], set()
+    real = _cache._compile_fresh
+
+    def compile_fresh(lowered):
+        started.append(time.perf_counter())
+        threads.add(threading.current_thread().name)
+        time.sleep(0.3)  # both compiles are under way at once
+        return real(lowered)
+
+    monkeypatch.setattr(_cache, "_compile_fresh", compile_fresh)
+    x = np.linspace(0.0, 1.0, 11)
+    compiled = _cache.compile_stats["compiled"]
+    background = _program("background-compile")
+    background.prefetch(x, compile=True)
+    background.prefetch(x, compile=True)  # on its way: nothing more
+    here = np.asarray(_cache.Program("test-foreground", lambda x: jnp.cos(x) + 1.0, ("fg",))(x))
+    out = np.asarray(background(x))
+    assert _cache.compile_stats["compiled"] == compiled + 2
+    assert len(threads) == 2 and any(t.startswith("granjax-compile") for t in threads)
+    assert abs(started[1] - started[0]) < 0.3  # the two overlapped
+    assert not _cache._pending
+    assert jax.config.jax_enable_compilation_cache and _cache._fresh[0] == 0
+    np.testing.assert_array_equal(out, np.cumsum(np.sin(x)) * 2.0)
+    np.testing.assert_array_equal(here, np.cos(x) + 1.0)
+    assert len(list((tmp_path / "programs").glob("test-background-compile-*.bin"))) == 1
+
+
 class _Pending:
     """An asynchronously dispatched result whose program fails when it is waited for."""
 

@@ -189,26 +189,24 @@ def _params_meta(problem: Problem) -> tuple:
 
 
 def _fit_fn(problem: Problem, meta, opts: FitOptions):
-    """The fit of one start and, at its optimum, everything the result reports (the post
-    quantities with their delta-method errors): one compiled program per scene configuration."""
+    """The fit of one start: one compiled program per scene configuration. What the result
+    reports at the best fit (the post quantities with their delta-method errors) is a program of
+    its own (:func:`_post_program`), run once per problem at its best start, not at every start;
+    a cold process compiles it in the background while it compiles this one (XLA releases the
+    GIL), and a warm one loads two smaller executables instead of one large one."""
     tables = tuple(b.table for b in problem.blocks)
     residuals = Residuals(problem.model, tables)
-    post = _post_fn(problem.model, problem.names, problem.free, tables)
-    names = problem.names
 
     def fit(x0, data, grid):
-        import jax.numpy as jnp
-
         from ..fit import Param, least_squares
 
         params = {k: Param(x0[i], min=lo, max=hi, vary=v) for i, (k, lo, hi, v) in enumerate(meta)}
         r = least_squares(residuals, params, args=(data,), loss=opts.loss, max_steps=opts.max_steps,
                           absolute_sigma=True)
-        q, exists = post(jnp.stack([r.values[k] for k in names]), r.covariance, data, grid)
         # plain containers out (a serialised executable keeps its output tree)
         return {"values": r.values, "stderr": r.stderr, "covariance": r.covariance, "chi2": r.chi2,
                 "converged": r.converged, "n_steps": r.n_steps, "status": r.status,
-                "reason_codes": r.reason_codes, "q": q, "exists": exists}
+                "reason_codes": r.reason_codes}
 
     return fit, (residuals, meta, opts)
 
@@ -219,7 +217,7 @@ def _fit_program(problem: Problem, opts: FitOptions, batched: bool) -> Program:
         import jax
 
         fn = jax.vmap(fn, in_axes=(0, 0, None))
-    return Program("fit-batch" if batched else "fit", fn, key)
+    return Program("solve-batch" if batched else "solve", fn, key)
 
 
 def _post_fn(model, names, free, tables):
@@ -279,7 +277,7 @@ def _post_program(problem: Problem, batched: bool) -> Program:
     if batched:
         import jax
 
-        fn = jax.vmap(fn)
+        fn = jax.vmap(fn, in_axes=(0, 0, 0, None))
     return Program("post-batch" if batched else "post", fn, (problem.model, problem.names, problem.free, tables))
 
 
@@ -303,7 +301,7 @@ def _host(res, problem) -> dict:
             "converged": bool(np.asarray(res["converged"])), "steps": int(np.asarray(res["n_steps"])),
             "codes": {n: int(c) for n, c in zip(names, np.asarray(res["reason_codes"]))},
             "status": int(np.asarray(res["status"])), "free": problem.free,
-            "q": _quantities(res["q"]), "exists": bool(np.asarray(res["exists"]))}
+            "q": None, "exists": None}  # (from the post program: _with_post, _with_posts)
 
 
 def _member(res, i) -> dict:
@@ -426,53 +424,75 @@ def _estimate_scales(problem, best, refit):
     return best, sigma, scales
 
 
+def _post_args(problem: Problem, data: dict) -> tuple:
+    """Arguments of the same shapes and dtypes as :func:`_with_post` gives the post program."""
+    k = len(problem.free)
+    return np.zeros(len(problem.names)), np.zeros((k, k)), data, problem.grid
+
+
+def _with_post(post: Program, problem: Problem, r: dict, data: dict) -> dict:
+    """Fit ``r`` with the post quantities (and whether the model has a solution) at its values."""
+    x_all = np.array([r["values"][k] for k in problem.names])
+    q, exists = post(x_all, r["cov"], data, problem.grid)
+    return dict(r, q=_quantities(q), exists=bool(np.asarray(exists)))
+
+
 def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -> Outcome:
     """Fit one problem from every start (one compiled program), keep the best, estimate the
-    error scales; the result's quantities come with the fit."""
+    error scales; then the result's quantities at the best fit (a second program, compiled, or
+    loaded, in the background while the first compiles or runs)."""
     sizes = _sizes([problem])
     prog = _fit_program(problem, opts, batched=False)
+    post = _post_program(problem, batched=False)
     data = _data(problem, sizes)
+    post.prefetch(*_post_args(problem, data), compile=True)
     best = r = None
     todo = problem.starts if starts is None else starts
     for res in _calls(lambda st: prog(_x0(st), data, problem.grid), todo, _workers(None, len(todo))):
         r = _host(res, problem)
         if _better(r, best):
             best = r
-    best = r if best is None else best  # every start gave non-finite residuals
+    best = _with_post(post, problem, r if best is None else best, data)  # (None: no finite start)
 
     def refit(sigma, best):
         x0 = np.array([best["values"][k] for k in problem.names])
-        r = _host(prog(x0, _data(problem, sizes, sigma), problem.grid), problem)
-        return r if np.isfinite(r["chi2"]) else best
+        d = _data(problem, sizes, sigma)
+        r = _host(prog(x0, d, problem.grid), problem)
+        return _with_post(post, problem, r, d) if np.isfinite(r["chi2"]) else best
 
     best, sigma, scales = _estimate_scales(problem, best, refit)
     return _finish(problem, best, sigma, scales)
 
 
 def prefetch(problems: list, opts: FitOptions = FitOptions(), *, members: int | None = None) -> None:
-    """Start loading, in the background, the compiled fit program that ``fit_one(problems[0],
-    opts)`` (``members`` None) or ``fit_many(problems, opts)`` with ``members`` (data set, start)
-    members will call (see ``Program.prefetch``), for a caller that knows it before it gets there
-    (``fit_many`` itself prefetches its program while it builds the members)."""
+    """Start loading, in the background, the compiled programs that ``fit_one(problems[0],
+    opts)`` (``members`` None: the fit and its post quantities) or ``fit_many(problems, opts)``
+    with ``members`` (data set, start) members will call (see ``Program.prefetch``), for a
+    caller that knows it before it gets there (``fit_many`` itself prefetches its program while
+    it builds the members)."""
     problem = problems[0]
     sizes = _sizes(problems)  # the buckets of the whole batch, as fit_many pads it
     x0 = _x0(problem.starts[0])
+    data = _data(problem, sizes)
     if members is None:
-        _fit_program(problem, opts, batched=False).prefetch(x0, _data(problem, sizes), problem.grid)
+        _fit_program(problem, opts, batched=False).prefetch(x0, data, problem.grid)
+        _post_program(problem, batched=False).prefetch(*_post_args(problem, data))
     else:
-        _prefetch_batch(_fit_program(problem, opts, batched=True), x0, _data(problem, sizes), problem.grid,
-                        members)
+        _prefetch_batch(_fit_program(problem, opts, batched=True), x0, data, problem.grid, members=members)
+        _prefetch_batch(_post_program(problem, batched=True), *_post_args(problem, data), members=members)
 
 
-def _prefetch_batch(prog: Program, x0, data, grid, members: int) -> None:
-    """Prefetch the batched ``prog`` at the chunk sizes that ``members`` members run in. With
-    several devices a batch is sharded over them (another program): nothing is prefetched."""
+def _prefetch_batch(prog: Program, *args, members: int = 0, compile: bool = False) -> None:
+    """Prefetch the batched ``prog`` at the chunk sizes that ``members`` members run in, for
+    members shaped as ``args[:-1]`` (the last is the grid, shared). With several devices a batch
+    is sharded over them (another program): nothing is prefetched."""
     import jax
 
     if jax.device_count() > 1:
         return
+    *member, grid = args
     for size in sorted({size for _, _, size in _segments(members)}):
-        prog.prefetch(np.stack([x0] * size), _stack([data] * size), grid)
+        prog.prefetch(*(_stack([a] * size) for a in member), grid, compile=compile)
 
 
 def evaluate(problem: Problem, values: dict) -> Outcome:
@@ -505,7 +525,7 @@ def _stack(trees):
 _SHARDED: dict = {}
 
 
-def _sharded(prog: Program, mesh):
+def _sharded(prog: Program, mesh, n_args: int):
     """``prog``'s batched fit over the devices of ``mesh``: the members' axis sharded over them
     (``NamedSharding``, as :func:`granjax.fit.fit_batch` does), each device running the vmapped
     fit on its own shard (``jax.shard_map``: nothing communicates), one jit per configuration.
@@ -519,7 +539,7 @@ def _sharded(prog: Program, mesh):
     key = (prog.name, repr(prog.key), mesh)
     if key not in _SHARDED:
         spread = P(BATCH_AXIS)
-        _SHARDED[key] = jax.jit(jax.shard_map(prog.fn, mesh=mesh, in_specs=(spread, spread, P()),
+        _SHARDED[key] = jax.jit(jax.shard_map(prog.fn, mesh=mesh, in_specs=(spread,) * n_args + (P(),),
                                               out_specs=spread, check_vma=False))
     return _SHARDED[key]
 
@@ -539,16 +559,18 @@ def _mesh(chunks: int):
     return Mesh(np.array(devices), (BATCH_AXIS,))
 
 
-def _run_members(prog, members, grid, problem, progress=None):
-    """``members``: list of (x0, data); run in chunks of two fixed sizes (see :func:`_segments`),
-    a last partial chunk padded with its last member.
+def _run_members(prog, members, grid, host, progress=None):
+    """``members``: list of tuples of arrays (``(x0, data)`` for a fit program, ``(x_all, cov,
+    data)`` for a post program); run in chunks of two fixed sizes (see :func:`_segments`), a
+    last partial chunk padded with its last member; ``host(output)`` converts each member's
+    output.
 
     With several devices, up to ``n_devices`` chunks of a size run at once, one per device (the
     members' axis sharded over them): each device fits the same chunks, of the same size, as
     one device would, so the results are bit for bit the one-device results."""
     results = []
     for start, stop, size in _segments(len(members)):
-        results.extend(_run_chunks(prog, members[start:stop], size, grid, problem, progress))
+        results.extend(_run_chunks(prog, members[start:stop], size, grid, host, progress))
     return results
 
 
@@ -565,30 +587,31 @@ def _segments(n: int) -> list:
     return out
 
 
-def _run_chunks(prog, members, size, grid, problem, progress):
+def _run_chunks(prog, members, size, grid, host, progress):
     import jax
 
     mesh = _mesh(-(-len(members) // size))
     step = size * (1 if mesh is None else mesh.devices.size)
-    run = prog if mesh is None else _sharded(prog, mesh)
+    n_args = len(members[0])
+    run = prog if mesh is None else _sharded(prog, mesh, n_args)
 
     def one(c):
         chunk = members[c:c + step]
         chunk = chunk + [chunk[-1]] * (step - len(chunk))
-        x0, data = np.stack([m[0] for m in chunk]), _stack([m[1] for m in chunk])
+        args = tuple(_stack([m[j] for m in chunk]) for j in range(n_args))
         if mesh is not None:
             from jax.sharding import NamedSharding, PartitionSpec
 
             from ..fit._batch import BATCH_AXIS
 
-            x0, data = jax.device_put((x0, data), NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))
-        return jax.device_get(run(x0, data, grid))
+            args = jax.device_put(args, NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))
+        return jax.device_get(run(*args, grid))
 
     offsets = range(0, len(members), step)
     results = []
     for c, res in zip(offsets, _calls(one, offsets, _workers(mesh, len(offsets)))):
         n = min(step, len(members) - c)
-        results.extend(_host(_member(res, i), problem) for i in range(n))
+        results.extend(host(_member(res, i)) for i in range(n))
         if progress is not None:
             progress(n)
     return results
@@ -629,6 +652,13 @@ def _workers(mesh, n_chunks: int) -> int:
     return max(1, min(cores, n_chunks))
 
 
+def _with_posts(post: Program, problems: list, fits: list, datas: list) -> list:
+    """Every fit with its post quantities: one batched call of the post program (in chunks)."""
+    members = [(np.array([r["values"][k] for k in p.names]), r["cov"], d) for p, r, d in zip(problems, fits, datas)]
+    outs = _run_members(post, members, problems[0].grid, lambda o: o)
+    return [dict(r, q=_quantities(q), exists=bool(np.asarray(e))) for r, (q, e) in zip(fits, outs)]
+
+
 def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None, progress=None) -> list:
     """Fit many problems of one static model (the same grid); ``starts_of(i)`` gives problem
     i's starts (default: each problem's own grid). Returns one :class:`Outcome` per problem."""
@@ -636,25 +666,27 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
         return []
     sizes = _sizes(problems)
     prog = _fit_program(problems[0], opts, batched=True)
+    post = _post_program(problems[0], batched=True)
     grid = problems[0].grid
     starts = [starts_of(i) if starts_of is not None else p.starts for i, p in enumerate(problems)]
     first = next((i for i, st in enumerate(starts) if st), None)
-    if first is not None:  # the program loads while the members are built
-        _prefetch_batch(prog, _x0(starts[first][0]), _data(problems[first], sizes), grid,
-                        sum(len(st) for st in starts))
+    datas = [_data(p, sizes) for p in problems]
+    if first is not None:  # the programs load (the post one compiles) while the members are built
+        _prefetch_batch(prog, _x0(starts[first][0]), datas[first], grid, members=sum(len(st) for st in starts))
+        _prefetch_batch(post, *_post_args(problems[first], datas[first]), members=len(problems), compile=True)
     members, owner = [], []
     for i, p in enumerate(problems):
-        data = _data(p, sizes)
         for st in starts[i]:
-            members.append((_x0(st), data))
+            members.append((_x0(st), datas[i]))
             owner.append(i)
-    results = _run_members(prog, members, grid, problems[0], progress)
+    results = _run_members(prog, members, grid, lambda o: _host(o, problems[0]), progress)
     best = [None] * len(problems)
     for i, r in zip(owner, results):
         if _better(r, best[i]):
             best[i] = r
     for i, r in zip(owner, results):
         best[i] = r if best[i] is None else best[i]
+    best = _with_posts(post, problems, best, datas)
     sigma = [_raw_sigma(p) for p in problems]
     scales = [{} for _ in problems]
     multi = []
@@ -676,9 +708,12 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
             sigma[i] = {b.table: b.sigma * new.get(b.table, 1.0) for b in p.blocks}
         if not moving:
             break
-        refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), _data(problems[i], sizes, sigma[i]))
-                 for i in moving]
-        for i, r in zip(moving, _run_members(prog, refit, grid, problems[0])):
-            if np.isfinite(r["chi2"]):
+        data = [_data(problems[i], sizes, sigma[i]) for i in moving]
+        refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), d) for i, d in zip(moving, data)]
+        again = _run_members(prog, refit, grid, lambda o: _host(o, problems[0]))
+        done = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r["chi2"])]
+        if done:
+            for (i, _, _), r in zip(done, _with_posts(post, [problems[i] for i, _, _ in done],
+                                                      [r for _, r, _ in done], [d for _, _, d in done])):
                 best[i] = r
     return [_finish(p, b, s, sc) for p, b, s, sc in zip(problems, best, sigma, scales)]

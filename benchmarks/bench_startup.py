@@ -211,7 +211,7 @@ def startup(quick: bool, fig_dir) -> Section:
                 f"quantities) compile at once on the two cores, in {span:.2f} s of wall time ({total:.2f} s "
                 f"one after the other), {span / med['floor']:.2f}x the floor on their own, against the "
                 "target's 5x for the whole process. That is XLA's time for the programs' few hundred small "
-                "kernels (XLA:CPU lowers and compiles each fusion on its own, 10-20 ms of CPU each); the floor "
+                "kernels (XLA:CPU lowers and compiles each fusion on its own); the floor "
                 "itself is the import of JAX (with ml_dtypes 0.7.0, which granjax no longer installs, "
                 "that import took 0.9 s longer).")
     if agree is not None:

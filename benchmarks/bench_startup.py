@@ -209,8 +209,9 @@ def startup(quick: bool, fig_dir) -> Section:
             sec.text(
                 f"The cold fit's floor: its {len(fit_compile)} programs (the solver and the post-fit "
                 f"quantities) compile at once on the two cores, in {span:.2f} s of wall time (their own "
-                f"durations, each slowed by the other, add up to {total:.2f} s), {span / med['floor']:.2f}x the floor on their own, against the "
-                "target's 5x for the whole process. That is XLA's time for the programs' few hundred small "
+                f"durations, each slowed by the other, add up to {total:.2f} s), "
+                f"{span / med['floor']:.2f}x the floor on their own, against the target's 5x for the "
+                "whole process. That is XLA's time for the programs' few hundred small "
                 "kernels (XLA:CPU lowers and compiles each fusion on its own); the floor "
                 "itself is the import of JAX (with ml_dtypes 0.7.0, which granjax no longer installs, "
                 "that import took 0.9 s longer).")

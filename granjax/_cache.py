@@ -35,7 +35,8 @@ _OFF = {"", "0", "off", "none", "false", "no"}
 _enabled: Path | None = None
 _lock = threading.Lock()
 _memory: dict = {}
-#: loads started by :meth:`Program.prefetch`: program id -> Future of the executable (or None)
+#: loads and compiles started by :meth:`Program.prefetch`: program id -> Future of the executable
+#: (None where a load failed)
 _pending: dict = {}
 _workers: dict = {}  # kind of job ("load", "compile") -> the one background thread it runs on
 
@@ -47,9 +48,12 @@ def _worker(kind: str):
 
         _workers[kind] = ThreadPoolExecutor(1, thread_name_prefix=f"granjax-{kind}")
     return _workers[kind]
+
+
 #: counts of program loads: ``compiled`` in this process, ``loaded`` from disk, ``reused`` in memory;
 #: ``programs``: name, compile seconds (trace, lowering, XLA), executable bytes and the start and
-#: end (``time.time()``; two may overlap, see :meth:`Program.prefetch`) of each compiled one. With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
+#: end (``time.time()``; two may overlap, see :meth:`Program.prefetch`) of each compiled one.
+#: With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
 compile_stats = {"compiled": 0, "loaded": 0, "reused": 0, "compile_s": 0.0, "programs": []}
 
 

@@ -427,14 +427,23 @@ def _estimate_scales(problem, best, refit):
 def _post_args(problem: Problem, data: dict) -> tuple:
     """Arguments of the same shapes and dtypes as :func:`_with_post` gives the post program."""
     k = len(problem.free)
-    return np.zeros(len(problem.names)), np.zeros((k, k)), data, problem.grid
+    return (*_post_member(problem, dict.fromkeys(problem.names, 0.0), np.zeros((k, k)), data), problem.grid)
+
+
+def _post_member(problem: Problem, values: dict, cov, data: dict) -> tuple:
+    """The post program's arguments (less the grid) at ``values``."""
+    return np.array([values[k] for k in problem.names]), cov, data
+
+
+def _posted(r: dict, out) -> dict:
+    """Fit ``r`` with the post program's output: its quantities and whether the model has a solution."""
+    q, exists = out
+    return dict(r, q=_quantities(q), exists=bool(np.asarray(exists)))
 
 
 def _with_post(post: Program, problem: Problem, r: dict, data: dict) -> dict:
-    """Fit ``r`` with the post quantities (and whether the model has a solution) at its values."""
-    x_all = np.array([r["values"][k] for k in problem.names])
-    q, exists = post(x_all, r["cov"], data, problem.grid)
-    return dict(r, q=_quantities(q), exists=bool(np.asarray(exists)))
+    """Fit ``r`` with the post quantities at its values (one call of the post program)."""
+    return _posted(r, post(*_post_member(problem, r["values"], r["cov"], data), problem.grid))
 
 
 def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -> Outcome:
@@ -479,6 +488,8 @@ def prefetch(problems: list, opts: FitOptions = FitOptions(), *, members: int | 
         _post_program(problem, batched=False).prefetch(*_post_args(problem, data))
     else:
         _prefetch_batch(_fit_program(problem, opts, batched=True), x0, data, problem.grid, members=members)
+        # (the post program runs over problems, not members: the chunk sizes are hints, and agree
+        # below CHUNK members)
         _prefetch_batch(_post_program(problem, batched=True), *_post_args(problem, data), members=members)
 
 
@@ -499,13 +510,10 @@ def evaluate(problem: Problem, values: dict) -> Outcome:
     """The model at given parameter values (no fit): ``granjax simulate``."""
     sizes = _sizes([problem])
     k = len(problem.free)
-    post = _post_program(problem, batched=False)
-    x_all = np.array([values[n] for n in problem.names])
-    q, exists = post(x_all, np.full((k, k), np.nan), _data(problem, sizes), problem.grid)
     best = {"values": dict(values), "stderr": {n: math.nan for n in problem.names},
             "cov": np.full((k, k), np.nan), "chi2": math.nan, "converged": False, "steps": 0,
-            "codes": {n: 0 for n in problem.names}, "status": 0, "free": problem.free,
-            "q": _quantities(q), "exists": bool(np.asarray(exists))}
+            "codes": {n: 0 for n in problem.names}, "status": 0, "free": problem.free}
+    best = _with_post(_post_program(problem, batched=False), problem, best, _data(problem, sizes))
     out = _finish(problem, best, _raw_sigma(problem), {})
     out.status, out.message = ("no_solution", "the model has no solution at these parameter values") \
         if not out.exists else ("simulated", "model evaluated at the scene's parameter values")
@@ -652,11 +660,11 @@ def _workers(mesh, n_chunks: int) -> int:
     return max(1, min(cores, n_chunks))
 
 
-def _with_posts(post: Program, problems: list, fits: list, datas: list) -> list:
-    """Every fit with its post quantities: one batched call of the post program (in chunks)."""
-    members = [(np.array([r["values"][k] for k in p.names]), r["cov"], d) for p, r, d in zip(problems, fits, datas)]
-    outs = _run_members(post, members, problems[0].grid, lambda o: o)
-    return [dict(r, q=_quantities(q), exists=bool(np.asarray(e))) for r, (q, e) in zip(fits, outs)]
+def _with_posts(post: Program, items: list, grid) -> list:
+    """Every fit of ``items`` (problem, fit, data) with its post quantities: one batched call of
+    the post program (in chunks)."""
+    members = [_post_member(p, r["values"], r["cov"], d) for p, r, d in items]
+    return [_posted(r, o) for (_, r, _), o in zip(items, _run_members(post, members, grid, lambda o: o))]
 
 
 def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None, progress=None) -> list:
@@ -686,7 +694,7 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
             best[i] = r
     for i, r in zip(owner, results):
         best[i] = r if best[i] is None else best[i]
-    best = _with_posts(post, problems, best, datas)
+    best = _with_posts(post, list(zip(problems, best, datas)), grid)
     sigma = [_raw_sigma(p) for p in problems]
     scales = [{} for _ in problems]
     multi = []
@@ -711,9 +719,7 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
         data = [_data(problems[i], sizes, sigma[i]) for i in moving]
         refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), d) for i, d in zip(moving, data)]
         again = _run_members(prog, refit, grid, lambda o: _host(o, problems[0]))
-        done = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r["chi2"])]
-        if done:
-            for (i, _, _), r in zip(done, _with_posts(post, [problems[i] for i, _, _ in done],
-                                                      [r for _, r, _ in done], [d for _, _, d in done])):
-                best[i] = r
+        kept = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r["chi2"])]
+        for (i, _, _), r in zip(kept, _with_posts(post, [(problems[i], r, d) for i, r, d in kept], grid)):
+            best[i] = r
     return [_finish(p, b, s, sc) for p, b, s, sc in zip(problems, best, sigma, scales)]

@@ -73,23 +73,25 @@ def write_inputs(folder: Path) -> dict:
 _TIME = shutil.which("time") or ("/usr/bin/time" if os.path.exists("/usr/bin/time") else None)
 
 
-def _run(cmd, env) -> tuple[float, float, int, str]:
-    """(wall seconds, peak RSS of the process in MB, exit code, stderr tail).
+def _run(cmd, env) -> tuple[float, float, int, str, float]:
+    """(wall seconds, peak RSS of the process in MB, exit code, stderr tail, CPU seconds).
 
-    The peak is read by GNU time (``%M``) around the command: the rusage of a child forked from
-    this process (``getrusage``, ``os.wait4``) counts this process's own pages, shared before
-    the child's exec, so every command would report this benchmark's size. NaN without it."""
+    The peak and the CPU time (user + system) are read by GNU time (``%M %U %S``) around the
+    command: the rusage of a child forked from this process (``getrusage``, ``os.wait4``) counts
+    this process's own pages, shared before the child's exec, so every command would report this
+    benchmark's size. NaN without it."""
     with tempfile.TemporaryDirectory() as d:
         peak_file = Path(d) / "peak"
-        full = [_TIME, "-f", "%M", "-o", str(peak_file), *cmd] if _TIME else list(cmd)
+        full = [_TIME, "-f", "%M %U %S", "-o", str(peak_file), *cmd] if _TIME else list(cmd)
         t = time.perf_counter()
         p = subprocess.run(full, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wall = time.perf_counter() - t
         try:
-            peak = float(peak_file.read_text().split()[-1]) / 1024.0
-        except (OSError, ValueError, IndexError):
-            peak = float("nan")
-    return wall, peak, p.returncode, p.stderr[-400:]
+            kb, user, system = peak_file.read_text().split()[-3:]
+            peak, cpu = float(kb) / 1024.0, float(user) + float(system)
+        except (OSError, ValueError):
+            peak = cpu = float("nan")
+    return wall, peak, p.returncode, p.stderr[-400:], cpu
 
 
 def startup(quick: bool, fig_dir) -> Section:
@@ -98,6 +100,7 @@ def startup(quick: bool, fig_dir) -> Section:
     exe = Path(sys.executable).parent / "granjax"
     cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "granjax.cli"]
     times: dict = {}
+    cpus: dict = {}  # CPU seconds (user + system) of each process
     rss: dict = {}
     ratios: dict = {k: [] for k in TARGETS}
     after: list = []  # the 200-profile process less the import process, per round
@@ -145,10 +148,11 @@ def startup(quick: bool, fig_dir) -> Section:
                     cache = tmp / f"cold-cache-{r}"
                     spec = (cli + ["fit", str(inp["scene"]), "--out", str(tmp / "o-cold"), "--no-plots", "-q"],
                             dict(base, GRANJAX_CACHE_DIR=str(cache)))
-                wall, mem, rc, err = _run(*spec)
+                wall, mem, rc, err, cpu = _run(*spec)
                 if rc != 0:
                     fails.append(f"{name}: exit {rc}: {err.strip()[-200:]}")
                 times.setdefault(name, []).append(wall)
+                cpus.setdefault(name, []).append(cpu)
                 rss[name] = max(rss.get(name, 0.0), mem)
                 this[name] = wall
                 if name == "fit_cold":
@@ -206,15 +210,27 @@ def startup(quick: bool, fig_dir) -> Section:
         if fit_compile:
             span = max(e for _, e in fit_compile) - min(s for s, _ in fit_compile)
             total = sum(e - s for s, e in fit_compile)
+            cpu_cold, cpu_warm = st.median(cpus["fit_cold"]), st.median(cpus["fit_warm"])
+            rest = med["fit_cold"] - span  # everything of the cold process but its compiles
+            allowed = max(5.0 * med["floor"] - rest, 0.0)
+            cpu_bound = cpu_cold / os.cpu_count() / med["floor"]
+            overlap = (", so more overlap alone cannot reach the target: less compile work can"
+                       if cpu_bound > 5.0 else ": more overlap could reach it")
             sec.text(
                 f"The cold fit's floor: its {len(fit_compile)} programs (the solver and the post-fit "
                 f"quantities) compile at once on the two cores, in {span:.2f} s of wall time (their own "
                 f"durations, each slowed by the other, add up to {total:.2f} s), "
-                f"{span / med['floor']:.2f}x the floor on their own, against the target's 5x for the "
-                "whole process. That is XLA's time for the programs' few hundred small "
-                "kernels (XLA:CPU lowers and compiles each fusion on its own); the floor "
-                "itself is the import of JAX (with ml_dtypes 0.7.0, which granjax no longer installs, "
-                "that import took 0.9 s longer).")
+                f"{span / med['floor']:.2f}x the floor on their own. The cold process uses "
+                f"{cpu_cold:.2f} s of CPU in its {med['fit_cold']:.2f} s "
+                f"({cpu_cold / med['fit_cold']:.2f} of the {os.cpu_count()} cores on average; the warm "
+                f"one {cpu_warm:.2f} s of CPU): with every core busy all the time it could not end "
+                f"before {cpu_cold / os.cpu_count():.2f} s "
+                f"({cpu_bound:.2f}x the floor){overlap}. Everything but the compiles takes "
+                f"{rest:.2f} s, so for 5x the compiles would have to end within {allowed:.2f} s, "
+                f"{allowed / span:.0%} of their span. That is XLA's time for the programs' few "
+                "hundred small kernels (XLA:CPU lowers and compiles each fusion on its own, 20-25 ms "
+                "of CPU each); the floor itself is the import of JAX (with ml_dtypes 0.7.0, which "
+                "granjax no longer installs, that import took 0.9 s longer).")
     if agree is not None:
         sec.text(f"granjax's and the scipy script's best-fit values agree to {agree:.1e} (relative).")
     if fails:
@@ -222,6 +238,7 @@ def startup(quick: bool, fig_dir) -> Section:
     sec.headline.update({f"{k}_s": v for k, v in med.items()})
     sec.headline.update({f"ratio_{k}": v for k, v in rmed.items()})
     sec.headline["batch_after_imports_s"] = st.median(after)
+    sec.headline["fit_cold_cpu_s"] = st.median(cpus["fit_cold"]) if cpus.get("fit_cold") else None
     return sec
 
 

@@ -319,11 +319,35 @@ def _symmetric_ratios_jvp(k, tail, wall, primals, tangents):
     return (x, *flags), (a * ds + b * dl, *no_tangent)
 
 
-def _log_v_from_ratios(x, log_v0):
-    """ln v_n for n = 0..M from ln r_1..ln r_M (shape (M, ...)).
+#: the most layers whose running sum is one matrix product (see :func:`_log_v_from_ratios`)
+_SUM_AS_PRODUCT = 256
 
-    The running sum is an associative (pairwise) scan: log-depth vector adds, and pairwise
-    summation's rounding, where ``jnp.cumsum`` lowers to an O(M^2) ``reduce_window`` on CPU."""
+
+def _log_v_from_ratios(x, log_v0):
+    r"""ln v_n for n = 0..M from ln r_1..ln r_M (shape (M, ...)):
+    :math:`\ln v_n = \ln v_0 + \sum_{k \le n} \ln r_k`.
+
+    Up to ``_SUM_AS_PRODUCT`` layers the running sum is one product with the strictly lower
+    triangle of ones, ``L (M+1 x M) @ x``: one kernel, where an associative scan is ~20 small
+    kernels, each compiled on its own by XLA:CPU (60 of the 391 kernels of the solver of a
+    40-layer symmetric fit; 338 with the product, jaxlib 0.10.2), and no slower to run at these
+    sizes. Its O(M^2) work is why longer profiles keep the scan (log depth, pairwise rounding);
+    ``jnp.cumsum`` lowers to an O(M^2) ``reduce_window`` on CPU either way.
+
+    The product sums the finite terms; counts of the non-finite ones (ride-along columns of the
+    same product) give what a running sum of IEEE numbers gives: ``-inf`` (or ``inf``) from the
+    first such term on, NaN from a NaN or from both infinities on (``0 * inf`` would spread a
+    NaN to every layer)."""
+    m = x.shape[0]
+    if m <= _SUM_AS_PRODUCT:
+        lower = jnp.tril(jnp.ones((m + 1, m), x.dtype), -1)
+        finite = jnp.isfinite(x)
+        terms = [jnp.where(finite, x, 0.0), x == -jnp.inf, x == jnp.inf, jnp.isnan(x)]
+        sums = jnp.tensordot(lower, jnp.stack([t.astype(x.dtype) for t in terms], axis=-1), axes=1,
+                             precision=jax.lax.Precision.HIGHEST)
+        total, neg, pos, nan = (sums[..., i] for i in range(4))
+        total = jnp.where(neg > 0, -jnp.inf, jnp.where(pos > 0, jnp.inf, total))
+        return log_v0 + jnp.where((nan > 0) | ((neg > 0) & (pos > 0)), jnp.nan, total)
     zero = jnp.zeros_like(x[:1])
     return log_v0 + jnp.concatenate([zero, jax.lax.associative_scan(jnp.add, x, axis=0)], axis=0)
 

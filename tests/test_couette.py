@@ -264,3 +264,38 @@ def test_symmetric_adaptive_tail_is_short_for_the_benchmark_profile():
     ref = to_float(symmetric_log_v(39, 10.0, 1.5))
     assert rel_err_log(p.log_v, ref) < 1e-13
     assert float(p.truncation_error) < 1e-20
+
+
+@pytest.mark.parametrize("m", [1, 7, 40, 256, 300])  # 256: the last product, 300: the scan
+@pytest.mark.parametrize("bad", [None, -np.inf, np.inf, np.nan, "both infinities"])
+def test_log_v_running_sum_is_numpys_cumsum(m, bad):
+    """ln v_n = ln v_0 + sum_{k<=n} ln r_k, either way it is computed (one matrix product up to
+    _SUM_AS_PRODUCT layers, an associative scan beyond), against NumPy's sequential cumsum: the
+    same values to rounding, the same non-finite entries (a -inf ratio is a layer at rest:
+    everything behind it is -inf, the layers before it keep their values), and the same tangent."""
+    import jax
+
+    from granjax.couette import _SUM_AS_PRODUCT, _log_v_from_ratios
+
+    assert _SUM_AS_PRODUCT == 256
+    rng = np.random.default_rng(m)
+    x = -np.abs(rng.standard_normal((m, 2)))
+    if bad == "both infinities":
+        x[m // 3, 0], x[m // 2, 0] = -np.inf, np.inf
+    elif bad is not None:
+        x[m // 2, 1] = bad
+    with np.errstate(invalid="ignore"):
+        want = 0.25 + np.concatenate([np.zeros((1, 2)), np.cumsum(x, axis=0)])
+    got = np.asarray(jax.jit(_log_v_from_ratios)(x, 0.25))
+    assert got.shape == (m + 1, 2)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    assert np.array_equal(np.isposinf(got), np.isposinf(want))
+    assert np.array_equal(np.isneginf(got), np.isneginf(want))
+    fin = np.isfinite(want)
+    scale = np.cumsum(np.abs(np.where(np.isfinite(x), x, 0.0)), axis=0).max() + 1.0
+    assert np.all(np.abs(got[fin] - want[fin]) <= 4 * m * np.finfo(float).eps * scale)
+    # the tangent: the running sum of the tangents (where the values are finite)
+    dx = rng.standard_normal((m, 2))
+    _, tangent = jax.jvp(lambda y: _log_v_from_ratios(y, 0.25), (x,), (dx,))
+    dwant = np.concatenate([np.zeros((1, 2)), np.cumsum(dx, axis=0)])
+    np.testing.assert_allclose(np.asarray(tangent)[fin], dwant[fin], rtol=0, atol=1e-12 * m)

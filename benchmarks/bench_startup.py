@@ -22,6 +22,7 @@ time's ``%M``); compile times are those granjax records for its programs
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import statistics as st
@@ -210,27 +211,32 @@ def startup(quick: bool, fig_dir) -> Section:
         if fit_compile:
             span = max(e for _, e in fit_compile) - min(s for s, _ in fit_compile)
             total = sum(e - s for s, e in fit_compile)
-            cpu_cold, cpu_warm = st.median(cpus["fit_cold"]), st.median(cpus["fit_warm"])
-            rest = med["fit_cold"] - span  # everything of the cold process but its compiles
+            cpu_cold, cpu_warm = _median_finite(cpus["fit_cold"]), _median_finite(cpus["fit_warm"])
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+            # everything of the cold process but its compiles: the rounds' median less the span of
+            # the priming run's compiles (an estimate: the span is from that one run)
+            rest = med["fit_cold"] - span
             allowed = max(5.0 * med["floor"] - rest, 0.0)
-            cpu_bound = cpu_cold / os.cpu_count() / med["floor"]
-            overlap = (", so more overlap alone cannot reach the target: less compile work can"
-                       if cpu_bound > 5.0 else ": more overlap could reach it")
+            cpu = ""
+            if cpu_cold is not None and cpu_warm is not None:
+                cpu_bound = cpu_cold / cores / med["floor"]
+                overlap = (", so more overlap alone cannot reach the target: less compile work can"
+                           if cpu_bound > 5.0 else ": more overlap could reach it")
+                cpu = (f" The cold process uses {cpu_cold:.2f} s of CPU in its {med['fit_cold']:.2f} s "
+                       f"({cpu_cold / med['fit_cold']:.2f} of the {cores} cores it may use, on "
+                       f"average; the warm one {cpu_warm:.2f} s of CPU): with every core busy all the "
+                       f"time it could not end before {cpu_cold / cores:.2f} s ({cpu_bound:.2f}x the "
+                       f"floor){overlap}.")
             sec.text(
                 f"The cold fit's floor: its {len(fit_compile)} programs (the solver and the post-fit "
-                f"quantities) compile at once on the two cores, in {span:.2f} s of wall time (their own "
-                f"durations, each slowed by the other, add up to {total:.2f} s), "
-                f"{span / med['floor']:.2f}x the floor on their own. The cold process uses "
-                f"{cpu_cold:.2f} s of CPU in its {med['fit_cold']:.2f} s "
-                f"({cpu_cold / med['fit_cold']:.2f} of the {os.cpu_count()} cores on average; the warm "
-                f"one {cpu_warm:.2f} s of CPU): with every core busy all the time it could not end "
-                f"before {cpu_cold / os.cpu_count():.2f} s "
-                f"({cpu_bound:.2f}x the floor){overlap}. Everything but the compiles takes "
-                f"{rest:.2f} s, so for 5x the compiles would have to end within {allowed:.2f} s, "
-                f"{allowed / span:.0%} of their span. That is XLA's time for the programs' few "
-                "hundred small kernels (XLA:CPU lowers and compiles each fusion on its own, 20-25 ms "
-                "of CPU each); the floor itself is the import of JAX (with ml_dtypes 0.7.0, which "
-                "granjax no longer installs, that import took 0.9 s longer).")
+                f"quantities) compile at once, in {span:.2f} s of wall time (their own durations, each "
+                f"slowed by the other, add up to {total:.2f} s), {span / med['floor']:.2f}x the floor "
+                f"on their own.{cpu} Everything but the compiles takes about {rest:.2f} s (the cold "
+                "rounds' median less the compile span of the priming run), so for 5x the compiles "
+                f"would have to end within {allowed:.2f} s, {allowed / span:.0%} of their span. That is "
+                "XLA's time for the programs' few hundred small kernels (XLA:CPU lowers and compiles "
+                "each fusion on its own); the floor itself is the import of JAX (with ml_dtypes 0.7.0, "
+                "which granjax no longer installs, that import took 0.9 s longer).")
     if agree is not None:
         sec.text(f"granjax's and the scipy script's best-fit values agree to {agree:.1e} (relative).")
     if fails:
@@ -238,8 +244,14 @@ def startup(quick: bool, fig_dir) -> Section:
     sec.headline.update({f"{k}_s": v for k, v in med.items()})
     sec.headline.update({f"ratio_{k}": v for k, v in rmed.items()})
     sec.headline["batch_after_imports_s"] = st.median(after)
-    sec.headline["fit_cold_cpu_s"] = st.median(cpus["fit_cold"]) if cpus.get("fit_cold") else None
+    sec.headline["fit_cold_cpu_s"] = _median_finite(cpus.get("fit_cold", []))
     return sec
+
+
+def _median_finite(values):
+    """The median of the finite values, or None (no GNU time: every CPU time is NaN)."""
+    finite = [v for v in values if math.isfinite(v)]
+    return st.median(finite) if finite else None
 
 
 def _agreement(tmp: Path):

@@ -337,7 +337,8 @@ def _log_v_from_ratios(x, log_v0):
     The product sums the finite terms; counts of the non-finite ones (ride-along columns of the
     same product) give what a running sum of IEEE numbers gives: ``-inf`` (or ``inf``) from the
     first such term on, NaN from a NaN or from both infinities on (``0 * inf`` would spread a
-    NaN to every layer)."""
+    NaN to every layer). The tangent is the running sum of the tangents of the finite terms: 0 at
+    a non-finite entry (the scan gave NaN or infinity there)."""
     m = x.shape[0]
     if m <= _SUM_AS_PRODUCT:
         lower = jnp.tril(jnp.ones((m + 1, m), x.dtype), -1)

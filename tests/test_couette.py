@@ -266,22 +266,28 @@ def test_symmetric_adaptive_tail_is_short_for_the_benchmark_profile():
     assert float(p.truncation_error) < 1e-20
 
 
-@pytest.mark.parametrize("m", [1, 7, 40, 256, 300])  # 256: the last product, 300: the scan
+@pytest.mark.parametrize("m", [1, 7, 40, 256, 257, 300])  # up to 256 the product, then the scan
 @pytest.mark.parametrize("bad", [None, -np.inf, np.inf, np.nan, "both infinities"])
 def test_log_v_running_sum_is_numpys_cumsum(m, bad):
     """ln v_n = ln v_0 + sum_{k<=n} ln r_k, either way it is computed (one matrix product up to
     _SUM_AS_PRODUCT layers, an associative scan beyond), against NumPy's sequential cumsum: the
     same values to rounding, the same non-finite entries (a -inf ratio is a layer at rest:
-    everything behind it is -inf, the layers before it keep their values), and the same tangent."""
+    everything behind it is -inf, the layers before it keep their values), and the same tangent
+    where the values are finite."""
     import jax
 
     from granjax.couette import _SUM_AS_PRODUCT, _log_v_from_ratios
 
-    assert _SUM_AS_PRODUCT == 256
+    # the path taken: a matrix product up to the threshold, none beyond
+    jaxpr = str(jax.make_jaxpr(_log_v_from_ratios)(np.zeros((m, 2)), 0.0))
+    assert ("dot_general" in jaxpr) == (m <= _SUM_AS_PRODUCT) and _SUM_AS_PRODUCT == 256
     rng = np.random.default_rng(m)
     x = -np.abs(rng.standard_normal((m, 2)))
-    if bad == "both infinities":
-        x[m // 3, 0], x[m // 2, 0] = -np.inf, np.inf
+    if bad == "both infinities" and m > 2:  # +inf first in one column, -inf first in the other
+        x[m // 3, 0], x[m // 2, 0] = np.inf, -np.inf
+        x[m // 3, 1], x[m // 2, 1] = -np.inf, np.inf
+    elif bad == "both infinities":
+        x[0, 0], x[0, 1] = np.inf, -np.inf
     elif bad is not None:
         x[m // 2, 1] = bad
     with np.errstate(invalid="ignore"):
@@ -299,3 +305,18 @@ def test_log_v_running_sum_is_numpys_cumsum(m, bad):
     _, tangent = jax.jvp(lambda y: _log_v_from_ratios(y, 0.25), (x,), (dx,))
     dwant = np.concatenate([np.zeros((1, 2)), np.cumsum(dx, axis=0)])
     np.testing.assert_allclose(np.asarray(tangent)[fin], dwant[fin], rtol=0, atol=1e-12 * m)
+
+
+def test_log_v_running_sum_float32_and_vmap():
+    """The product path in float32 (a float32 result, within float32 rounding of NumPy's float64
+    cumsum) and under vmap over profiles (each member its own running sum)."""
+    import jax
+
+    from granjax.couette import _log_v_from_ratios
+
+    x = -np.abs(np.random.default_rng(0).standard_normal((5, 40, 2)))
+    want = 0.5 + np.concatenate([np.zeros((5, 1, 2)), np.cumsum(x, axis=1)], axis=1)
+    got = jax.vmap(lambda y: _log_v_from_ratios(y, np.float32(0.5)))(x.astype(np.float32))
+    assert got.dtype == np.float32 and got.shape == (5, 41, 2)
+    scale = np.abs(x).sum(axis=1).max() + 1.0
+    assert np.max(np.abs(np.asarray(got, float) - want)) <= 4 * 40 * np.finfo(np.float32).eps * scale

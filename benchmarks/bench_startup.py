@@ -166,6 +166,7 @@ def startup(quick: bool, fig_dir) -> Section:
             after.append(this["batch_warm"] - this["import_fit"])
         agree = _agreement(tmp)
     med = {k: st.median(v) for k, v in times.items()}
+    cpu_cold = _median_finite(cpus.get("fit_cold", []))  # None without GNU time
     rmed = {k: st.median(v) for k, v in ratios.items()}
     sec.text(
         f"Whole processes on this machine, {rounds} interleaved rounds (each round runs every command "
@@ -211,27 +212,27 @@ def startup(quick: bool, fig_dir) -> Section:
         if fit_compile:
             span = max(e for _, e in fit_compile) - min(s for s, _ in fit_compile)
             total = sum(e - s for s, e in fit_compile)
-            cpu_cold, cpu_warm = _median_finite(cpus["fit_cold"]), _median_finite(cpus["fit_warm"])
+            cpu_warm = _median_finite(cpus["fit_warm"])
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
             # everything of the cold process but its compiles: the rounds' median less the span of
             # the priming run's compiles (an estimate: the span is from that one run)
             rest = med["fit_cold"] - span
             allowed = max(5.0 * med["floor"] - rest, 0.0)
-            cpu = ""
+            cpu_text = ""
             if cpu_cold is not None and cpu_warm is not None:
                 cpu_bound = cpu_cold / cores / med["floor"]
                 overlap = (", so more overlap alone cannot reach the target: less compile work can"
                            if cpu_bound > 5.0 else ": more overlap could reach it")
-                cpu = (f" The cold process uses {cpu_cold:.2f} s of CPU in its {med['fit_cold']:.2f} s "
-                       f"({cpu_cold / med['fit_cold']:.2f} of the {cores} cores it may use, on "
-                       f"average; the warm one {cpu_warm:.2f} s of CPU): with every core busy all the "
-                       f"time it could not end before {cpu_cold / cores:.2f} s ({cpu_bound:.2f}x the "
-                       f"floor){overlap}.")
+                cpu_text = (f" The cold process uses {cpu_cold:.2f} s of CPU in its {med['fit_cold']:.2f} s "
+                            f"({cpu_cold / med['fit_cold']:.2f} of the {cores} cores it may use, on "
+                            f"average; the warm one {cpu_warm:.2f} s of CPU): with every core busy all "
+                            f"the time it could not end before {cpu_cold / cores:.2f} s "
+                            f"({cpu_bound:.2f}x the floor){overlap}.")
             sec.text(
                 f"The cold fit's floor: its {len(fit_compile)} programs (the solver and the post-fit "
                 f"quantities) compile at once, in {span:.2f} s of wall time (their own durations, each "
                 f"slowed by the other, add up to {total:.2f} s), {span / med['floor']:.2f}x the floor "
-                f"on their own.{cpu} Everything but the compiles takes about {rest:.2f} s (the cold "
+                f"on their own.{cpu_text} Everything but the compiles takes about {rest:.2f} s (the cold "
                 "rounds' median less the compile span of the priming run), so for 5x the compiles "
                 f"would have to end within {allowed:.2f} s, {allowed / span:.0%} of their span. That is "
                 "XLA's time for the programs' few hundred small kernels (XLA:CPU lowers and compiles "
@@ -244,7 +245,7 @@ def startup(quick: bool, fig_dir) -> Section:
     sec.headline.update({f"{k}_s": v for k, v in med.items()})
     sec.headline.update({f"ratio_{k}": v for k, v in rmed.items()})
     sec.headline["batch_after_imports_s"] = st.median(after)
-    sec.headline["fit_cold_cpu_s"] = _median_finite(cpus.get("fit_cold", []))
+    sec.headline["fit_cold_cpu_s"] = cpu_cold
     return sec
 
 

@@ -38,15 +38,17 @@ _memory: dict = {}
 #: loads and compiles started by :meth:`Program.prefetch`: program id -> Future of the executable
 #: (None where a load failed)
 _pending: dict = {}
-_workers: dict = {}  # kind of job ("load", "compile") -> the one background thread it runs on
+_workers: dict = {}  # kind of job ("load", "compile") -> the background threads it runs on
 
 
 def _worker(kind: str):
-    """The background thread for ``kind`` (created on first use; the caller holds ``_lock``)."""
+    """The background threads for ``kind`` (created on first use; the caller holds ``_lock``):
+    two, so that two programs prefetched one after the other (a fit's solver and its post-fit
+    quantities) load, or compile, at the same time."""
     if kind not in _workers:
         from concurrent.futures import ThreadPoolExecutor
 
-        _workers[kind] = ThreadPoolExecutor(1, thread_name_prefix=f"granjax-{kind}")
+        _workers[kind] = ThreadPoolExecutor(2, thread_name_prefix=f"granjax-{kind}")
     return _workers[kind]
 
 
@@ -310,15 +312,15 @@ class Program:
     def prefetch(self, *args, compile: bool = False) -> None:
         """Start loading this program's executable for ``args`` (their shapes and dtypes) from
         disk in a background thread, so that the call that needs it later finds it loaded; with
-        ``compile``, one that is not on disk is compiled in a background thread instead.
-        Nothing happens where it is in memory already or on its way.
+        ``compile``, one that is not on disk is traced and lowered here and compiled by XLA in a
+        background thread. Nothing happens where it is in memory already or on its way.
 
         Why: a warm process spends a few tenths of a second in each load (parsing the program's
         HLO; fits/dem_shear_U0.1 loads seven, 3.4 s), and the scene layer knows which programs
         it will call before it calls them: loaded on the other core while the fits run, the time
-        is hidden. A cold process compiles a fit's post-fit quantities (2-3 s of XLA) while it
-        compiles the solver: XLA's compilation releases the GIL. (Own code: a standard-library
-        worker thread for each kind of job is all it takes.)"""
+        is hidden. A cold process compiles a fit's solver and its post-fit quantities at once:
+        XLA's compilation releases the GIL. (Own code: standard-library worker threads for each
+        kind of job are all it takes.)"""
         ident = self._id(args)
         path = self._path(ident)
         with _lock:
@@ -326,8 +328,16 @@ class Program:
                 return
             if path is not None and path.is_file():
                 _pending[ident] = _worker("load").submit(self._load, path)
-            elif compile:
-                _pending[ident] = _worker("compile").submit(self._compile, args, path)
+                return
+            if not compile:
+                return
+        # traced and lowered here, under the GIL as it would be in any thread, so that programs
+        # prefetched in turn reach XLA in that order (the solver first: its XLA compile is the
+        # longest); only XLA's compile, which releases the GIL, runs in the background
+        lowered = self._lower(args)
+        with _lock:
+            if ident not in _memory and ident not in _pending:
+                _pending[ident] = _worker("compile").submit(self._compile, args, path, lowered)
 
     def executable(self, *args):
         ident = self._id(args)
@@ -421,13 +431,21 @@ class Program:
         _from_disk.add(id(exe))
         return exe
 
-    def _compile(self, args, path):
+    def _lower(self, args):
+        """``(lowered, wall start, perf_counter start)``: the program traced and lowered."""
         import time
 
         import jax
 
         started, t = time.time(), time.perf_counter()
-        lowered = jax.jit(self.fn).lower(*args)
+        return jax.jit(self.fn).lower(*args), started, t
+
+    def _compile(self, args, path, lowered=None):
+        """The executable for ``args`` (from ``lowered``, :meth:`_lower`, where given), written to
+        ``path`` where that is not None."""
+        import time
+
+        lowered, started, t = lowered or self._lower(args)
         # (XLA's CPU option xla_cpu_use_fusion_emitters=False compiles these programs a quarter
         # faster, but jaxlib 0.10.2 then serialises executables that miss kernels: "Function
         # iota.231_kernel not found" when a later process calls one. Not used.)

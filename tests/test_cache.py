@@ -114,6 +114,41 @@ def _compiled_in_the_background(tmp_path, monkeypatch):
     assert len(list((tmp_path / "programs").glob("test-background-compile-*.bin"))) == 1
 
 
+def test_programs_prefetched_to_compile_in_turn_reach_xla_in_that_order_and_compile_at_once(
+        tmp_path, monkeypatch):
+    """Two programs prefetched with ``compile=True`` one after the other (a fit's solver, then
+    its post-fit quantities) are lowered in the calling thread, in that order, and compiled by
+    XLA in two background threads at the same time; each is compiled once, and the calls find
+    them compiled."""
+    import threading
+    import time
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_cache, "_memory", {})
+    events, real = [], _cache._compile_fresh
+
+    def compile_fresh(lowered):
+        events.append((lowered.as_text().count("cosine"), threading.current_thread().name,
+                       time.perf_counter()))
+        time.sleep(1.0)  # the second compile starts while the first is under way
+        return real(lowered)
+
+    monkeypatch.setattr(_cache, "_compile_fresh", compile_fresh)
+    x = np.linspace(0.0, 1.0, 11)
+    compiled = _cache.compile_stats["compiled"]
+    first = _cache.Program("test-first", lambda x: jnp.cos(x) * 3.0, ("first",))
+    second = _program("second")
+    first.prefetch(x, compile=True)
+    second.prefetch(x, compile=True)
+    assert np.asarray(second(x)).tolist() == (np.cumsum(np.sin(x)) * 2.0).tolist()
+    assert np.asarray(first(x)).tolist() == (np.cos(x) * 3.0).tolist()
+    assert _cache.compile_stats["compiled"] == compiled + 2
+    assert [e[0] > 0 for e in events] == [True, False]  # the first program reached XLA first
+    assert all(e[1].startswith("granjax-compile") for e in events)
+    assert len({e[1] for e in events}) == 2 and events[1][2] - events[0][2] < 1.0  # at once
+    assert not _cache._pending
+
+
 class _Pending:
     """An asynchronously dispatched result whose program fails when it is waited for."""
 

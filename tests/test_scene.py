@@ -180,6 +180,32 @@ def test_observable_values_against_closed_form():
         assert r.observables[name].value == pytest.approx(expect, rel=1e-9)
 
 
+def test_crossing_depth_against_a_loop():
+    """The depth where ln v falls to a level: linear interpolation of ln v between the layers,
+    NaN for a level never reached or already passed at the first layer, checked against a plain
+    loop (levels on a plateau and between layers included)."""
+    from granjax.scene._couette import _crossing
+
+    layers = np.arange(12.0)
+    log_v = -0.3 * layers - 0.02 * layers**2
+    log_v[7:9] = log_v[6]  # a plateau
+    levels = np.array([-0.1, -1.0, -1.5, -2.9, 0.5, -50.0])
+
+    import jax.numpy as jnp
+
+    def loop(target):
+        below = [j for j in range(len(layers)) if log_v[j] <= target]
+        if not below or below[0] == 0:  # never reached, or below it from the first layer on
+            return math.nan
+        j = below[0]
+        a, b = log_v[j - 1], log_v[j]
+        return layers[j - 1] + (a - target) / (a - b)
+
+    got = np.array([float(_crossing(jnp.asarray(log_v), t, jnp.asarray(layers))) for t in levels])
+    np.testing.assert_allclose(got, [loop(t) for t in levels], rtol=1e-15)
+    assert np.isnan(got[[4, 5]]).all() and np.isfinite(got[:4]).all()
+
+
 def test_observables_in_length_units(tmp_path):
     df = _synthetic(lam=3.0, lam_star=1.5, n=12)
     df = df.assign(y=df["n"] * 0.5).drop(columns="n")  # mm, bead diameter 0.5 mm

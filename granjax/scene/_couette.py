@@ -156,15 +156,18 @@ class CouetteModel:
         out = {}
         n = grid["n"]
         if self.has_v:
-            out["pred/velocity"] = jnp.exp(self._sample(values, prof, x["velocity"]["n"])[0])
-            log_v, phi = self._sample(values, prof, n)
+            # the data rows, the curve's grid and the integer layers sampled in one call (one
+            # kernel, not three: XLA:CPU compiles each kernel on its own)
+            at = (x["velocity"]["n"], n, grid["layers"])
+            cuts = np.cumsum([a.shape[0] for a in at[:2]])
+            log_all, phi_all = self._sample(values, prof, jnp.concatenate(at))
+            log_pred, log_v, log_layers = jnp.split(log_all, cuts)
+            out["pred/velocity"] = jnp.exp(log_pred)
             out["curve/v_model"] = jnp.exp(log_v)
-            out["curve/phi_model"] = phi
-            layers = grid["layers"]
-            log_layers = self._sample(values, prof, layers)[0]
+            out["curve/phi_model"] = jnp.split(phi_all, cuts)[1]
             for name, drop in (("depth_half", math.log(2.0)), ("depth_e", 1.0),
                                ("depth_percent", math.log(100.0))):
-                out["obs/" + name] = _crossing(log_layers, values["log_v0"] - drop, layers)
+                out["obs/" + name] = _crossing(log_layers, values["log_v0"] - drop, grid["layers"])
             out["derived/v0"] = jnp.exp(values["log_v0"])
             out["derived/s"] = jnp.exp(-1.0 / values["lam_star"])
             if self.has_rho:

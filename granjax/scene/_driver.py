@@ -192,8 +192,8 @@ def _fit_fn(problem: Problem, meta, opts: FitOptions):
     """The fit of one start: one compiled program per scene configuration. What the result
     reports at the best fit (the post quantities with their delta-method errors) is a program of
     its own (:func:`_post_program`), run once per problem at its best start, not at every start;
-    a cold process compiles it in the background while it compiles this one (XLA releases the
-    GIL), and a warm one loads two smaller executables instead of one large one."""
+    a cold process compiles the two at once (XLA releases the GIL), and a warm one loads two
+    smaller executables instead of one large one."""
     tables = tuple(b.table for b in problem.blocks)
     residuals = Residuals(problem.model, tables)
 
@@ -236,14 +236,13 @@ def _post_fn(model, names, free, tables):
         x = {t: data[t]["x"] for t in tables}
         extra = (data["_c"],) if "_c" in data else ()
 
-        def q(xf):
-            xa = x_all.at[idx].set(xf) if len(free) else x_all
-            return model.quantities(dict(zip(names, xa)), x, grid, *extra)
+        def q(xf):  # each value picked, not scattered into x_all (a scatter is several kernels)
+            values = {n: xf[free.index(n)] if n in free else x_all[j] for j, n in enumerate(names)}
+            return model.quantities(values, x, grid, *extra)
 
         shapes_tree = jax.eval_shape(q, x_all[idx])
         keys = sorted(k for k in shapes_tree if k != "exists")
         shapes = [shapes_tree[k].shape for k in keys]
-        sizes = [int(np.prod(s)) for s in shapes]
 
         def flat(xf):  # every quantity and the existence flag (last) in one vector
             o = q(xf)
@@ -261,12 +260,13 @@ def _post_fn(model, names, free, tables):
         else:
             values = flat(xf)
             sd = jnp.full_like(values, jnp.nan)
-        exists = values[-1] > 0.5
-        res, start = {}, 0
-        for k, shape, size in zip(keys, shapes, sizes):
-            res[k] = (jnp.reshape(values[start:start + size], shape), jnp.reshape(sd[start:start + size], shape))
-            start += size
-        return res, exists
+        # Out: the flat vectors as they are, and each quantity's shape as an empty array (no
+        # data): the host cuts the vectors (:func:`_posted`). Every quantity and error as an
+        # output array of its own cost a copy kernel each, and XLA:CPU compiles every kernel on
+        # its own (with the pick in ``q``: 89 kernels, not 109, in the post program of a 40-layer
+        # symmetric Couette fit, jaxlib 0.10.2).
+        layout = {k: jnp.zeros((*shape, 0), x_all.dtype) for k, shape in zip(keys, shapes)}
+        return values[:-1], sd[:-1], values[-1] > 0.5, layout
 
     return post
 
@@ -286,10 +286,6 @@ def _post_program(problem: Problem, batched: bool) -> Program:
 
 def _x0(specs: dict) -> np.ndarray:
     return np.array([s.value for s in specs.values()], dtype=float)
-
-
-def _quantities(q) -> dict:
-    return {k: (np.asarray(v), np.asarray(s)) for k, (v, s) in q.items()}
 
 
 def _host(res, problem) -> dict:
@@ -436,9 +432,17 @@ def _post_member(problem: Problem, values: dict, cov, data: dict) -> tuple:
 
 
 def _posted(r: dict, out) -> dict:
-    """Fit ``r`` with the post program's output: its quantities and whether the model has a solution."""
-    q, exists = out
-    return dict(r, q=_quantities(q), exists=bool(np.asarray(exists)))
+    """Fit ``r`` with the post program's output: its quantities (cut out of the program's flat
+    values and errors, in the order and shapes of its ``layout``) and whether the model has a
+    solution."""
+    values, sd, exists, layout = (np.asarray(a) if i < 3 else a for i, a in enumerate(out))
+    q, start = {}, 0
+    for k in sorted(layout):
+        shape = np.shape(layout[k])[:-1]
+        stop = start + math.prod(shape)
+        q[k] = (values[start:stop].reshape(shape).copy(), sd[start:stop].reshape(shape).copy())
+        start = stop
+    return dict(r, q=q, exists=bool(exists))
 
 
 def _with_post(post: Program, problem: Problem, r: dict, data: dict) -> dict:
@@ -448,15 +452,17 @@ def _with_post(post: Program, problem: Problem, r: dict, data: dict) -> dict:
 
 def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -> Outcome:
     """Fit one problem from every start (one compiled program), keep the best, estimate the
-    error scales; then the result's quantities at the best fit (a second program, compiled, or
-    loaded, in the background while the first compiles or runs)."""
+    error scales; then the result's quantities at the best fit (a second program). Both programs
+    are loaded, or compiled, in the background at once, the solver first."""
     sizes = _sizes([problem])
     prog = _fit_program(problem, opts, batched=False)
     post = _post_program(problem, batched=False)
     data = _data(problem, sizes)
+    todo = problem.starts if starts is None else starts
+    if todo:  # both loaded, or compiled, in the background at once; the solver first (the longer)
+        prog.prefetch(_x0(todo[0]), data, problem.grid, compile=True)
     post.prefetch(*_post_args(problem, data), compile=True)
     best = r = None
-    todo = problem.starts if starts is None else starts
     for res in _calls(lambda st: prog(_x0(st), data, problem.grid), todo, _workers(None, len(todo))):
         r = _host(res, problem)
         if _better(r, best):

@@ -244,6 +244,7 @@ def _signature(args) -> str:
 
 _fresh = [0, False]  # compilations in flight past JAX's cache; whether to switch it on after them
 _fresh_lock = threading.Lock()
+_stats_lock = threading.Lock()  # compile_stats' entries of a compile, and its report file
 
 
 def _compile_fresh(lowered):
@@ -313,7 +314,8 @@ class Program:
         """Start loading this program's executable for ``args`` (their shapes and dtypes) from
         disk in a background thread, so that the call that needs it later finds it loaded; with
         ``compile``, one that is not on disk is traced and lowered here and compiled by XLA in a
-        background thread. Nothing happens where it is in memory already or on its way.
+        background thread. Nothing happens where it is in memory already or on its way. (So an
+        error in tracing the program is raised here, where it was to be raised by the call.)
 
         Why: a warm process spends a few tenths of a second in each load (parsing the program's
         HLO; fits/dem_shear_U0.1 loads seven, 3.4 s), and the scene layer knows which programs
@@ -451,8 +453,9 @@ class Program:
         # iota.231_kernel not found" when a later process calls one. Not used.)
         exe = _compile_fresh(lowered)
         dt = time.perf_counter() - t
-        compile_stats["compiled"] += 1
-        compile_stats["compile_s"] += dt
+        with _stats_lock:  # two compiles may end at once (see prefetch)
+            compile_stats["compiled"] += 1
+            compile_stats["compile_s"] += dt
         size = 0
         if path is not None:
             try:
@@ -468,14 +471,17 @@ class Program:
                 os.replace(tmp, path)
             except Exception:  # noqa: BLE001 - caching is an optimisation, never an error
                 pass
-        compile_stats["programs"].append({"name": self.name, "compile_s": dt, "bytes": size,
-                                          "start": started, "end": started + dt})
         report = os.environ.get("GRANJAX_COMPILE_STATS")
-        if report:
-            import json
+        with _stats_lock:
+            compile_stats["programs"].append({"name": self.name, "compile_s": dt, "bytes": size,
+                                              "start": started, "end": started + dt})
+            if report:  # a diagnostic: never an error, and written whole (write, then rename)
+                import json
 
-            try:
-                Path(report).write_text(json.dumps(compile_stats, indent=1))
-            except OSError:
-                pass
+                tmp = Path(f"{report}.tmp-{os.getpid()}")
+                try:
+                    tmp.write_text(json.dumps(compile_stats, indent=1))
+                    os.replace(tmp, report)
+                except Exception:  # noqa: BLE001 - e.g. a key added by another thread meanwhile
+                    pass
         return exe

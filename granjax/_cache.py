@@ -453,9 +453,6 @@ class Program:
         # iota.231_kernel not found" when a later process calls one. Not used.)
         exe = _compile_fresh(lowered)
         dt = time.perf_counter() - t
-        with _stats_lock:  # two compiles may end at once (see prefetch)
-            compile_stats["compiled"] += 1
-            compile_stats["compile_s"] += dt
         size = 0
         if path is not None:
             try:
@@ -472,7 +469,9 @@ class Program:
             except Exception:  # noqa: BLE001 - caching is an optimisation, never an error
                 pass
         report = os.environ.get("GRANJAX_COMPILE_STATS")
-        with _stats_lock:
+        with _stats_lock:  # two compiles may end at once (see prefetch)
+            compile_stats["compiled"] += 1
+            compile_stats["compile_s"] += dt
             compile_stats["programs"].append({"name": self.name, "compile_s": dt, "bytes": size,
                                               "start": started, "end": started + dt})
             if report:  # a diagnostic: never an error, and written whole (write, then rename)

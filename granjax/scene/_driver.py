@@ -435,7 +435,8 @@ def _posted(r: dict, out) -> dict:
     """Fit ``r`` with the post program's output: its quantities (cut out of the program's flat
     values and errors, in the order and shapes of its ``layout``) and whether the model has a
     solution."""
-    values, sd, exists, layout = (np.asarray(a) if i < 3 else a for i, a in enumerate(out))
+    values, sd, exists, layout = out
+    values, sd = np.asarray(values), np.asarray(sd)
     q, start = {}, 0
     for k in sorted(layout):
         shape = np.shape(layout[k])[:-1]

@@ -247,8 +247,8 @@ _fresh_lock = threading.Lock()
 _stats_lock = threading.Lock()  # compile_stats' entries of a compile, and its report file
 
 
-def _compile_fresh(lowered):
-    """``lowered.compile()`` past JAX's persistent compilation cache.
+def _compile_fresh(lowered, options=None):
+    """``lowered.compile(compiler_options=options)`` past JAX's persistent compilation cache.
 
     Why: an executable that JAX's cache served (deserialised from its folder) serialises, with
     jaxlib 0.10.2 on CPU, without its kernels. The entry written from it fails in the next
@@ -272,13 +272,32 @@ def _compile_fresh(lowered):
                 cc.reset_cache()
         _fresh[0] += 1
     try:
-        return lowered.compile()
+        return lowered.compile(compiler_options=options) if options else lowered.compile()
     finally:
         with _fresh_lock:
             _fresh[0] -= 1
             if _fresh[0] == 0 and _fresh[1]:
                 jax.config.update("jax_enable_compilation_cache", True)
                 cc.reset_cache()
+
+
+#: XLA options of a program compiled with ``quick_compile`` on a CPU: XLA:CPU's elemental kernel
+#: emitters instead of its newer MLIR fusion emitters, which build an MLIR pipeline per kernel.
+#: Measured with jaxlib 0.10.2 on this project's 2-core CPU, in one process, each program
+#: compiled both ways (the 40-layer symmetric Couette benchmark scene; fits/dem_shear_U0.1):
+#:
+#: - compile CPU time: the solver 5.2 s instead of 7.3 s, its post program 1.2 s instead of 2.1 s;
+#: - one call: the benchmark solver 0.95 ms instead of 1.30 ms; the single programs of
+#:   fits/dem_shear_U0.1 0.78x-1.13x;
+#: - but vmapped fits run up to 2.3x slower (fits/dem_shear_U0.1's bootstrap batches), so batched
+#:   programs keep the default;
+#: - values: the same bits for the benchmark scene and the Couette scenes; the incline scenes'
+#:   elementary functions round differently (fitted values within 2e-11 relative, inside the
+#:   solver's tolerance).
+#:
+#: The executables serialise whole: every bundled scene compiled this way loads and runs in a
+#: later process (tests/test_cache.py checks one in a subprocess).
+QUICK_COMPILE_CPU = {"xla_cpu_use_fusion_emitters": False}
 
 
 class Program:
@@ -288,15 +307,27 @@ class Program:
     ``fn(*args)`` must be a pure function of its array arguments; ``key`` (hashable, with a
     stable ``repr``) names everything static that it closes over. Calls with arrays of the same
     shapes and dtypes reuse one executable; ``is_ready(*args)`` says whether a call would run
-    without compiling (for progress messages)."""
+    without compiling (for progress messages). ``quick_compile``: a program that runs for
+    milliseconds once or a few times per process (one fit, its post quantities), where the
+    user waits for the compile, not the run: on a CPU it is compiled with
+    :data:`QUICK_COMPILE_CPU`."""
 
-    def __init__(self, name: str, fn, key):
+    def __init__(self, name: str, fn, key, *, quick_compile: bool = False):
         self.name = name
         self.fn = fn
         self.key = key
+        self.quick_compile = quick_compile
+
+    def _options(self) -> dict | None:
+        """XLA's compile options for this program (None: XLA's defaults)."""
+        if not self.quick_compile:
+            return None
+        import jax
+
+        return QUICK_COMPILE_CPU if jax.default_backend() == "cpu" else None
 
     def _id(self, args) -> str:
-        text = f"{self.name}|{self.key!r}|{_signature(args)}|{_environment()}"
+        text = f"{self.name}|{self.key!r}|{_signature(args)}|{_environment()}|{self._options()}"
         return hashlib.sha256(text.encode()).hexdigest()[:40]
 
     def _path(self, ident) -> Path | None:
@@ -448,18 +479,18 @@ class Program:
         import time
 
         lowered, started, t = lowered or self._lower(args)
-        # (XLA's CPU option xla_cpu_use_fusion_emitters=False compiles these programs a quarter
-        # faster, but jaxlib 0.10.2 then serialises executables that miss kernels: "Function
-        # iota.231_kernel not found" when a later process calls one. Not used.)
-        exe = _compile_fresh(lowered)
+        exe = _compile_fresh(lowered, self._options())
         dt = time.perf_counter() - t
         size = 0
         if path is not None:
             try:
                 from jax.experimental import serialize_executable
 
-                needs_lapack = "lapack_" in lowered.as_text()
-                payload = pickle.dumps((*serialize_executable.serialize(exe), needs_lapack))
+                blob, in_tree, out_tree = serialize_executable.serialize(exe)
+                # the names of its custom calls are in the serialised HLO (searching the bytes
+                # takes a millisecond; rendering the lowered module as text, 60 ms for a solver)
+                needs_lapack = b"lapack_" in blob
+                payload = pickle.dumps((blob, in_tree, out_tree, needs_lapack))
                 size = len(payload)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)

@@ -90,11 +90,11 @@ def _compiled_in_the_background(tmp_path, monkeypatch):
     started, threads = [], set()
     real = _cache._compile_fresh
 
-    def compile_fresh(lowered):
+    def compile_fresh(lowered, options=None):
         started.append(time.perf_counter())
         threads.add(threading.current_thread().name)
         time.sleep(0.3)  # both compiles are under way at once
-        return real(lowered)
+        return real(lowered, options)
 
     monkeypatch.setattr(_cache, "_compile_fresh", compile_fresh)
     x = np.linspace(0.0, 1.0, 11)
@@ -127,11 +127,11 @@ def test_programs_prefetched_to_compile_in_turn_reach_xla_in_that_order_and_comp
     monkeypatch.setattr(_cache, "_memory", {})
     events, real = [], _cache._compile_fresh
 
-    def compile_fresh(lowered):
+    def compile_fresh(lowered, options=None):
         events.append((lowered.as_text().count("cosine"), threading.current_thread().name,
                        time.perf_counter()))
         time.sleep(1.0)  # the second compile starts while the first is under way
-        return real(lowered)
+        return real(lowered, options)
 
     monkeypatch.setattr(_cache, "_compile_fresh", compile_fresh)
     x = np.linspace(0.0, 1.0, 11)
@@ -378,3 +378,72 @@ def test_a_program_that_jax_s_cache_holds_is_written_whole(tmp_path):
     third = run("program")
     assert third["loaded"] == 1 and third["compiled"] == 0 and third.get("broken", 0) == 0, third
     assert first["out"] == second["out"] == third["out"]
+
+
+_QUICK_PROBE = '''
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from granjax import _cache
+
+def fn(x, flag):  # the branch not taken in the first process holds an iota and a gather
+    return jax.lax.cond(flag, lambda: jnp.arange(x.shape[0]) * jnp.sum(x) + x[::-1],
+                        lambda: jnp.cumsum(jnp.exp(x)) / 3.0)
+
+prog = _cache.Program("quick-probe", fn, "quick-probe-v1", quick_compile=True)
+x = np.linspace(0.0, 1.0, 9)
+outs = [np.asarray(prog(x, flag)).tolist() for flag in map(bool, sys.argv[1:])]
+stats = {k: v for k, v in _cache.compile_stats.items() if k != "programs"}
+print(json.dumps({"outs": outs, **stats}))
+'''
+
+
+def test_a_quick_compiled_program_is_written_whole_and_runs_in_a_later_process(tmp_path):
+    """A program compiled with ``quick_compile`` (XLA:CPU's elemental emitters) is serialised
+    with every kernel: a later process loads it and runs both branches, the one never run where
+    it was compiled included, with the values NumPy gives."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, GRANJAX_CACHE_DIR=str(tmp_path))
+    probe = tmp_path / "probe.py"
+    probe.write_text(_QUICK_PROBE)
+
+    def run(*flags):
+        out = subprocess.run([sys.executable, str(probe), *flags], env=env, capture_output=True,
+                             text=True, check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first = run("")  # the cumsum branch only
+    assert first["compiled"] == 1 and first["loaded"] == 0
+    second = run("1", "")
+    assert second["loaded"] == 1 and second["compiled"] == 0 and second.get("broken", 0) == 0, second
+    x = np.linspace(0.0, 1.0, 9)
+    np.testing.assert_allclose(second["outs"][0], np.arange(9) * x.sum() + x[::-1], rtol=1e-15)
+    np.testing.assert_allclose(second["outs"][1], np.cumsum(np.exp(x)) / 3.0, rtol=1e-14)
+    assert second["outs"][1] == first["outs"][0]
+
+
+def test_quick_compile_sets_xla_options_on_a_cpu_only_for_programs_that_ask(tmp_path, monkeypatch):
+    """``quick_compile`` programs are compiled with QUICK_COMPILE_CPU (on this CPU backend), the
+    others with XLA's defaults; the option is part of the program's cache entry."""
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_cache, "_memory", {})
+    seen = []
+    real = _cache._compile_fresh
+
+    def spy(lowered, options=None):
+        seen.append(options)
+        return real(lowered, options)
+
+    monkeypatch.setattr(_cache, "_compile_fresh", spy)
+    x = np.linspace(0.0, 1.0, 5)
+    fn = lambda x: jnp.cumsum(jnp.sin(x)) * 2.0  # noqa: E731
+    quick = _cache.Program("test-quick", fn, ("test", "quick"), quick_compile=True)
+    plain = _cache.Program("test-quick", fn, ("test", "quick"))
+    assert jax.default_backend() == "cpu"
+    np.testing.assert_array_equal(np.asarray(quick(x)), np.asarray(plain(x)))
+    assert seen == [_cache.QUICK_COMPILE_CPU, None]
+    assert quick._id((x,)) != plain._id((x,))
+

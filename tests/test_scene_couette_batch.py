@@ -126,3 +126,25 @@ def test_chunks_in_threads_are_bit_for_bit_one_at_a_time(monkeypatch):
     assert len(serial) == 70
     for c in serial.columns:
         assert np.array_equal(threaded[c].to_numpy(), serial[c].to_numpy()), c
+
+
+def test_single_fits_compile_quick_and_batches_do_not(monkeypatch):
+    """A single fit's solver and post program ask for XLA's quick compile (they run for
+    milliseconds); a batch's vmapped programs keep XLA's defaults (they run long: see
+    granjax._cache.QUICK_COMPILE_CPU)."""
+    from granjax import _cache
+
+    seen = set()
+    real = _cache.Program.executable
+
+    def spy(self, *args):
+        seen.add((self.name, self.quick_compile, str(self._options())))
+        return real(self, *args)
+
+    monkeypatch.setattr(_cache.Program, "executable", spy)
+    df = _table(truth=dict(list(TRUTH.items())[:2]))
+    granjax.fit_scene(SCENE, data={"velocity": df})
+    granjax.fit_scene(SCENE, data={"velocity": df[df["profile_id"] == "p1"].drop(columns="profile_id")})
+    quick = str(_cache.QUICK_COMPILE_CPU)
+    assert seen == {("solve-batch", False, "None"), ("post-batch", False, "None"),
+                    ("solve", True, quick), ("post", True, quick)}, seen

@@ -217,7 +217,8 @@ def _fit_program(problem: Problem, opts: FitOptions, batched: bool) -> Program:
         import jax
 
         fn = jax.vmap(fn, in_axes=(0, 0, None))
-    return Program("solve-batch" if batched else "solve", fn, key)
+    # a single fit runs for milliseconds: its compile is what the user waits for (Program)
+    return Program("solve-batch" if batched else "solve", fn, key, quick_compile=not batched)
 
 
 def _post_fn(model, names, free, tables):
@@ -278,7 +279,8 @@ def _post_program(problem: Problem, batched: bool) -> Program:
         import jax
 
         fn = jax.vmap(fn, in_axes=(0, 0, 0, None))
-    return Program("post-batch" if batched else "post", fn, (problem.model, problem.names, problem.free, tables))
+    return Program("post-batch" if batched else "post", fn, (problem.model, problem.names, problem.free, tables),
+                   quick_compile=not batched)
 
 
 # --------------------------------------------------------------------------------------------

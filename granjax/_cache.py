@@ -21,6 +21,7 @@ cache is safe to delete at any time; an entry that cannot be read is compiled ag
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pickle
@@ -272,7 +273,7 @@ def _compile_fresh(lowered, options=None):
                 cc.reset_cache()
         _fresh[0] += 1
     try:
-        return lowered.compile(compiler_options=options) if options else lowered.compile()
+        return lowered.compile(compiler_options=options)
     finally:
         with _fresh_lock:
             _fresh[0] -= 1
@@ -318,8 +319,10 @@ class Program:
         self.key = key
         self.quick_compile = quick_compile
 
+    @functools.cached_property
     def _options(self) -> dict | None:
-        """XLA's compile options for this program (None: XLA's defaults)."""
+        """XLA's compile options for this program (None: XLA's defaults); part of its id, so
+        found once, not at every call."""
         if not self.quick_compile:
             return None
         import jax
@@ -327,7 +330,7 @@ class Program:
         return QUICK_COMPILE_CPU if jax.default_backend() == "cpu" else None
 
     def _id(self, args) -> str:
-        text = f"{self.name}|{self.key!r}|{_signature(args)}|{_environment()}|{self._options()}"
+        text = f"{self.name}|{self.key!r}|{_signature(args)}|{_environment()}|{self._options}"
         return hashlib.sha256(text.encode()).hexdigest()[:40]
 
     def _path(self, ident) -> Path | None:
@@ -479,7 +482,7 @@ class Program:
         import time
 
         lowered, started, t = lowered or self._lower(args)
-        exe = _compile_fresh(lowered, self._options())
+        exe = _compile_fresh(lowered, self._options)
         dt = time.perf_counter() - t
         size = 0
         if path is not None:

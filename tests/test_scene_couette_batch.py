@@ -138,7 +138,7 @@ def test_single_fits_compile_quick_and_batches_do_not(monkeypatch):
     real = _cache.Program.executable
 
     def spy(self, *args):
-        seen.add((self.name, self.quick_compile, str(self._options())))
+        seen.add((self.name, self.quick_compile, str(self._options)))
         return real(self, *args)
 
     monkeypatch.setattr(_cache.Program, "executable", spy)

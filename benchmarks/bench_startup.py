@@ -12,6 +12,11 @@ all alike), and the ratios are taken within the round, then the median over roun
 * ``granjax fit`` of one table of 200 profiles (30 layers each, symmetric), warm, against
   ``benchmarks/scipy_loop_script.py`` (a plain scipy loop over the same profiles).
 
+Notebooks: each of ``notebooks/*.ipynb`` run top to bottom in a fresh kernel (``nbclient``, as
+"Run all" or ``jupyter nbconvert --execute`` would), with a warm cache (after one unreported
+priming run), interleaved over rounds with two floors of its own: an empty notebook (the
+kernel's start) and one that runs only the notebooks' common import cell.
+
 Two more commands measure the floor of the 200-profile target: ``granjax validate`` of the
 batch scene (reading and checking the table, no JAX) and the import of what ``granjax fit``
 loads (``granjax.scene`` and JAX). Peak memory is the largest resident set of the process (GNU
@@ -39,6 +44,7 @@ from ._common import Section, fmt_time
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 N_LAYERS = 40
+NOTEBOOK_TARGET_S = 10.0
 TARGETS = {"help": ("floor", 0.5), "validate": ("floor", 0.6), "fit_warm": ("floor", 1.5),
            "fit_cold": ("floor", 5.0), "batch_warm": ("scipy_loop", 1.0)}
 
@@ -165,6 +171,7 @@ def startup(quick: bool, fig_dir) -> Section:
             ratios.setdefault("import_fit_vs_scipy_loop", []).append(this["import_fit"] / this["scipy_loop"])
             after.append(this["batch_warm"] - this["import_fit"])
         agree = _agreement(tmp)
+        notebooks = None if quick else _notebooks(3, tmp / "notebook-cache", base)
     med = {k: st.median(v) for k, v in times.items()}
     cpu_cold = _median_finite(cpus.get("fit_cold", []))  # None without GNU time
     rmed = {k: st.median(v) for k, v in ratios.items()}
@@ -240,6 +247,7 @@ def startup(quick: bool, fig_dir) -> Section:
                 "which granjax no longer installs, that import took 0.9 s longer).")
     if agree is not None:
         sec.text(f"granjax's and the scipy script's best-fit values agree to {agree:.1e} (relative).")
+    _report_notebooks(sec, notebooks)
     if fails:
         sec.text("Problems: " + "; ".join(fails))
     sec.headline.update({f"{k}_s": v for k, v in med.items()})
@@ -247,6 +255,94 @@ def startup(quick: bool, fig_dir) -> Section:
     sec.headline["batch_after_imports_s"] = st.median(after)
     sec.headline["fit_cold_cpu_s"] = cpu_cold
     return sec
+
+
+def _notebooks(rounds: int, cache: Path, env: dict):
+    """Wall time of each notebook run whole, warm, with its floors; None without nbclient.
+
+    Returns ``{"rounds": {name: [seconds per round]}, "cells": {name: [(median seconds, first
+    line of the cell)]}, "failed": [...]}``; names are the notebooks' stems plus ``kernel`` (an
+    empty notebook) and ``imports`` (the first code cell of the first notebook alone)."""
+    try:
+        import nbclient
+        import nbformat
+    except ImportError:
+        return None
+    from datetime import datetime
+
+    paths = sorted((ROOT / "notebooks").glob("*.ipynb"))
+    if not paths:
+        return None
+    first = nbformat.read(paths[0], as_version=4)
+    imports = next(c.source for c in first.cells if c.cell_type == "code")
+    books = {"kernel": nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("pass")]),
+             "imports": nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(imports)])}
+    books.update({p.stem: nbformat.read(p, as_version=4) for p in paths})
+    kernel_env = dict(env, GRANJAX_CACHE_DIR=str(cache))
+    times = {k: [] for k in books}
+    cells: dict = {}
+    failed = []
+
+    def stamp(text):
+        return datetime.fromisoformat(text.replace("Z", "+00:00"))
+
+    saved = dict(os.environ)
+    os.environ.clear()
+    os.environ.update(kernel_env)  # the kernel inherits this process's environment
+    try:
+        for r in range(rounds + 1):  # round 0 primes the cache (compiles), unreported
+            for name, book in books.items():
+                nb = nbformat.from_dict(json.loads(json.dumps(book)))  # a fresh copy each run
+                client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                                                 resources={"metadata": {"path": str(ROOT)}})
+                t = time.perf_counter()
+                try:
+                    client.execute()
+                except Exception as exc:  # noqa: BLE001 - reported in the section, not raised
+                    failed.append(f"{name}: {type(exc).__name__}: {str(exc).strip()[-200:]}")
+                    continue
+                if r == 0:
+                    continue
+                times[name].append(time.perf_counter() - t)
+                for i, cell in enumerate(c for c in nb.cells if c.cell_type == "code"):
+                    e = cell.metadata.get("execution", {})
+                    if "iopub.execute_input" in e and "shell.execute_reply" in e:
+                        dt = (stamp(e["shell.execute_reply"]) - stamp(e["iopub.execute_input"])).total_seconds()
+                        line = (cell.source.strip().splitlines() or [""])[0]
+                        cells.setdefault(name, {}).setdefault(i, [line, []])[1].append(dt)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    top = {name: sorted(((st.median(ts), line) for line, ts in per.values()), reverse=True)
+           for name, per in cells.items()}
+    return {"rounds": {k: v for k, v in times.items() if v}, "cells": top, "failed": failed}
+
+
+def _report_notebooks(sec: Section, nb) -> None:
+    if nb is None:
+        sec.text("Notebooks: not measured (`--quick`, or nbclient is not installed).")
+        return
+    rows = []
+    med = {k: st.median(v) for k, v in nb["rounds"].items()}
+    for name, ts in nb["rounds"].items():
+        if name in ("kernel", "imports"):
+            continue
+        biggest = "; ".join(f"{t:.1f} s `{line[:48]}`" for t, line in nb["cells"].get(name, [])[:3])
+        verdict = "met" if med[name] <= NOTEBOOK_TARGET_S else "MISSED"
+        rows.append([name, f"{med[name]:.1f} s", f"{min(ts):.1f}-{max(ts):.1f} s",
+                     f"<= {NOTEBOOK_TARGET_S:g} s: {verdict}", biggest])
+    n = len(next(iter(nb["rounds"].values()), []))
+    sec.text(
+        f"Notebooks, run whole in a fresh kernel with a warm cache ({n} interleaved rounds after a "
+        "priming run; wall time from the kernel's start to its shutdown). Each notebook pays the "
+        f"kernel's start ({med.get('kernel', float('nan')):.1f} s, an empty notebook) and its first "
+        f"cell's imports (JAX, granjax, pandas, matplotlib: {med.get('imports', float('nan')):.1f} s "
+        "with the kernel's start); the largest cells are the medians over rounds of the cells' own "
+        "times.")
+    sec.table(["notebook", "run all (median)", "rounds", "target", "largest cells"], rows)
+    if nb["failed"]:
+        sec.text("Notebook problems: " + "; ".join(nb["failed"]))
+    sec.headline["notebooks_s"] = med
 
 
 def _median_finite(values):

@@ -324,14 +324,20 @@ def _sigint_deferred():
 def _run_on_dask(jobs, plots, progress, done, scheduler, workers):
     import logging
 
+    import dask
     from distributed import Client, LocalCluster, as_completed
 
     cluster = client = None
     with _sigint_deferred() as (stop, started):
         try:
             if scheduler is None:
-                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=logging.CRITICAL)
+                # without dask's statistical profiler in the workers: it walks every thread's
+                # stack 100 times a second (for a dashboard this cluster does not have), and a
+                # worker tracing and lowering granjax's programs holds the GIL; two cold scenes
+                # over 1 worker took 13.1-14.5 s instead of 14.8-16.2 s (3 pairs)
+                with dask.config.set({"distributed.worker.profile.enabled": False}):
+                    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                           dashboard_address=None, silence_logs=logging.CRITICAL)
                 client = Client(cluster)
             else:
                 try:

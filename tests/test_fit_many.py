@@ -165,6 +165,31 @@ def test_remote_scheduler(bad_scene, tmp_path):
             assert len(client.scheduler_info()["workers"]) == 1  # still up
 
 
+def test_local_cluster_workers_run_without_dask_profiler(bad_scene, tmp_path, monkeypatch):
+    """The local cluster's workers have dask's statistical profiler off (it samples every
+    thread's stack every 10 ms, for a dashboard fit-many's cluster does not have), and the
+    caller's dask config is as it was. (One bad scene: nothing is compiled.)"""
+    import dask
+    import distributed
+
+    seen = []
+    real = distributed.LocalCluster
+
+    class Spy(real):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            with distributed.Client(self) as client:
+                seen.append(client.run(lambda: dask.config.get("distributed.worker.profile.enabled")))
+
+    monkeypatch.setattr(distributed, "LocalCluster", Spy)
+    before = dask.config.get("distributed.worker.profile.enabled")
+    code = _many.fit_many([bad_scene], tmp_path / "o", workers=1, plots=False, progress=False,
+                          say=lambda text: None)
+    assert code == 2
+    assert [list(s.values()) for s in seen] == [[False]]
+    assert dask.config.get("distributed.worker.profile.enabled") == before
+
+
 def test_ctrl_c_stops_cleanly(tmp_path):
     """SIGINT to the whole process group (a terminal's Ctrl-C) once the local cluster is up:
     exit 130, one line on stderr, no traceback, no summary, no process left."""

@@ -26,6 +26,7 @@ time's ``%M``); compile times are those granjax records for its programs
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -286,33 +287,26 @@ def _notebooks(rounds: int, cache: Path, env: dict):
     def stamp(text):
         return datetime.fromisoformat(text.replace("Z", "+00:00"))
 
-    saved = dict(os.environ)
-    os.environ.clear()
-    os.environ.update(kernel_env)  # the kernel inherits this process's environment
-    try:
-        for r in range(rounds + 1):  # round 0 primes the cache (compiles), unreported
-            for name, book in books.items():
-                nb = nbformat.from_dict(json.loads(json.dumps(book)))  # a fresh copy each run
-                client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
-                                                 resources={"metadata": {"path": str(ROOT)}})
-                t = time.perf_counter()
-                try:
-                    client.execute()
-                except Exception as exc:  # noqa: BLE001 - reported in the section, not raised
-                    failed.append(f"{name}: {type(exc).__name__}: {str(exc).strip()[-200:]}")
-                    continue
-                if r == 0:
-                    continue
-                times[name].append(time.perf_counter() - t)
-                for i, cell in enumerate(c for c in nb.cells if c.cell_type == "code"):
-                    e = cell.metadata.get("execution", {})
-                    if "iopub.execute_input" in e and "shell.execute_reply" in e:
-                        dt = (stamp(e["shell.execute_reply"]) - stamp(e["iopub.execute_input"])).total_seconds()
-                        line = (cell.source.strip().splitlines() or [""])[0]
-                        cells.setdefault(name, {}).setdefault(i, [line, []])[1].append(dt)
-    finally:
-        os.environ.clear()
-        os.environ.update(saved)
+    for r in range(rounds + 1):  # round 0 primes the cache (compiles), unreported
+        for name, book in books.items():
+            nb = copy.deepcopy(book)  # a fresh copy each run
+            client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                                             resources={"metadata": {"path": str(ROOT)}})
+            t = time.perf_counter()
+            try:
+                client.execute(env=kernel_env)  # the kernel's environment (jupyter_client)
+            except Exception as exc:  # noqa: BLE001 - reported in the section, not raised
+                failed.append(f"{name}: {type(exc).__name__}: {str(exc).strip()[-200:]}")
+                continue
+            if r == 0:
+                continue
+            times[name].append(time.perf_counter() - t)
+            for i, cell in enumerate(c for c in nb.cells if c.cell_type == "code"):
+                e = cell.metadata.get("execution", {})
+                if "iopub.execute_input" in e and "shell.execute_reply" in e:
+                    dt = (stamp(e["shell.execute_reply"]) - stamp(e["iopub.execute_input"])).total_seconds()
+                    line = (cell.source.strip().splitlines() or [""])[0]
+                    cells.setdefault(name, {}).setdefault(i, [line, []])[1].append(dt)
     top = {name: sorted(((st.median(ts), line) for line, ts in per.values()), reverse=True)
            for name, per in cells.items()}
     return {"rounds": {k: v for k, v in times.items() if v}, "cells": top, "failed": failed}

@@ -49,6 +49,13 @@ from ._result import (
 
 __all__ = ["least_squares"]
 
+#: Steps the first run of a Levenberg-Marquardt fit with bounded parameters takes before the
+#: retry is tried (``Options.first_run``; see :func:`_lm`).
+FIRST_RUN_STEPS = 100
+#: a retry replaces a paused first run only at a cost lower by more than this (relative) than
+#: where that run was paused; else the first run resumes (see :func:`_lm`)
+_CLEARLY_LOWER = 1e-6
+
 METHODS = ("lm", "adam", "lbfgs")
 _DEFAULT_MAX_STEPS = {"lm": 1000, "lbfgs": 2000, "adam": 20000}
 
@@ -65,6 +72,7 @@ class Options:
     rtol: float | None = None
     atol: float | None = None
     learning_rate: float = 1e-2
+    first_run: int | None = FIRST_RUN_STEPS  # lm, bounded parameters: see _lm (None: no pause)
 
     def tolerances(self, dtype) -> tuple[float, float]:
         """``(rtol, atol)``; defaults follow the working precision."""
@@ -114,7 +122,7 @@ def _cost(r):
     return 0.5 * jnp.sum(jnp.square(r))
 
 
-def _lm(fn, u0, opts, rtol, atol, edge_fn):
+def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     """Levenberg-Marquardt with Nielsen's damping update; a run that ends degenerate is retried
     once with the other damping, and the better of the two runs (converged first, then lower
     cost) is kept.
@@ -137,13 +145,35 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     ends degenerate restarts from ``u0`` in the next pass. So the model is compiled into one loop
     body, not two (XLA:CPU's launch cost grows with the size of the executable, run or not), and
     under ``vmap`` a member retries as soon as its own first run ends.
+
+    ``first_run`` (a number of steps, below ``max_steps``): the first run is paused there if it
+    has not ended, and the retry runs; a retry that converges at a cost clearly below the paused
+    run's (:data:`_CLEARLY_LOWER`) is kept, else the first run resumes where it was paused
+    (phase 3), and at its end it is kept as if it had never been paused (where it ended
+    degenerate, the better of it and the retry, compared as above). Why: with MINPACK's scaling (the running maximum of the column norms) a
+    parameter that runs towards a bound, where the bound's transform flattens its column, stays
+    damped as when its column was largest, and the first run crawls: on fits/dem_shear_U0.1 every
+    start of the coupled fit, with ``lam`` going to its bound 200, spent its 1,000 steps
+    zig-zagging down (chi-square 152 to 144), and the retry, damped in the internal coordinates,
+    then reached the minimum (138.2) in 17 to 84 steps. The fits of that scene took half the time
+    with a first run of :data:`FIRST_RUN_STEPS`, with the same results to every printed digit.
+    The result differs from running the first run to its end only where the retry converged
+    clearly below the paused run (the first run would have gone on down, to the same minimum or
+    another); the 11 bundled scenes gave the same result.json, bit for bit, but for one value
+    that was 4e-14 from its bound and is now on it (fits/dem_shear_U0.5's ``a``). Fits without
+    bounds (the NIST problems) get no pause (``first_run`` None) and the same results, bit for
+    bit, steps included.
     """
     eps = jnp.finfo(u0.dtype).eps
     cost = _cost
 
-    def run_ended(run):
+    pause = first_run is not None and first_run < opts.max_steps
+
+    def run_ended(run, phase):
         step, flag = run[-2:]
-        return (flag != 0) | (step >= opts.max_steps)
+        if not pause:
+            return (flag != 0) | (step >= opts.max_steps)
+        return (flag != 0) | (step >= jnp.where(phase == 0, first_run, opts.max_steps))
 
     def pinned(u, r, jac):
         near, ue = edge_fn(u)
@@ -219,36 +249,60 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn):
     def select(which, a, b):
         return jax.tree_util.tree_map(lambda x, y: jnp.where(which, x, y), a, b)
 
-    def advance(run, phase, best):
+    def better(a, b):
+        """Whether run end ``a`` (u, r, steps, flag, jac) replaces ``b``: it converged where ``b``
+        did not, or it is no worse in that respect and reached a lower cost."""
+        return ((a[3] == 1) & (b[3] != 1)) | (((a[3] == 1) | (b[3] != 1)) & (cost(a[1]) < cost(b[1])))
+
+    def advance(run, phase, best, paused):
         """After a pass: a run that has ended is kept (``best``: u, r, steps, flag, jac), and
-        phase 0 moves on to the retry if it ended degenerate, else to done."""
+        phase 0 moves on to the retry if it ended degenerate, else to done; a first run paused at
+        ``first_run`` steps (``paused``: the run, and whether it was paused) resumes after a
+        retry that did not converge below it (phase 3)."""
         u, r, jac, *_, step, flag = run
-        ended = run_ended(run) & (phase < 2)
+        ended = run_ended(run, phase) & (phase != 2)
         this = (u, r, step, flag, jac)
-        retry = ended & (phase == 0) & _degenerate(u, jac, flag, edge_fn)
-        # the retry's result replaces the first run's if it converged where the first did not,
-        # or if it is no worse in that respect and reached a lower cost
-        better = ((flag == 1) & (best[3] != 1)) | (
-            ((flag == 1) | (best[3] != 1)) & (cost(r) < cost(best[1])))
-        keep = jnp.where(phase == 0, True, better)
+        degenerate = _degenerate(u, jac, flag, edge_fn)
+        retry = ended & (phase == 0) & degenerate
+        if pause:
+            paused_run, was_paused = paused
+            was_paused = was_paused | (ended & (phase == 0) & (flag == 0) & (step < opts.max_steps))
+            paused_run = select(ended & (phase == 0), run, paused_run)
+            # kept: a retry that converged clearly below where the first run was paused
+            lower = cost(r) < (1 - _CLEARLY_LOWER) * cost(paused_run[1])
+            resume = ended & (phase == 1) & was_paused & ~((flag == 1) & lower)
+            paused = (paused_run, was_paused)
+        else:
+            resume = jnp.asarray(False)
+        # the retry's result replaces the first run's if better; a resumed first run's result
+        # is kept, as where it had not been paused, if it did not end degenerate (no retry would
+        # have run) or the retry's is not better (the same comparison, same order)
+        at_end = ~degenerate | ~better(best, this)
+        keep = jnp.where(phase == 0, True, jnp.where(phase == 3, at_end, better(this, best)))
+        keep = keep | resume  # the retry's end is kept for the comparison at the resumed run's end
         kept = select(keep, this, best)
-        kept = kept[:2] + (jnp.where(phase == 0, step, best[2] + step),) + kept[3:]
+        steps = jnp.where(phase == 0, step, jnp.where(phase == 3, best[2] + step - (first_run or 0),
+                                                      best[2] + step))
+        kept = kept[:2] + (steps,) + kept[3:]
         best = select(ended, kept, best)
         run = select(retry, retry_start, run)
-        phase = jnp.where(ended, jnp.where(retry, 1, 2), phase)
-        return run, phase, best
+        if pause:
+            run = select(resume, paused[0], run)
+        phase = jnp.where(ended, jnp.where(retry, 1, jnp.where(resume, 3, 2)), phase)
+        return run, phase, best, paused
 
     def body(c):
-        run, phase, best = c
+        run, phase, best, paused = c
         run = step_(run, phase == 1)
         # the bookkeeping of a run's end only in the pass where it ends (a select under vmap)
-        return jax.lax.cond(run_ended(run), advance, lambda *c: c, run, phase, best)
+        return jax.lax.cond(run_ended(run, phase), advance, lambda *c: c, run, phase, best, paused)
 
     first, retry_start = start(False), start(True)
     best0 = (u0, r0, jnp.asarray(0), jnp.asarray(0), jac0)
     # twice: a start that already satisfies the tolerances ends both runs without a step
-    init = advance(*advance(first, jnp.asarray(0), best0))
-    _, _, (u, r, steps, flag, jac) = jax.lax.while_loop(lambda c: c[1] < 2, body, init)
+    paused0 = (first, jnp.asarray(False)) if pause else ()  # the paused first run, and whether it is
+    init = advance(*advance(first, jnp.asarray(0), best0, paused0))
+    _, _, (u, r, steps, flag, jac), _ = jax.lax.while_loop(lambda c: c[1] != 2, body, init)
     # snap coordinates that converged onto a bound exactly onto it; the final evaluation
     # (_fit) checks that this is no worse and falls back to ``u`` otherwise
     near, ue = edge_fn(u)
@@ -485,8 +539,12 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
         return effective(to_user(layout, u, scale))
 
     u0 = to_internal(layout, x0_solve, scale)
-    minimise = _lm if opts.method == "lm" else _gradient
-    u, n_steps, status, fallback = minimise(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
+    if opts.method == "lm":
+        # the first run is paused for the retry only where a parameter has a bound (see _lm)
+        first_run = opts.first_run if layout.bounded else None
+        u, n_steps, status, fallback = _lm(fn, u0, opts, rtol, atol, lambda u: edges(layout, u), first_run)
+    else:
+        u, n_steps, status, fallback = _gradient(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
 
     def final(u):
         """The raw residuals and the Jacobian of the effective ones in user coordinates."""

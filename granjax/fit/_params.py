@@ -95,6 +95,11 @@ class Layout:
     def free_names(self) -> tuple[str, ...]:
         return tuple(self.names[i] for i in self.free)
 
+    @property
+    def bounded(self) -> bool:
+        """Whether some varying parameter has a bound."""
+        return any(k != _FREE for k in self.kinds)
+
     @classmethod
     def of(cls, params: dict[str, Param], hold: tuple[str, ...] = ()) -> Layout:
         names = tuple(params)

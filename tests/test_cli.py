@@ -224,7 +224,13 @@ def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
     res = json.loads((out / "result.json").read_text())
     post = res["posterior"]
     assert post["why"].startswith("NUTS alone: r_hat") and len(post["temperatures"]) == 8
-    assert sum(post["divergences"]) == 0
+    # A few divergent transitions, not none: their count follows the chains' exact paths, which
+    # change with the seed and with the last bits of the fit the chains start from (measured on
+    # this scene: seeds 0, 1, 2 gave 0, 4, 0 before the fit engine's paused first run, which
+    # moved a from 4e-14 onto its bound 0 and the other values by 6e-14, and 7, 0, 3 after).
+    # A sampler that does not fit the geometry diverges in a large share of its transitions;
+    # at most 0.5 % of the draws (20 of 4,000) is that test.
+    assert sum(post["divergences"]) <= 0.005 * post["num_chains"] * post["num_samples"], post["divergences"]
     assert all(s["r_hat"] < 1.01 for s in post["summary"].values()), post["summary"]
     with open(out / "posterior.csv", newline="", encoding="utf-8") as f:
         rows = [r for r in csv.DictReader(f) if r["panel"] == "lam_star"]

@@ -2,7 +2,7 @@
 
 A parameter running towards its bound makes the first run (MINPACK's column scaling) crawl; the
 retry (damping in the internal coordinates) is tried after ``FIRST_RUN_STEPS`` and kept where it
-converges clearly lower, else the first run resumes. Checked: the crawl on the bundled DEM data is
+converges no higher than the paused run, else the first run resumes. Checked: the crawl on the bundled DEM data is
 cut short with the same answer (bit for bit, and no worse than scipy's bounded ``trf``); a resumed
 first run gives the unpaused fit bit for bit; unbounded fits never pause; ``vmap`` over starts
 gives each member's own fit.

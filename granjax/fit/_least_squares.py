@@ -52,9 +52,6 @@ __all__ = ["least_squares"]
 #: Steps the first run of a Levenberg-Marquardt fit with bounded parameters takes before the
 #: retry is tried (``Options.first_run``; see :func:`_lm`).
 FIRST_RUN_STEPS = 100
-#: a retry replaces a paused first run only at a cost lower by more than this (relative) than
-#: where that run was paused; else the first run resumes (see :func:`_lm`)
-_CLEARLY_LOWER = 1e-6
 
 METHODS = ("lm", "adam", "lbfgs")
 _DEFAULT_MAX_STEPS = {"lm": 1000, "lbfgs": 2000, "adam": 20000}
@@ -147,8 +144,8 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     under ``vmap`` a member retries as soon as its own first run ends.
 
     ``first_run`` (a number of steps, below ``max_steps``): the first run is paused there if it
-    has not ended, and the retry runs; a retry that converges at a cost clearly below the paused
-    run's (:data:`_CLEARLY_LOWER`) is kept, else the first run resumes where it was paused
+    has not ended, and the retry runs; a retry that converges at a cost no higher than the paused
+    run's is kept, else the first run resumes where it was paused
     (phase 3), and at its end it is kept as if it had never been paused (where it ended
     degenerate, the better of it and the retry, compared as above). Why: with MINPACK's scaling (the running maximum of the column norms) a
     parameter that runs towards a bound, where the bound's transform flattens its column, stays
@@ -158,7 +155,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     then reached the minimum (138.2) in 17 to 84 steps. The fits of that scene took half the time
     with a first run of :data:`FIRST_RUN_STEPS`, with the same results to every printed digit.
     The result differs from running the first run to its end only where the retry converged
-    clearly below the paused run (the first run would have gone on down, to the same minimum or
+    no higher than the paused run (the first run would have gone on down, to the same minimum or
     another); the 11 bundled scenes gave the same result.json, bit for bit, but for one value
     that was 4e-14 from its bound and is now on it (fits/dem_shear_U0.5's ``a``). Fits without
     bounds (the NIST problems) get no pause (``first_run`` None) and the same results, bit for
@@ -268,9 +265,9 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
             paused_run, was_paused = paused
             was_paused = was_paused | (ended & (phase == 0) & (flag == 0) & (step < opts.max_steps))
             paused_run = select(ended & (phase == 0), run, paused_run)
-            # kept: a retry that converged clearly below where the first run was paused
-            lower = cost(r) < (1 - _CLEARLY_LOWER) * cost(paused_run[1])
-            resume = ended & (phase == 1) & was_paused & ~((flag == 1) & lower)
+            # kept: a retry that converged no higher than where the first run was paused
+            kept_retry = (flag == 1) & (cost(r) <= cost(paused_run[1]))
+            resume = ended & (phase == 1) & was_paused & ~kept_retry
             paused = (paused_run, was_paused)
         else:
             resume = jnp.asarray(False)

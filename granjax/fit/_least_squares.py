@@ -145,15 +145,16 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
 
     ``first_run`` (a number of steps, below ``max_steps``): the first run is paused there if it
     has not ended, and the retry runs; a retry that converges at a cost no higher than the paused
-    run's is kept, else the first run resumes where it was paused
-    (phase 3), and at its end it is kept as if it had never been paused (where it ended
-    degenerate, the better of it and the retry, compared as above). Why: with MINPACK's scaling (the running maximum of the column norms) a
-    parameter that runs towards a bound, where the bound's transform flattens its column, stays
+    run's is kept, else the first run resumes where it was paused (phase 3), and at its end it is
+    kept as if it had never been paused (where it ended degenerate, the better of it and the
+    retry, compared as above). Why: with MINPACK's scaling (the running maximum of the column
+    norms) a parameter that runs towards a bound, where the bound's transform flattens its column, stays
     damped as when its column was largest, and the first run crawls: on fits/dem_shear_U0.1 every
     start of the coupled fit, with ``lam`` going to its bound 200, spent its 1,000 steps
     zig-zagging down (chi-square 152 to 144), and the retry, damped in the internal coordinates,
-    then reached the minimum (138.2) in 17 to 84 steps. The fits of that scene took half the time
-    with a first run of :data:`FIRST_RUN_STEPS`, with the same results to every printed digit.
+    then reached the minimum (138.2) in 17 to 84 steps. With a first run of
+    :data:`FIRST_RUN_STEPS` they take 117 to 184, and the scene's fit 2.3 s instead of 3.5 to
+    3.9 s (programs in memory), with the same result.json, bit for bit.
     The result differs from running the first run to its end only where the retry converged
     no higher than the paused run (the first run would have gone on down, to the same minimum or
     another); the 11 bundled scenes gave the same result.json, bit for bit, but for one value
@@ -254,21 +255,20 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     def advance(run, phase, best, paused):
         """After a pass: a run that has ended is kept (``best``: u, r, steps, flag, jac), and
         phase 0 moves on to the retry if it ended degenerate, else to done; a first run paused at
-        ``first_run`` steps (``paused``: the run, and whether it was paused) resumes after a
-        retry that did not converge below it (phase 3)."""
+        ``first_run`` steps (``paused``: the first run as it ended, or as it was paused) resumes
+        after a retry that did not converge below it (phase 3)."""
         u, r, jac, *_, step, flag = run
         ended = run_ended(run, phase) & (phase != 2)
         this = (u, r, step, flag, jac)
         degenerate = _degenerate(u, jac, flag, edge_fn)
         retry = ended & (phase == 0) & degenerate
         if pause:
-            paused_run, was_paused = paused
-            was_paused = was_paused | (ended & (phase == 0) & (flag == 0) & (step < opts.max_steps))
-            paused_run = select(ended & (phase == 0), run, paused_run)
+            paused = select(ended & (phase == 0), run, paused)
+            # the first run was paused (not ended) where it stopped at first_run steps undecided
+            was_paused = (paused[-2] >= first_run) & (paused[-1] == 0)
             # kept: a retry that converged no higher than where the first run was paused
-            kept_retry = (flag == 1) & (cost(r) <= cost(paused_run[1]))
+            kept_retry = (flag == 1) & (cost(r) <= cost(paused[1]))
             resume = ended & (phase == 1) & was_paused & ~kept_retry
-            paused = (paused_run, was_paused)
         else:
             resume = jnp.asarray(False)
         # the retry's result replaces the first run's if better; a resumed first run's result
@@ -284,7 +284,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
         best = select(ended, kept, best)
         run = select(retry, retry_start, run)
         if pause:
-            run = select(resume, paused[0], run)
+            run = select(resume, paused, run)
         phase = jnp.where(ended, jnp.where(retry, 1, jnp.where(resume, 3, 2)), phase)
         return run, phase, best, paused
 
@@ -297,7 +297,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     first, retry_start = start(False), start(True)
     best0 = (u0, r0, jnp.asarray(0), jnp.asarray(0), jac0)
     # twice: a start that already satisfies the tolerances ends both runs without a step
-    paused0 = (first, jnp.asarray(False)) if pause else ()  # the paused first run, and whether it is
+    paused0 = first if pause else ()  # the first run as it ends, or is paused
     init = advance(*advance(first, jnp.asarray(0), best0, paused0))
     _, _, (u, r, steps, flag, jac), _ = jax.lax.while_loop(lambda c: c[1] != 2, body, init)
     # snap coordinates that converged onto a bound exactly onto it; the final evaluation
@@ -536,12 +536,15 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
         return effective(to_user(layout, u, scale))
 
     u0 = to_internal(layout, x0_solve, scale)
+    def edge_fn(u):
+        return edges(layout, u)
+
     if opts.method == "lm":
         # the first run is paused for the retry only where a parameter has a bound (see _lm)
-        first_run = opts.first_run if layout.bounded else None
-        u, n_steps, status, fallback = _lm(fn, u0, opts, rtol, atol, lambda u: edges(layout, u), first_run)
+        u, n_steps, status, fallback = _lm(fn, u0, opts, rtol, atol, edge_fn,
+                                           opts.first_run if layout.bounded else None)
     else:
-        u, n_steps, status, fallback = _gradient(fn, u0, opts, rtol, atol, lambda u: edges(layout, u))
+        u, n_steps, status, fallback = _gradient(fn, u0, opts, rtol, atol, edge_fn)
 
     def final(u):
         """The raw residuals and the Jacobian of the effective ones in user coordinates."""

@@ -19,6 +19,7 @@ import granjax  # noqa: F401  (x64)
 from benchmarks import _fit_problems as P
 from granjax import FitError, ParameterError
 from granjax.fit import Param, sample
+from granjax.fit._sample import prefetch
 
 T = np.linspace(0.0, 1.0, 20)
 SIGMA = 0.1 + 0.05 * T
@@ -226,12 +227,34 @@ def test_the_cached_sampler_is_a_program_a_later_process_loads(tmp_path, monkeyp
     assert len(list((tmp_path / "programs").glob("sample-*.bin"))) == 1
     monkeypatch.setattr(_cache, "_memory", {})  # as in a new process: only the file is left
     loaded, compiled = _cache.compile_stats["loaded"], _cache.compile_stats["compiled"]
+    # the scene layer starts the load in the background before the refit that starts the chains
+    prefetch(_NamedPoly(), {"a": 0.0, "b": 0.0, "c": 0.0}, args=ARGS, num_warmup=100,
+             num_samples=100)
+    assert len(_cache._pending) == 1
     again = sample(_NamedPoly(), {"a": 0.0, "b": 0.0, "c": 0.0}, _cached=True, **kw)
     assert _cache.compile_stats["loaded"] == loaded + 1 and _cache.compile_stats["compiled"] == compiled
+    assert not _cache._pending
     for name in "abc":
         np.testing.assert_array_equal(cached.draws[name], plain.draws[name])
         np.testing.assert_array_equal(again.draws[name], plain.draws[name])
     np.testing.assert_array_equal(again.divergent, plain.divergent)
+
+
+def test_chains_in_threads_are_the_chains_one_at_a_time(monkeypatch):
+    """Each chain is one call of the compiled sampler, the calls in threads (one per core):
+    the draws (and the tuned step sizes, the swap rates) are bit for bit those of the calls
+    one after another."""
+    from granjax.fit import _sample
+
+    kw = dict(args=ARGS, num_warmup=60, num_samples=40, num_chains=3, key=6, temperatures=3)
+    monkeypatch.setattr(_sample, "workers", lambda n: min(n, 3))
+    threaded = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, **kw)
+    monkeypatch.setattr(_sample, "workers", lambda n: 1)
+    serial = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, **kw)
+    for name in "abc":
+        np.testing.assert_array_equal(threaded.draws[name], serial.draws[name])
+    np.testing.assert_array_equal(threaded.swap_acceptance, serial.swap_acceptance)
+    np.testing.assert_array_equal(threaded.step_size, serial.step_size)
 
 
 def test_import_loads_no_sampler():

@@ -112,16 +112,16 @@ def test_batch_missing_profile_in_second_table():
 
 def test_chunks_in_threads_are_bit_for_bit_one_at_a_time(monkeypatch):
     """On a CPU the chunks of a batch run in as many threads as there are cores
-    (``_driver._workers``); 70 profiles are three chunks of 32. The table is bit for bit
+    (``granjax._threads.workers``); 70 profiles are three chunks of 32. The table is bit for bit
     the one of the chunks run one after another."""
     from granjax.scene import _driver
 
     rng = np.random.default_rng(5)
     truth = {f"q{i:02d}": (float(rng.uniform(1, 5)), float(rng.uniform(0.5, 3))) for i in range(70)}
     df = _table(seed=8, truth=truth)
-    monkeypatch.setattr(_driver, "_workers", lambda mesh, n: min(2, n))
+    monkeypatch.setattr(_driver, "workers", lambda n, mesh=None: min(2, n))
     threaded = granjax.fit_scene(SCENE, data={"velocity": df}).batch
-    monkeypatch.setattr(_driver, "_workers", lambda mesh, n: 1)
+    monkeypatch.setattr(_driver, "workers", lambda n, mesh=None: 1)
     serial = granjax.fit_scene(SCENE, data={"velocity": df}).batch
     assert len(serial) == 70
     for c in serial.columns:

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import FitError, ParameterError
+from .._threads import calls, workers
 from . import _diagnostics
 from ._least_squares import fit_options, join_args, least_squares, prepare, split_args
 from ._params import as_dict
@@ -174,7 +175,7 @@ def _program_sampler(*config):
     """The sampler as a ``granjax._cache.Program``: compiled once and kept on disk, so that a
     later process loads it instead of tracing blackjax's NUTS and its window adaptation again
     (2 to 3 s on a 2-core CPU). Only for residuals whose ``repr`` names them (the scene layer's);
-    the PRNG key goes in as its raw data (a serialised executable takes plain arrays)."""
+    the PRNG keys go in as their raw data (a serialised executable takes plain arrays)."""
     from .._cache import Program
 
     run = _sampler_fn(*config)
@@ -183,25 +184,44 @@ def _program_sampler(*config):
         return run(jax.random.wrap_key_data(key_data), x_all, dynamic)
 
     prog = Program("sample", from_key_data, config)
-    return lambda key, x_all, dynamic: prog(jax.random.key_data(key), x_all, dynamic)
+    return _KeyData(prog)
+
+
+@dataclasses.dataclass(frozen=True)
+class _KeyData:
+    """A program on raw key data, called with keys (see :func:`_program_sampler`)."""
+
+    program: object
+
+    def __call__(self, keys, x_all, dynamic):
+        return self.program(jax.random.key_data(keys), x_all, dynamic)
+
+    def prefetch(self, keys, x_all, dynamic):
+        self.program.prefetch(jax.random.key_data(keys), x_all, dynamic)
 
 
 def _sampler_fn(residuals, layout, treedef, static, priors, num_warmup, num_samples,
-                num_chains, betas=(1.0,)):
+                betas=(1.0,)):
     """The sampler for one set of static inputs:
-    ``run(key, x_all, dynamic) -> (draws, divergent, n_leapfrog, step_size, swaps)``.
+    ``run(keys, x_all, dynamic) -> (draws, divergent, n_leapfrog, step_size, swaps)``, one
+    chain per key of ``keys`` (the leading axis of every output). :func:`sample` calls it with
+    one key at a time, the chains in threads: on a CPU two chains in one ``vmap`` take twice as
+    long as one (fits/guillard2016_shear, 8 replicas: 2.2 s against 1.0 s), while one chain per
+    call runs each on a core of its own.
 
     ``betas``: the inverse temperatures of the replicas of each chain, ``betas[0] == 1`` the
     posterior itself; one replica is plain NUTS (``swaps`` is then empty)."""
-    import blackjax
-    from blackjax.adaptation.base import get_filter_adapt_info_fn
-
     free = np.asarray(layout.free)
     kinds, lower, upper = layout.kinds, layout.lower, layout.upper
     prior_fns = dict(priors)
     tempered = len(betas) > 1
 
-    def run(key, x_all, dynamic):
+    def run(keys, x_all, dynamic):
+        # imported when traced, not when built: a process that loads the compiled sampler from
+        # disk does not import blackjax (0.2 to 0.6 s)
+        import blackjax
+        from blackjax.adaptation.base import get_filter_adapt_info_fn
+
         args = join_args(dynamic, treedef, static)
         dtype = x_all.dtype
 
@@ -343,39 +363,53 @@ def _sampler_fn(residuals, layout, treedef, static, priors, num_warmup, num_samp
                 perm = jnp.arange(n) + jnp.pad(a, (0, 1)) - jnp.pad(a, (1, 0))
                 return jax.vmap(reinit)(states.position[perm], beta), info, accept
 
-            def steps(key, count):
-                return jax.random.split(key, count), jnp.arange(count)
+            # The three exchanging parts (the draws that give the mass matrix, the step-size
+            # tuning, the draws kept) are one scan, with one copy of the replicas' NUTS step, not
+            # three: the compiled sampler is then about half as large, to compile and to load
+            # (fits/guillard2016_shear, 8 replicas: 6.8 MB as three scans). Each part's steps
+            # keep their own keys and swap parities; where num_warmup is too short for the
+            # second and third parts of the warmup, the window adaptation's settings stay.
+            tuning = n_b > 0 and n_c > 0
+            counts = (n_b, n_c, num_samples) if tuning else (0, 0, num_samples)
+            keys = jnp.concatenate([jax.random.split(k, c)
+                                    for k, c in zip((k_b, k_c, k_draw), counts) if c])
+            part = jnp.asarray(np.repeat(np.arange(3), counts))
+            parity = jnp.asarray(np.concatenate([np.arange(c) for c in counts]))
+            n_mass = max(counts[0], 1)
+            da_init, da_update, da_final = dual_averaging_adaptation(TARGET_ACCEPTANCE)
 
-            if n_b and n_c:
-                def b_step(states, xs):
-                    states, _, _ = sweep(states, *xs, step_size, imm)
-                    return states, states.position
+            def settings(p, da, pos):
+                """The step sizes and inverse mass matrices of part ``p``: the window
+                adaptation's; then the variance of the first part's draws at each temperature
+                (Stan's regularisation) with the step size being tuned, then its final value."""
+                if not tuning:
+                    return step_size, imm
+                var = (n_mass / (n_mass + 5.0)) * pos.var(axis=0) + 1e-3 * (5.0 / (n_mass + 5.0))
+                eps = jnp.where(p == 1, jnp.exp(da.log_step_size), jax.vmap(da_final)(da))
+                return jnp.where(p == 0, step_size, eps), jnp.where(p == 0, imm, var)
 
-                states, pos = jax.lax.scan(b_step, states, steps(k_b, n_b))
-                imm = (n_b / (n_b + 5.0)) * pos.var(axis=0) + 1e-3 * (5.0 / (n_b + 5.0))
-                da_init, da_update, da_final = dual_averaging_adaptation(TARGET_ACCEPTANCE)
+            def one(carry, xs):
+                states, da, pos = carry
+                k, t, p, i = xs
+                states, info, accept = sweep(states, k, t, *settings(p, da, pos))
+                da = jax.tree_util.tree_map(lambda new, old: jnp.where(p == 1, new, old),
+                                            jax.vmap(da_update)(da, info.acceptance_rate), da)
+                j = jnp.minimum(i, n_mass - 1)
+                pos = pos.at[j].set(jnp.where(p == 0, states.position, pos[j]))
+                return (states, da, pos), (user(states.position[0])[0], info.is_divergent[0],
+                                           info.num_integration_steps[0], accept)
 
-                def c_step(carry, xs):
-                    states, da = carry
-                    states, info, _ = sweep(states, *xs, jnp.exp(da.log_step_size), imm)
-                    return (states, jax.vmap(da_update)(da, info.acceptance_rate)), None
-
-                (states, da), _ = jax.lax.scan(c_step, (states, jax.vmap(da_init)(step_size)),
-                                               steps(k_c, n_c))
-                step_size = jax.vmap(da_final)(da)
-
-            def one(states, xs):
-                states, info, accept = sweep(states, *xs, step_size, imm)
-                return states, (user(states.position[0])[0], info.is_divergent[0],
-                                info.num_integration_steps[0], accept)
-
-            _, (x, divergent, n_leapfrog, accepted) = jax.lax.scan(one, states,
-                                                                   steps(k_draw, num_samples))
+            carry = (states, jax.vmap(da_init)(step_size),
+                     jnp.zeros((n_mass, *states.position.shape), dtype))
+            (_, da, pos), out = jax.lax.scan(one, carry,
+                                             (keys, parity, part, jnp.arange(len(parity))))
+            x, divergent, n_leapfrog, accepted = (o[len(parity) - num_samples:] for o in out)
+            step_size = settings(2, da, pos)[0]
             tried = (jnp.arange(num_samples)[:, None] % 2 == pair[None, :] % 2)
             rate = accepted.sum(0) / jnp.maximum(tried.sum(0), 1)
             return x, divergent, n_leapfrog, step_size[0], rate
 
-        return jax.vmap(chain)(jax.random.split(key, num_chains))
+        return jax.vmap(chain)(keys)
 
     return run
 
@@ -475,8 +509,11 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
     optimum (:func:`least_squares`, run first; a parameter at a bound starts half its error bar
     inside) plus a standard-normal jitter in :math:`u` (a draw of the
     Gaussian approximation), then run ``num_warmup`` steps of NUTS with window adaptation (step
-    size and diagonal mass matrix, per chain) and keep ``num_samples`` draws each: all chains in
-    one ``jax.vmap``-ed, jitted call (compiled once per model, data shapes and sizes).
+    size and diagonal mass matrix, per chain) and keep ``num_samples`` draws each: one jitted program
+    (compiled once per model, data shapes and sizes, whatever the number of chains) runs one
+    chain per call, the chains in threads, one per core (on a CPU two chains in one ``vmap``
+    take twice as long as one). Chain ``c`` draws with key ``jax.random.split(key,
+    num_chains)[c]``.
 
     ``temperatures``: ``1`` (default) runs the NUTS chains alone. More replicas run *replica
     exchange* (parallel tempering): each chain becomes ``K`` NUTS replicas at inverse
@@ -503,18 +540,25 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
     num_samples = _count("num_samples", num_samples, 1)
     num_chains = _count("num_chains", num_chains, 1)
     key = _key(key)
-    _, args, layout, _, _ = prepare(params, args, **fit_options({}))
-    priors = _priors(priors, layout)
+    args, layout, _, config = _setup(residuals, params, args, priors, num_warmup, num_samples,
+                                     temperatures)
     fit = least_squares(residuals, params, args=args)
     x_all = jnp.stack([fit.values[n] for n in layout.names])
     if not bool(jnp.all(jnp.isfinite(x_all))):
         raise FitError(f"sample: the least-squares start is not finite ({fit.message})")
-    dynamic, treedef, static = split_args(args)
-    betas = _ladder(temperatures)
-    # _cached (the scene layer, whose residuals have a stable repr): the program cache on disk
-    run = (_program_sampler if _cached else _jitted_sampler)(
-        residuals, layout, treedef, static, priors, num_warmup, num_samples, num_chains, betas)
-    draws, divergent, n_leapfrog, step_size, swaps = jax.device_get(run(key, x_all, dynamic))
+    dynamic = split_args(args)[0]
+    keys = jax.random.split(key, num_chains)
+    if _cached:  # the scene layer, whose residuals have a stable repr: the program cache on disk
+        run = _program_sampler(*config)
+    else:  # compiled here, once, for the threads below to share
+        run = _jitted_sampler(*config).lower(keys[:1], x_all, dynamic).compile()
+
+    def chain(c):
+        return jax.device_get(run(keys[c:c + 1], x_all, dynamic))
+
+    parts = list(calls(chain, range(num_chains), workers(num_chains)))
+    draws, divergent, n_leapfrog, step_size, swaps = (np.concatenate(p) for p in zip(*parts))
+    betas = config[-1]
     return Posterior(
         draws={n: draws[..., k] for k, n in enumerate(layout.free_names)},
         divergent=divergent,
@@ -525,3 +569,27 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
         betas=betas,
         swap_acceptance=swaps,
     )
+
+
+def _setup(residuals, params, args, priors, num_warmup, num_samples, temperatures):
+    """``(args, layout, x0, config)``: the prepared arguments, the parameter layout, the start
+    values and the static configuration of the sampler's program (:func:`_sampler_fn`)."""
+    _, args, layout, _, x0 = prepare(params, args, **fit_options({}))
+    _, treedef, static = split_args(args)
+    config = (residuals, layout, treedef, static, _priors(priors, layout), num_warmup,
+              num_samples, _ladder(temperatures))
+    return args, layout, x0, config
+
+
+def prefetch(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, priors=None,
+             temperatures=1) -> None:
+    """Starts loading the compiled sampler of ``sample(..., _cached=True)`` with these options
+    from the program cache on disk in a background thread (:meth:`granjax._cache.Program.prefetch`;
+    nothing where it is not on disk or already loaded), so that the call finds it loaded. The
+    scene layer calls it before the least-squares refit that starts the chains, and, where
+    ``temperatures="auto"`` may need replica exchange, for that program too: its load (about a
+    second for 8 replicas) then runs on another core while NUTS alone runs."""
+    args, _, x0, config = _setup(residuals, params, args, priors, num_warmup, num_samples,
+                                 temperatures)
+    dynamic = split_args(args)[0]
+    _program_sampler(*config).prefetch(jax.random.split(jax.random.key(0), 1), x0, dynamic)

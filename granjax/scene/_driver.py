@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from .._cache import Program
+from .._threads import calls, workers
 from ._spec import bucket
 
 __all__ = ["Problem", "Outcome", "fit_one", "fit_many", "prefetch", "evaluate", "STATUSES", "FitOptions"]
@@ -466,7 +467,7 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
         prog.prefetch(_x0(todo[0]), data, problem.grid, compile=True)
     post.prefetch(*_post_args(problem, data), compile=True)
     best = r = None
-    for res in _calls(lambda st: prog(_x0(st), data, problem.grid), todo, _workers(None, len(todo))):
+    for res in calls(lambda st: prog(_x0(st), data, problem.grid), todo, workers(len(todo))):
         r = _host(res, problem)
         if _better(r, best):
             best = r
@@ -626,47 +627,12 @@ def _run_chunks(prog, members, size, grid, host, progress):
 
     offsets = range(0, len(members), step)
     results = []
-    for c, res in zip(offsets, _calls(one, offsets, _workers(mesh, len(offsets)))):
+    for c, res in zip(offsets, calls(one, offsets, workers(len(offsets), mesh=mesh))):
         n = min(step, len(members) - c)
         results.extend(host(_member(res, i)) for i in range(n))
         if progress is not None:
             progress(n)
     return results
-
-
-def _calls(fn, items, workers: int):
-    """``fn(item)`` for every item, in order, yielded as they come; ``workers`` at once in
-    threads where it is more than 1. On Ctrl-C (or any error) the calls not yet started are
-    dropped, not waited for."""
-    if workers <= 1:
-        yield from map(fn, items)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-
-    pool = ThreadPoolExecutor(workers, thread_name_prefix="granjax-call")
-    try:
-        yield from pool.map(fn, items)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _workers(mesh, n_chunks: int) -> int:
-    """How many compiled calls (chunks of a batch, starts of a fit) run at once: on a CPU (one
-    device), as many as there are cores.
-
-    XLA:CPU runs one of these small programs on one core, and the call releases the GIL, so
-    independent calls in threads use the others; each is the same program on the same inputs as
-    in a loop, so the results are bit for bit the loop's. (Own code, not dask: a thread pool of
-    the standard library is all it takes.) With several devices a batch's chunks are sharded
-    over them instead (see :func:`_mesh`), and on an accelerator one runs at a time."""
-    import os
-
-    import jax
-
-    if mesh is not None or jax.default_backend() != "cpu":
-        return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(cores, n_chunks))
 
 
 def _with_posts(post: Program, items: list, grid) -> list:

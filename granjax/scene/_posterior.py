@@ -91,6 +91,7 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
     import math
 
     from ..fit import Param, sample
+    from ..fit._sample import prefetch as prefetch_sampler
     from . import _driver as D
     from ._result import Frame
 
@@ -119,7 +120,14 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
         table = post.summary(diagnostics="granjax")
         return post, {name: {c: float(v) for c, v in row.items()} for name, row in table.iterrows()}
 
-    post, summary = draw(1 if temperatures == "auto" else temperatures)
+    # the compiled samplers load from disk on other cores while the least-squares refit that
+    # starts the chains runs here; with "auto", replica exchange's too, which NUTS alone may not
+    # need (then it is loaded for nothing, in the background, on a core NUTS does not use)
+    ladders = (1, AUTO_TEMPERATURES) if temperatures == "auto" else (temperatures,)
+    for k in ladders:
+        prefetch_sampler(residuals, params, args=(data,), num_warmup=num_warmup,
+                         num_samples=num_samples, temperatures=k)
+    post, summary = draw(ladders[0])
     why = None
     if temperatures == "auto":
         worst = max(summary, key=lambda n: summary[n]["r_hat"])

@@ -21,7 +21,7 @@ def _index(tree, i):
 
 
 def _batched_core(residuals, layout, opts, x0_batch, args):
-    """``_core`` vmapped over start (or held) values: one compile for the whole batch."""
+    """``_core`` vmapped over start values: one compile for the whole batch."""
     return jax.vmap(lambda x0: _core(residuals, layout, opts, x0, args, None))(x0_batch)
 
 
@@ -112,8 +112,15 @@ def _profile_chi2(residuals, params, name, grid, args, options):
 
         return np.asarray(jax.vmap(chi2_at)(jnp.asarray(grid, x0.dtype)))
     i = layout.names.index(name)
-    x0_batch = jnp.tile(x0, (grid.size, 1)).at[:, i].set(jnp.asarray(grid, x0.dtype))
-    return np.asarray(_batched_core(residuals, layout, opts, x0_batch, args).chi2)
+    # one call of the single fit's program per held value, not one vmapped batch (as the scene
+    # driver fits its starts): the program is least_squares' own with the parameter held, which
+    # traces in a third of the time vmap takes to batch the Levenberg-Marquardt loop, and a loop
+    # of 2 * n_points + 1 fits of a millisecond each costs no more than the batch. Measured with
+    # a warm cache (the one-sided Couette profile of notebooks/04, two parameters): 1.2 s
+    # against 2.4 s in a new process, 0.03 s against 0.01 s once compiled
+    starts = np.tile(np.asarray(x0), (grid.size, 1))
+    starts[:, i] = grid
+    return np.array([float(_core(residuals, layout, opts, x, args, None).chi2) for x in starts])
 
 
 @dataclasses.dataclass(frozen=True)

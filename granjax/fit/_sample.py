@@ -585,10 +585,8 @@ def prefetch(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, p
              temperatures=1) -> None:
     """Starts loading the compiled sampler of ``sample(..., _cached=True)`` with these options
     from the program cache on disk in a background thread (:meth:`granjax._cache.Program.prefetch`;
-    nothing where it is not on disk or already loaded), so that the call finds it loaded. The
-    scene layer calls it before the least-squares refit that starts the chains, and, where
-    ``temperatures="auto"`` may need replica exchange, for that program too: its load (about a
-    second for 8 replicas) then runs on another core while NUTS alone runs."""
+    nothing where it is not on disk or already loaded), so that the call finds it loaded: the
+    scene layer calls it before the least-squares refit that starts the chains."""
     args, _, x0, config = _setup(residuals, params, args, priors, num_warmup, num_samples,
                                  temperatures)
     dynamic = split_args(args)[0]

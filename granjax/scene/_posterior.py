@@ -120,14 +120,13 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
         table = post.summary(diagnostics="granjax")
         return post, {name: {c: float(v) for c, v in row.items()} for name, row in table.iterrows()}
 
-    # the compiled samplers load from disk on other cores while the least-squares refit that
-    # starts the chains runs here; with "auto", replica exchange's too, which NUTS alone may not
-    # need (then it is loaded for nothing, in the background, on a core NUTS does not use)
-    ladders = (1, AUTO_TEMPERATURES) if temperatures == "auto" else (temperatures,)
-    for k in ladders:
-        prefetch_sampler(residuals, params, args=(data,), num_warmup=num_warmup,
-                         num_samples=num_samples, temperatures=k)
-    post, summary = draw(ladders[0])
+    # the compiled sampler loads from disk on another core while the least-squares refit that
+    # starts the chains runs here. Not replica exchange's for "auto": NUTS alone mostly agrees
+    # (R-hat < 1.01), and its load (a second of a core for 8 replicas) would then be for nothing
+    first = 1 if temperatures == "auto" else temperatures
+    prefetch_sampler(residuals, params, args=(data,), num_warmup=num_warmup,
+                     num_samples=num_samples, temperatures=first)
+    post, summary = draw(first)
     why = None
     if temperatures == "auto":
         worst = max(summary, key=lambda n: summary[n]["r_hat"])

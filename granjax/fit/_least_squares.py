@@ -536,6 +536,7 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
         return effective(to_user(layout, u, scale))
 
     u0 = to_internal(layout, x0_solve, scale)
+
     def edge_fn(u):
         return edges(layout, u)
 

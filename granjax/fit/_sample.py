@@ -378,33 +378,40 @@ def _sampler_fn(residuals, layout, treedef, static, priors, num_warmup, num_samp
             n_mass = max(counts[0], 1)
             da_init, da_update, da_final = dual_averaging_adaptation(TARGET_ACCEPTANCE)
 
-            def settings(p, da, pos):
+            def regularised(pos):
+                """Each temperature's variance over the first part's draws, with Stan's
+                regularisation: the inverse mass matrix of the other two parts."""
+                return (n_mass / (n_mass + 5.0)) * pos.var(axis=0) + 1e-3 * (5.0 / (n_mass + 5.0))
+
+            def settings(p, da, imm_p):
                 """The step sizes and inverse mass matrices of part ``p``: the window
-                adaptation's; then the variance of the first part's draws at each temperature
-                (Stan's regularisation) with the step size being tuned, then its final value."""
+                adaptation's; then ``imm_p`` (:func:`regularised`) with the step size being tuned,
+                then its final value."""
                 if not tuning:
                     return step_size, imm
-                var = (n_mass / (n_mass + 5.0)) * pos.var(axis=0) + 1e-3 * (5.0 / (n_mass + 5.0))
                 eps = jnp.where(p == 1, jnp.exp(da.log_step_size), jax.vmap(da_final)(da))
-                return jnp.where(p == 0, step_size, eps), jnp.where(p == 0, imm, var)
+                return jnp.where(p == 0, step_size, eps), jnp.where(p == 0, imm, imm_p)
 
             def one(carry, xs):
-                states, da, pos = carry
+                states, da, pos, imm_p = carry
                 k, t, p, i = xs
-                states, info, accept = sweep(states, k, t, *settings(p, da, pos))
+                states, info, accept = sweep(states, k, t, *settings(p, da, imm_p))
                 da = jax.tree_util.tree_map(lambda new, old: jnp.where(p == 1, new, old),
                                             jax.vmap(da_update)(da, info.acceptance_rate), da)
                 j = jnp.minimum(i, n_mass - 1)
                 pos = pos.at[j].set(jnp.where(p == 0, states.position, pos[j]))
-                return (states, da, pos), (user(states.position[0])[0], info.is_divergent[0],
-                                           info.num_integration_steps[0], accept)
+                # the variance once, after the first part's last draw (not at every step)
+                imm_p = jax.lax.cond(i == n_mass - 1, regularised, lambda _: imm_p, pos)
+                return (states, da, pos, imm_p), (user(states.position[0])[0],
+                                                  info.is_divergent[0],
+                                                  info.num_integration_steps[0], accept)
 
             carry = (states, jax.vmap(da_init)(step_size),
-                     jnp.zeros((n_mass, *states.position.shape), dtype))
-            (_, da, pos), out = jax.lax.scan(one, carry,
-                                             (keys, parity, part, jnp.arange(len(parity))))
+                     jnp.zeros((n_mass, *states.position.shape), dtype), imm)
+            (_, da, _, imm_p), out = jax.lax.scan(one, carry,
+                                                  (keys, parity, part, jnp.arange(len(parity))))
             x, divergent, n_leapfrog, accepted = (o[len(parity) - num_samples:] for o in out)
-            step_size = settings(2, da, pos)[0]
+            step_size = settings(2, da, imm_p)[0]
             tried = (jnp.arange(num_samples)[:, None] % 2 == pair[None, :] % 2)
             rate = accepted.sum(0) / jnp.maximum(tried.sum(0), 1)
             return x, divergent, n_leapfrog, step_size[0], rate
@@ -540,13 +547,12 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
     num_samples = _count("num_samples", num_samples, 1)
     num_chains = _count("num_chains", num_chains, 1)
     key = _key(key)
-    args, layout, _, config = _setup(residuals, params, args, priors, num_warmup, num_samples,
-                                     temperatures)
+    args, dynamic, layout, _, config = _setup(residuals, params, args, priors, num_warmup,
+                                              num_samples, temperatures)
     fit = least_squares(residuals, params, args=args)
     x_all = jnp.stack([fit.values[n] for n in layout.names])
     if not bool(jnp.all(jnp.isfinite(x_all))):
         raise FitError(f"sample: the least-squares start is not finite ({fit.message})")
-    dynamic = split_args(args)[0]
     keys = jax.random.split(key, num_chains)
     if _cached:  # the scene layer, whose residuals have a stable repr: the program cache on disk
         run = _program_sampler(*config)
@@ -572,13 +578,14 @@ def sample(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, num
 
 
 def _setup(residuals, params, args, priors, num_warmup, num_samples, temperatures):
-    """``(args, layout, x0, config)``: the prepared arguments, the parameter layout, the start
-    values and the static configuration of the sampler's program (:func:`_sampler_fn`)."""
+    """``(args, dynamic, layout, x0, config)``: the prepared arguments and their array leaves
+    (:func:`split_args`), the parameter layout, the start values and the static configuration of
+    the sampler's program (:func:`_sampler_fn`)."""
     _, args, layout, _, x0 = prepare(params, args, **fit_options({}))
-    _, treedef, static = split_args(args)
+    dynamic, treedef, static = split_args(args)
     config = (residuals, layout, treedef, static, _priors(priors, layout), num_warmup,
               num_samples, _ladder(temperatures))
-    return args, layout, x0, config
+    return args, dynamic, layout, x0, config
 
 
 def prefetch(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, priors=None,
@@ -587,7 +594,6 @@ def prefetch(residuals, params, *, args=(), num_warmup=1000, num_samples=1000, p
     from the program cache on disk in a background thread (:meth:`granjax._cache.Program.prefetch`;
     nothing where it is not on disk or already loaded), so that the call finds it loaded: the
     scene layer calls it before the least-squares refit that starts the chains."""
-    args, _, x0, config = _setup(residuals, params, args, priors, num_warmup, num_samples,
-                                 temperatures)
-    dynamic = split_args(args)[0]
+    _, dynamic, _, x0, config = _setup(residuals, params, args, priors, num_warmup, num_samples,
+                                       temperatures)
     _program_sampler(*config).prefetch(jax.random.split(jax.random.key(0), 1), x0, dynamic)

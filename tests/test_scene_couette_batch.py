@@ -112,7 +112,7 @@ def test_batch_missing_profile_in_second_table():
 
 def test_chunks_in_threads_are_bit_for_bit_one_at_a_time(monkeypatch):
     """On a CPU the chunks of a batch run in as many threads as there are cores
-    (``granjax._threads.workers``); 70 profiles are three chunks of 32. The table is bit for bit
+    (``granjax._threads.workers``); 70 profiles are five chunks of 16. The table is bit for bit
     the one of the chunks run one after another."""
     from granjax.scene import _driver
 

@@ -38,7 +38,7 @@ __all__ = ["Problem", "Outcome", "fit_one", "fit_many", "prefetch", "evaluate", 
 STATUSES = ("converged", "at_bound", "not_converged", "no_solution")
 NONFINITE = 1.0e6  # residual of a point where the model is not finite (e.g. h_stop = 0)
 NO_SOLUTION = math.nan  # residuals where the model has no solution: such a point is never accepted
-SMALL_CHUNK, CHUNK = 32, 512
+SMALL_CHUNK, CHUNK = 16, 512
 _AT_BOUND, _NOT_CONVERGED = 1, 8
 _MAX_SCALE_ROUNDS = 12
 
@@ -597,7 +597,13 @@ def _segments(n: int) -> list:
     ``SMALL_CHUNK``. Two sizes only: each batched fit program takes 10 to 25 s to compile on a
     small CPU. The rest is not padded to a whole ``CHUNK``: every padded member of a vmapped fit
     costs as much as a real one (200 bootstrap draws in one chunk of 512 did 2.6x the work;
-    fits/dem_shear_U0.1 ran 20 % faster in chunks of 32, with the same numbers)."""
+    fits/dem_shear_U0.1 ran 20 % faster in chunks of 32, with the same numbers). And a vmapped
+    loop runs until its slowest member ends: the bootstrap of fits/dem_shear_U0.5, whose draws
+    mostly converge in tens of steps but a few in every 32 run to the pass's budget, took 17 %
+    less time in chunks of 16 (whole process, 5 interleaved pairs: median 5.87 s against
+    7.06 s; the same p-value and T* quantiles, bit for bit), where the 200-profile table of
+    ``benchmarks/bench_startup.py`` took the same (medians 2.84 s and 2.83 s, 8 pairs). Chunks
+    of 8 were slower on both bootstraps (more calls, each with its own fixed cost)."""
     whole = n // CHUNK * CHUNK
     out = [(0, whole, CHUNK)] if whole else []
     if n > whole:

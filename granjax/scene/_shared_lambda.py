@@ -198,11 +198,14 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
              for lr in (0.5, 1.0, 2.0, 5.0, 20.0)]
     if method not in (None, "chi2", "bootstrap"):
         raise ValueError(f"method must be None, 'chi2' or 'bootstrap', got {method!r}")
-    # the programs this test calls load in the background while the separate fit runs
+    # the programs this test calls load in the background while the separate fit runs; of the
+    # bootstrap's two, the separate model's first: it is needed second, but takes the longer to
+    # load (fits/dem_shear_U0.1: 1.1 s against 0.6 s; loaded after it, the bootstrap waited
+    # 0.6 s for it after the shared model's draws)
     D.prefetch([prob], opts)
     if n_bootstrap > 0 and (method == "bootstrap" or (method is None and _near_bound(shared))):
-        D.prefetch([shared.problem], _short(opts), members=n_bootstrap)
         D.prefetch([prob], _short(opts), members=2 * n_bootstrap)
+        D.prefetch([shared.problem], _short(opts), members=n_bootstrap)
     D.prefetch([_profile_problem(scene, sep_plan, sep_specs, fid)], opts)
     sep = D.fit_one(prob, opts, starts=grid + starts(sep_specs)[1:])
     stat = max(shared.m2loglike - sep.m2loglike, 0.0)

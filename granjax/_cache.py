@@ -301,6 +301,77 @@ def _compile_fresh(lowered, options=None):
 QUICK_COMPILE_CPU = {"xla_cpu_use_fusion_emitters": False}
 
 
+_lapack_lock = threading.Lock()
+_lapack_ready = False
+
+
+def _initialize_lapack() -> None:
+    """jaxlib's LAPACK kernels initialised (``jax._src.lax.linalg.initialize_lapack``), without
+    importing the whole of ``scipy.linalg``.
+
+    jaxlib's ``initialize`` takes the routines from the function tables of two extension modules,
+    ``scipy.linalg.cython_blas`` and ``scipy.linalg.cython_lapack``; importing them runs
+    ``scipy/linalg/__init__.py`` first, which imports the rest of ``scipy.linalg`` (0.15-0.19 s
+    here, against 0.01 s for the two modules): a tenth of a warm ``granjax fit``, whose solver is
+    the only user of LAPACK in it (``fit/_linalg.py``). So the two modules are imported under a
+    stand-in package (the folder of ``scipy.linalg``, without running its ``__init__``), which is
+    then removed with them: a later ``import scipy.linalg`` in the process imports everything
+    as it would have (the modules are imported again, from the same shared library). The import
+    system's global lock is held meanwhile, so no other thread's import can see the stand-in.
+    Where anything of this fails, or ``scipy.linalg`` is imported already, it is the plain
+    ``initialize_lapack``. (Own code: a start-up shortcut around jaxlib's choice of import.)"""
+    global _lapack_ready
+    if _lapack_ready:
+        return
+    from jax._src.lax.linalg import initialize_lapack
+
+    with _lapack_lock:
+        if not _lapack_ready:
+            if not _initialize_lapack_alone(initialize_lapack):
+                initialize_lapack()
+            _lapack_ready = True
+
+
+def _initialize_lapack_alone(initialize) -> bool:
+    """``initialize()`` with ``scipy.linalg`` a stand-in (see :func:`_initialize_lapack`);
+    whether it ran. Nothing is left of the stand-in either way."""
+    import sys
+
+    names = ("scipy.linalg", "scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
+    if names[0] in sys.modules:
+        return False
+    try:
+        import _imp
+        import importlib.util
+        import types
+
+        # found (and scipy itself imported) before the lock: under it, only the two extension
+        # modules are imported, which no other thread imports but through scipy.linalg (whose
+        # own module in sys.modules makes this give up, below)
+        spec = importlib.util.find_spec(names[0])
+    except ImportError:
+        return False
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    _imp.acquire_lock()  # re-entrant: this thread's own imports below go on
+    try:
+        if names[0] in sys.modules:
+            return False
+        stand_in = types.ModuleType(names[0])
+        stand_in.__path__ = list(spec.submodule_search_locations)
+        sys.modules[names[0]] = stand_in
+        try:
+            initialize()
+            return True
+        except Exception:  # noqa: BLE001 - the caller initialises the plain way
+            return False
+        finally:
+            for name in names:
+                sys.modules.pop(name, None)
+    finally:
+        _imp.release_lock()
+
+
 class Program:
     """A function jitted and compiled once per argument signature, with the executable kept in
     memory and (where the cache is on) on disk.
@@ -452,9 +523,7 @@ class Program:
             with open(path, "rb") as f:
                 blob, in_tree, out_tree, needs_lapack = pickle.load(f)
             if needs_lapack:  # LAPACK kernels find their routines only once initialised
-                from jax._src.lax.linalg import initialize_lapack
-
-                initialize_lapack()
+                _initialize_lapack()
             exe = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
         except Exception:  # noqa: BLE001 - a stale or corrupt entry is compiled again
             return None

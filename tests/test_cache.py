@@ -447,3 +447,51 @@ def test_quick_compile_sets_xla_options_on_a_cpu_only_for_programs_that_ask(tmp_
     assert seen == [_cache.QUICK_COMPILE_CPU, None]
     assert quick._id((x,)) != plain._id((x,))
 
+
+
+_LAPACK_PROBE = '''
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from granjax import _cache
+
+def fn(a):  # one LAPACK call each (geqrf, gesdd) on a CPU
+    return jnp.linalg.qr(a, mode="r"), jnp.linalg.svd(a, compute_uv=False)
+
+a = np.vander(np.linspace(0.5, 2.0, 7), 4)
+r, s = _cache.Program("lapack-probe", fn, "lapack-probe-v1")(a)
+loaded_without = "scipy.linalg" not in sys.modules
+import scipy.linalg, scipy.linalg.cython_lapack  # the real package, whole, as ever
+print(json.dumps({"r": np.asarray(r).tolist(), "s": np.asarray(s).tolist(), "loaded": _cache.compile_stats["loaded"],
+                  "scipy_linalg_after": [loaded_without, hasattr(scipy.linalg, "cython_lapack"),
+                                         scipy.linalg.svdvals(a).tolist()]}))
+'''
+
+
+def test_a_lapack_program_loads_without_importing_scipy_linalg_which_still_imports_whole(tmp_path):
+    """A later process that loads a program with LAPACK calls initialises jaxlib's LAPACK
+    kernels without importing ``scipy.linalg`` (``_cache._initialize_lapack``): the program runs
+    with NumPy's factors, no ``scipy.linalg`` module is left behind, and importing
+    ``scipy.linalg`` afterwards gives the whole package."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, GRANJAX_CACHE_DIR=str(tmp_path))
+    probe = tmp_path / "probe.py"
+    probe.write_text(_LAPACK_PROBE)
+
+    def run():
+        out = subprocess.run([sys.executable, str(probe)], env=env, capture_output=True, text=True,
+                             check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    assert first["loaded"] == 0 and second["loaded"] == 1
+    a = np.vander(np.linspace(0.5, 2.0, 7), 4)
+    np.testing.assert_allclose(np.abs(second["r"]), np.abs(np.linalg.qr(a, mode="r")), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(second["s"], np.linalg.svd(a, compute_uv=False), rtol=1e-13)
+    assert second["r"] == first["r"] and second["s"] == first["s"]
+    loaded_without, whole, svdvals = second["scipy_linalg_after"]
+    assert loaded_without and whole
+    np.testing.assert_allclose(svdvals, second["s"], rtol=1e-13)

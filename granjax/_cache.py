@@ -439,8 +439,9 @@ class Program:
             if not compile:
                 return
         # traced and lowered here, under the GIL as it would be in any thread, so that programs
-        # prefetched in turn reach XLA in that order (the solver first: its XLA compile is the
-        # longest); only XLA's compile, which releases the GIL, runs in the background
+        # prefetched in turn reach XLA in that order (see fit_one in scene/_driver.py: the
+        # short one first, whose XLA compile then overlaps the next one's tracing); only XLA's
+        # compile, which releases the GIL, runs in the background
         lowered = self._lower(args)
         with _lock:
             if ident not in _memory and ident not in _pending:

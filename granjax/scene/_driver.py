@@ -457,15 +457,19 @@ def _with_post(post: Program, problem: Problem, r: dict, data: dict) -> dict:
 def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -> Outcome:
     """Fit one problem from every start (one compiled program), keep the best, estimate the
     error scales; then the result's quantities at the best fit (a second program). Both programs
-    are loaded, or compiled, in the background at once, the solver first."""
+    are loaded, or compiled, in the background at once (the post program's first, see below)."""
     sizes = _sizes([problem])
     prog = _fit_program(problem, opts, batched=False)
     post = _post_program(problem, batched=False)
     data = _data(problem, sizes)
     todo = problem.starts if starts is None else starts
-    if todo:  # both loaded, or compiled, in the background at once; the solver first (the longer)
-        prog.prefetch(_x0(todo[0]), data, problem.grid, compile=True)
+    # both loaded, or compiled, in the background at once; the post program first: where they
+    # are compiled, its XLA compile then runs on the other core while this thread traces the
+    # solver (a second, single-threaded), and the solver's XLA compile, the longest, has the
+    # cores to itself (they shared them when the solver went first)
     post.prefetch(*_post_args(problem, data), compile=True)
+    if todo:
+        prog.prefetch(_x0(todo[0]), data, problem.grid, compile=True)
     best = r = None
     for res in calls(lambda st: prog(_x0(st), data, problem.grid), todo, workers(len(todo))):
         r = _host(res, problem)

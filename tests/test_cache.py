@@ -448,7 +448,6 @@ def test_quick_compile_sets_xla_options_on_a_cpu_only_for_programs_that_ask(tmp_
     assert quick._id((x,)) != plain._id((x,))
 
 
-
 _LAPACK_PROBE = '''
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
@@ -462,7 +461,8 @@ a = np.vander(np.linspace(0.5, 2.0, 7), 4)
 r, s = _cache.Program("lapack-probe", fn, "lapack-probe-v1")(a)
 loaded_without = "scipy.linalg" not in sys.modules
 import scipy.linalg, scipy.linalg.cython_lapack  # the real package, whole, as ever
-print(json.dumps({"r": np.asarray(r).tolist(), "s": np.asarray(s).tolist(), "loaded": _cache.compile_stats["loaded"],
+print(json.dumps({"r": np.asarray(r).tolist(), "s": np.asarray(s).tolist(),
+                  "loaded": _cache.compile_stats["loaded"],
                   "scipy_linalg_after": [loaded_without, hasattr(scipy.linalg, "cython_lapack"),
                                          scipy.linalg.svdvals(a).tolist()]}))
 '''

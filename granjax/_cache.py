@@ -544,6 +544,10 @@ class Program:
         import jax
 
         started, t = time.time(), time.perf_counter()
+        if jax.default_backend() == "cpu":
+            # before lowering: JAX's lowering of a LAPACK call initialises LAPACK itself, the
+            # plain way, importing the whole of scipy.linalg (0.3 s of a cold granjax fit)
+            _initialize_lapack()
         return jax.jit(self.fn).lower(*args), started, t
 
     def _compile(self, args, path, lowered=None):

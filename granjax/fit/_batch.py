@@ -6,14 +6,13 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._errors import DataError, ParameterError
-from ._least_squares import _core, fit_options, prepare
+from ._least_squares import _core, fit_options, is_array, prepare
 from ._result import FitResult
 
 __all__ = ["fit_batch", "fit_ragged"]
@@ -197,7 +196,7 @@ def _split_static(leaves, axes):
     batch axis of each array leaf (None: shared by all members)."""
     arrays, static, batched = [], [], []
     for leaf, ax in zip(leaves, axes):
-        if eqx.is_array(leaf) or ax is not None:
+        if is_array(leaf) or ax is not None:
             arrays.append(leaf)
             static.append(None)
             batched.append(ax)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -467,9 +466,31 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     Like ``equinox.filter_jit`` (arrays traced, everything else static), but the compiled function
     for one set of static inputs is kept (:func:`_jitted_core`) and called through ``jax.jit``'s C++
     dispatch: a single fit of a small model spends less time in Python than in XLA."""
+    from .._cache import _initialize_lapack
+
+    _initialize_lapack()  # before JAX's lowering does it, importing all of scipy.linalg (_cache)
     dynamic, treedef, static = split_args(args)
     fn = _jitted_core(residuals, layout, opts, treedef, static)
     return fn(x0_all, dynamic, mask)
+
+
+def is_array(x) -> bool:
+    """Whether a pytree leaf is an array (traced by the engine's programs; any other leaf is
+    static), as ``equinox.is_array`` decides."""
+    return isinstance(x, (jax.Array, np.ndarray, np.generic))
+
+
+def partition(tree):
+    """``(arrays, others)``: two trees of ``tree``'s structure, one with its array leaves (None at
+    the others), one with the others (None at the arrays): ``equinox.partition(tree, is_array)``."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return (jax.tree.unflatten(treedef, [x if is_array(x) else None for x in leaves]),
+            jax.tree.unflatten(treedef, [None if is_array(x) else x for x in leaves]))
+
+
+def combine(arrays, others):
+    """The inverse of :func:`partition` (``equinox.combine``)."""
+    return jax.tree.map(lambda a, b: b if a is None else a, arrays, others, is_leaf=lambda x: x is None)
 
 
 def split_args(args):
@@ -477,7 +498,7 @@ def split_args(args):
     others), its tree structure, and the other leaves (``None`` at the arrays: a pytree leaf is
     never ``None``), hashable where they are."""
     leaves, treedef = jax.tree.flatten(args)
-    arrays = [eqx.is_array(x) for x in leaves]
+    arrays = [is_array(x) for x in leaves]
     return ([x if a else None for x, a in zip(leaves, arrays)], treedef,
             tuple(None if a else x for x, a in zip(leaves, arrays)))
 
@@ -510,11 +531,11 @@ def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     rtol, atol = opts.tolerances(dtype)
     free = jnp.asarray(layout.free)
     every = layout.free == tuple(range(len(layout.names)))
-    dynamic, static = eqx.partition(args, eqx.is_array)
+    dynamic, static = partition(args)
 
     def model(x_all, dynamic, mask):
         """The raw residuals at all parameter values ``x_all`` (masked entries 0)."""
-        r = jnp.asarray(residuals(as_dict(layout.names, x_all), *eqx.combine(dynamic, static)))
+        r = jnp.asarray(residuals(as_dict(layout.names, x_all), *combine(dynamic, static)))
         if r.ndim != 1:
             raise FitError(f"residuals must return a 1-D array, got shape {r.shape}")
         r = r.astype(dtype)

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import math
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -57,7 +57,17 @@ def _fmt(v) -> str:
     return "nan" if not np.isfinite(v) else f"{v:.8g}"
 
 
-class FitResult(eqx.Module):
+def _static(**kw):
+    """A field that is part of the pytree's structure, not a leaf (``register_dataclass``)."""
+    return dataclasses.field(metadata={"static": True}, **kw)
+
+
+# A frozen dataclass registered as a pytree, as equinox.Module would make it: JAX's own
+# registration, so that the fit engine needs no import of equinox (0.2-0.3 s of every process
+# that traces a fit: a cold ``granjax fit``, a notebook's ``import granjax.fit``).
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
+class FitResult:
     """Best-fit values with error bars and fit statistics. Immutable; a pytree.
 
     ``values``/``stderr`` hold every parameter (fixed ones with stderr NaN); ``covariance`` and
@@ -77,12 +87,12 @@ class FitResult(eqx.Module):
     cond: jax.Array
     status: jax.Array
     reason_codes: jax.Array
-    param_names: tuple = eqx.field(static=True)
-    names: tuple = eqx.field(static=True)
-    bounds: tuple = eqx.field(static=True, default=())  # (min, max) per name, None if absent
-    method: str = eqx.field(static=True, default="lm")
-    loss: str = eqx.field(static=True, default="linear")
-    absolute_sigma: bool = eqx.field(static=True, default=True)
+    param_names: tuple = _static()
+    names: tuple = _static()
+    bounds: tuple = _static(default=())  # (min, max) per name, None if absent
+    method: str = _static(default="lm")
+    loss: str = _static(default="linear")
+    absolute_sigma: bool = _static(default=True)
 
     # ---- statistics -------------------------------------------------------------------------
     @property

@@ -21,6 +21,7 @@ cache is safe to delete at any time; an entry that cannot be read is compiled ag
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -372,6 +373,37 @@ def _initialize_lapack_alone(initialize) -> bool:
         _imp.release_lock()
 
 
+_locations_lock = threading.RLock()
+
+
+@contextlib.contextmanager
+def _without_locations():
+    """Lower granjax's programs without source locations (each operation's name stack and line).
+
+    Why: the locations become every HLO instruction's metadata, which the serialised executable
+    carries and a later process parses when it loads it: without them a batched solver's entry
+    is 22 % smaller (2.50 MB against 3.20 MB for the 200-profile table of benchmarks/
+    bench_startup.py) and loads 10 % faster, and a cold fit's lowering and compile are shorter
+    (the fits' numbers are the same bit for bit: locations are debug information). JAX has no
+    public switch for it: the lowering's own ``source_info_to_location`` is replaced, for
+    granjax's lowerings only, under a lock (two lowerings at once must not restore each other's
+    replacement), and left alone where this JAX has none of that name."""
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.lib.mlir import ir
+
+        original = mlir.source_info_to_location
+    except (ImportError, AttributeError):
+        yield
+        return
+    with _locations_lock:
+        mlir.source_info_to_location = lambda *args, **kwargs: ir.Location.unknown()
+        try:
+            yield
+        finally:
+            mlir.source_info_to_location = original
+
+
 class Program:
     """A function jitted and compiled once per argument signature, with the executable kept in
     memory and (where the cache is on) on disk.
@@ -548,7 +580,8 @@ class Program:
             # before lowering: JAX's lowering of a LAPACK call initialises LAPACK itself, the
             # plain way, importing the whole of scipy.linalg (0.3 s of a cold granjax fit)
             _initialize_lapack()
-        return jax.jit(self.fn).lower(*args), started, t
+        with _without_locations():
+            return jax.jit(self.fn).lower(*args), started, t
 
     def _compile(self, args, path, lowered=None):
         """The executable for ``args`` (from ``lowered``, :meth:`_lower`, where given), written to

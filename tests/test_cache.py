@@ -495,3 +495,42 @@ def test_a_lapack_program_loads_without_importing_scipy_linalg_which_still_impor
     loaded_without, whole, svdvals = second["scipy_linalg_after"]
     assert loaded_without and whole
     np.testing.assert_allclose(svdvals, second["s"], rtol=1e-13)
+
+
+def test_programs_are_lowered_without_source_locations_and_the_lowering_is_restored(tmp_path, monkeypatch):
+    """granjax's programs are lowered without source locations (``_cache._without_locations``):
+    the serialised executable carries no name stack of this test's function, computes what a
+    plain ``jax.jit`` computes, bit for bit, and JAX's own lowering keeps its locations
+    afterwards, also after a lowering that raised."""
+    from jax._src.interpreters import mlir
+    from jax.experimental import serialize_executable
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    original = mlir.source_info_to_location
+
+    def marked(x):
+        with jax.named_scope("granjax_marker_scope"):
+            return jnp.sin(x) * jnp.exp(-x) * 2.0
+
+    def plain(fn, x):
+        """JAX's own lowering of a new function that calls ``fn``, serialised."""
+        return serialize_executable.serialize(jax.jit(lambda x: fn(x) + 1.0).lower(x).compile())[0]
+
+    x = np.linspace(0.0, 1.0, 9)
+    ours = np.asarray(_cache.Program("test-noloc", marked, ("test", "noloc"))(x))
+    assert mlir.source_info_to_location is original
+    (path,) = (tmp_path / "programs").glob("test-noloc-*.bin")
+    blob = path.read_bytes()
+    assert b"granjax_marker_scope" not in blob  # (the file's name is there once: the pickled
+    # Python side of the executable names the function traced, "marked at .../test_cache.py")
+    np.testing.assert_array_equal(ours, np.asarray(jax.jit(marked)(x)))
+    after = plain(marked, x)  # the control: JAX's own lowering writes both into its executable
+    assert b"granjax_marker_scope/sin" in after and after.count(b"test_cache.py") > 1
+
+    def broken(x):
+        raise ValueError("raised while tracing")
+
+    with pytest.raises(ValueError, match="raised while tracing"):
+        _cache.Program("test-noloc-broken", broken, ("test", "broken"))(x)
+    assert mlir.source_info_to_location is original
+    assert b"granjax_marker_scope/sin" in plain(marked, x + 1.0)

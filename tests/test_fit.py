@@ -215,3 +215,39 @@ def test_not_converged_is_reported():
     result = least_squares(residuals, PARAMS, args=(X, Y), max_steps=1)
     assert not result.converged and "maximum number of steps" in result.message
     assert "not converged" in result.stderr_reason["k"]
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_the_two_halves_of_a_fit_are_the_fit_bit_for_bit_also_vmapped(bounded):
+    """``finish_stage(solve_stage(...))`` (the two programs a scene's batch runs, see
+    ``scene/_driver.py``) gives what ``least_squares`` gives, every output bit for bit, for one
+    fit and for a vmapped batch of starts; ``solved_like`` has the solver's shapes and types (so
+    the second program is found without running the first). Bounded: the paused first run and
+    the snap onto a bound (``_lm``'s fallback)."""
+    from granjax.fit._least_squares import finish_stage, solve_stage, solved_like
+
+    x, y = X, Y
+    lo = 0.0 if bounded else None
+
+    def params(a0, k0):
+        return {"a": Param(a0, min=lo, max=10.0 if bounded else None), "k": Param(k0, min=lo)}
+
+    def whole(a0, k0):
+        return least_squares(residuals, params(a0, k0), args=(x, y))
+
+    def halves(a0, k0):
+        solved = solve_stage(residuals, params(a0, k0), args=(x, y))
+        return finish_stage(residuals, params(a0, k0), solved, args=(x, y))
+
+    like = solved_like(2, jnp.float64)
+    got = solve_stage(residuals, params(1.0, 1.0), args=(x, y))
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), got) == jax.tree.map(lambda a: (a.shape, a.dtype), like)
+    starts = (jnp.array([1.0, 4.0, 0.5]), jnp.array([1.0, 0.2, 3.0]))
+    for a, b in ((whole(1.0, 1.0), halves(1.0, 1.0)),
+                 (jax.vmap(whole)(*starts), jax.vmap(halves)(*starts))):
+        assert bool(np.all(np.asarray(a.converged)))
+        for name, u, v in zip(("values", "stderr", "covariance", "chi2", "n_steps", "status", "reason_codes"),
+                              (a.values, a.stderr, a.covariance, a.chi2, a.n_steps, a.status, a.reason_codes),
+                              (b.values, b.stderr, b.covariance, b.chi2, b.n_steps, b.status, b.reason_codes)):
+            for p, q in zip(jax.tree.leaves(u), jax.tree.leaves(v)):
+                np.testing.assert_array_equal(np.asarray(p), np.asarray(q), err_msg=name)

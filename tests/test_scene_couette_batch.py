@@ -130,8 +130,8 @@ def test_chunks_in_threads_are_bit_for_bit_one_at_a_time(monkeypatch):
 
 def test_single_fits_compile_quick_and_batches_do_not(monkeypatch):
     """A single fit's solver and post program ask for XLA's quick compile (they run for
-    milliseconds); a batch's vmapped programs keep XLA's defaults (they run long: see
-    granjax._cache.QUICK_COMPILE_CPU)."""
+    milliseconds); a batch's vmapped programs (its solver's two halves and its post program)
+    keep XLA's defaults (they run long: see granjax._cache.QUICK_COMPILE_CPU)."""
     from granjax import _cache
 
     seen = set()
@@ -146,5 +146,5 @@ def test_single_fits_compile_quick_and_batches_do_not(monkeypatch):
     granjax.fit_scene(SCENE, data={"velocity": df})
     granjax.fit_scene(SCENE, data={"velocity": df[df["profile_id"] == "p1"].drop(columns="profile_id")})
     quick = str(_cache.QUICK_COMPILE_CPU)
-    assert seen == {("solve-batch", False, "None"), ("post-batch", False, "None"),
+    assert seen == {("solve-batch", False, "None"), ("finish-batch", False, "None"), ("post-batch", False, "None"),
                     ("solve", True, quick), ("post", True, quick)}, seen

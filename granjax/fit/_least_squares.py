@@ -466,9 +466,7 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
     Like ``equinox.filter_jit`` (arrays traced, everything else static), but the compiled function
     for one set of static inputs is kept (:func:`_jitted_core`) and called through ``jax.jit``'s C++
     dispatch: a single fit of a small model spends less time in Python than in XLA."""
-    from .._cache import _initialize_lapack
-
-    _initialize_lapack()  # before JAX's lowering does it, importing all of scipy.linalg (_cache)
+    _cache_lapack()
     dynamic, treedef, static = split_args(args)
     fn = _jitted_core(residuals, layout, opts, treedef, static)
     return fn(x0_all, dynamic, mask)
@@ -509,12 +507,17 @@ def join_args(dynamic, treedef, static):
 
 
 @functools.lru_cache(maxsize=256)
-def _jitted_core(residuals, layout, opts, treedef, static):
+def _jitted_core(residuals, layout, opts, treedef, static, stage="fit"):
     """The jitted fit for one set of static inputs; ``static`` holds the non-array leaves of
-    ``args`` (``None`` where the leaf is an array: a pytree leaf is never ``None``)."""
+    ``args`` (``None`` where the leaf is an array: a pytree leaf is never ``None``). ``stage``:
+    the whole fit, or its first or second half, ``"solve"`` or ``"finish"`` (:func:`solve_stage`)."""
 
-    def run(x0_all, dynamic, mask):
-        return _fit(residuals, layout, opts, x0_all, join_args(dynamic, treedef, static), mask)
+    def run(x0_all, dynamic, mask, *solved):
+        args = join_args(dynamic, treedef, static)
+        if stage == "fit":
+            return _fit(residuals, layout, opts, x0_all, args, mask)
+        setup = _Setup(residuals, layout, opts, x0_all, args, mask)
+        return _solved(_solve(setup), x0_all.dtype) if stage == "solve" else _finish(setup, solved[0])
 
     return jax.jit(run)
 
@@ -526,47 +529,83 @@ def _counts(resid, mask, n_free):
     return n_data, n_data - n_free
 
 
+class _Setup:
+    """What the solver and the finish of one fit share (traced values and closures): the model
+    at all parameter values (``model``), its residuals as the solver sees them (``raw``, start
+    values and data through stop_gradient), the scales and the start in the internal
+    coordinates. Built by each of the fit's programs that needs it (one, or the two halves)."""
+
+    def __init__(self, residuals, layout: Layout, opts: Options, x0_all, args, mask):
+        dtype = x0_all.dtype
+        free = jnp.asarray(layout.free)
+        every = layout.free == tuple(range(len(layout.names)))
+        dynamic, static = partition(args)
+
+        def model(x_all, dynamic, mask):
+            """The raw residuals at all parameter values ``x_all`` (masked entries 0)."""
+            r = jnp.asarray(residuals(as_dict(layout.names, x_all), *combine(dynamic, static)))
+            if r.ndim != 1:
+                raise FitError(f"residuals must return a 1-D array, got shape {r.shape}")
+            r = r.astype(dtype)
+            return r if mask is None else jnp.where(mask, r, 0.0)
+
+        # The solver and the final evaluation see the start values and data through
+        # stop_gradient: they are never differentiated (their loops have no reverse rule);
+        # ``at_optimum`` (in _finish) puts the dependence back by implicit differentiation at
+        # the optimum (``_implicit``).
+        x0_solve, dynamic_solve = jax.lax.stop_gradient((x0_all, dynamic))
+        scale = scales(layout, x0_solve)
+
+        def raw(x_free):
+            return model(x_free if every else x0_solve.at[free].set(x_free), dynamic_solve, mask)
+
+        self.layout, self.opts, self.x0_all, self.dynamic, self.mask = layout, opts, x0_all, dynamic, mask
+        self.model, self.raw, self.scale = model, raw, scale
+        self.u0 = to_internal(layout, x0_solve, scale)
+
+
 def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
-    dtype = x0_all.dtype
-    rtol, atol = opts.tolerances(dtype)
-    free = jnp.asarray(layout.free)
-    every = layout.free == tuple(range(len(layout.names)))
-    dynamic, static = partition(args)
+    """The fit in one program: :func:`_solve`, then :func:`_finish`."""
+    setup = _Setup(residuals, layout, opts, x0_all, args, mask)
+    return _finish(setup, _solve(setup))
 
-    def model(x_all, dynamic, mask):
-        """The raw residuals at all parameter values ``x_all`` (masked entries 0)."""
-        r = jnp.asarray(residuals(as_dict(layout.names, x_all), *combine(dynamic, static)))
-        if r.ndim != 1:
-            raise FitError(f"residuals must return a 1-D array, got shape {r.shape}")
-        r = r.astype(dtype)
-        return r if mask is None else jnp.where(mask, r, 0.0)
 
-    # The solver and the final evaluation see the start values and data through stop_gradient:
-    # they are never differentiated (their loops have no reverse rule); ``at_optimum`` below puts
-    # the dependence back by implicit differentiation at the optimum (``_implicit``).
-    x0_solve, dynamic_solve = jax.lax.stop_gradient((x0_all, dynamic))
-    scale = scales(layout, x0_solve)
-
-    def raw(x_free):
-        return model(x_free if every else x0_solve.at[free].set(x_free), dynamic_solve, mask)
-
-    def effective(x_free):
-        return robust_residuals(raw(x_free), opts.loss, opts.f_scale)
+def _solve(setup: _Setup):
+    """The solver's run from the start: ``(u, n_steps, status, fallback)`` (see :func:`_lm`)."""
+    layout, opts = setup.layout, setup.opts
+    rtol, atol = opts.tolerances(setup.x0_all.dtype)
 
     def fn(u):
-        return effective(to_user(layout, u, scale))
-
-    u0 = to_internal(layout, x0_solve, scale)
+        return robust_residuals(setup.raw(to_user(layout, u, setup.scale)), opts.loss, opts.f_scale)
 
     def edge_fn(u):
         return edges(layout, u)
 
+    u0 = setup.u0
     if opts.method == "lm":
         # the first run is paused for the retry only where a parameter has a bound (see _lm)
-        u, n_steps, status, fallback = _lm(fn, u0, opts, rtol, atol, edge_fn,
-                                           opts.first_run if layout.bounded else None)
-    else:
-        u, n_steps, status, fallback = _gradient(fn, u0, opts, rtol, atol, edge_fn)
+        return _lm(fn, u0, opts, rtol, atol, edge_fn, opts.first_run if layout.bounded else None)
+    return _gradient(fn, u0, opts, rtol, atol, edge_fn)
+
+
+def _solved(solved, dtype):
+    """The solver's run with fixed types (the counts int32, nothing weakly typed): what the
+    ``"solve"`` program returns and :func:`solved_like` stands in for."""
+    u, n_steps, status, fallback = solved
+    if fallback is not None:
+        fallback = (jnp.asarray(fallback[0], dtype), jnp.asarray(fallback[1], dtype),
+                    jnp.asarray(fallback[2], bool))
+    return jnp.asarray(u, dtype), jnp.asarray(n_steps, jnp.int32), jnp.asarray(status, jnp.int32), fallback
+
+
+def _finish(setup: _Setup, solved):
+    """The :class:`FitResult` where the solver stopped (``solved``, from :func:`_solve`): the
+    final evaluation, the optimum's derivatives and the covariance."""
+    layout, opts, x0_all, dynamic, mask = setup.layout, setup.opts, setup.x0_all, setup.dynamic, setup.mask
+    model, raw, scale = setup.model, setup.raw, setup.scale
+    dtype = x0_all.dtype
+    free = jnp.asarray(layout.free)
+    u, n_steps, status, fallback = solved
 
     def final(u):
         """The raw residuals and the Jacobian of the effective ones in user coordinates."""
@@ -718,3 +757,37 @@ def least_squares(
             method=method, loss=loss, f_scale=f_scale, absolute_sigma=absolute_sigma,
             max_steps=max_steps, rtol=rtol, atol=atol, learning_rate=learning_rate)))
     return _core(residuals, layout, opts, x0, args, None)
+
+
+def solve_stage(residuals, params, *, args=(), **options):
+    """The first half of :func:`least_squares` (the same arguments): the solver's run, a tuple of
+    arrays for :func:`finish_stage`; ``finish_stage(..., solve_stage(...))`` is
+    ``least_squares(...)``, bit for bit. For a fit compiled as two programs: the scene layer's
+    batched fit is, so that a later process loads the two executables at once, on two cores
+    (``scene/_driver.py``)."""
+    _, args, layout, opts, x0 = prepare(params, args, **fit_options(options))
+    _cache_lapack()
+    dynamic, treedef, static = split_args(args)
+    return _jitted_core(residuals, layout, opts, treedef, static, "solve")(x0, dynamic, None)
+
+
+def solved_like(n_free: int, dtype, method: str = "lm") -> tuple:
+    """Zeros of the shapes and types :func:`solve_stage` returns for ``n_free`` varying
+    parameters in ``dtype``: the second program is found, or compiled, without running the first."""
+    u, i = np.zeros(n_free, dtype), np.zeros((), np.int32)
+    return u, i, i, ((u, np.zeros((), dtype), np.zeros((), bool)) if method == "lm" else None)
+
+
+def finish_stage(residuals, params, solved, *, args=(), **options):
+    """The second half of :func:`least_squares`: its :class:`FitResult` where the solver's run
+    ``solved`` (:func:`solve_stage`, with the same arguments) stopped."""
+    _, args, layout, opts, x0 = prepare(params, args, **fit_options(options))
+    _cache_lapack()
+    dynamic, treedef, static = split_args(args)
+    return _jitted_core(residuals, layout, opts, treedef, static, "finish")(x0, dynamic, None, solved)
+
+
+def _cache_lapack():
+    from .._cache import _initialize_lapack
+
+    _initialize_lapack()  # before JAX's lowering does it, importing all of scipy.linalg (_cache)

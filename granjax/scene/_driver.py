@@ -189,37 +189,83 @@ def _params_meta(problem: Problem) -> tuple:
     return tuple((k, s.min, s.max, s.vary) for k, s in problem.specs.items())
 
 
-def _fit_fn(problem: Problem, meta, opts: FitOptions):
+def _fit_fn(problem: Problem, meta, opts: FitOptions, stage: str = "fit"):
     """The fit of one start: one compiled program per scene configuration. What the result
     reports at the best fit (the post quantities with their delta-method errors) is a program of
     its own (:func:`_post_program`), run once per problem at its best start, not at every start;
     a cold process compiles the two at once (XLA releases the GIL), and a warm one loads two
-    smaller executables instead of one large one."""
+    smaller executables instead of one large one. ``stage``: the whole fit, ``(x0, data, grid)
+    -> outputs``, or its halves (:func:`granjax.fit._least_squares.solve_stage`): ``"solve"``,
+    ``(x0, data, grid) -> solved``, and ``"finish"``, ``(x0, data, solved, grid) -> outputs``."""
     tables = tuple(b.table for b in problem.blocks)
     residuals = Residuals(problem.model, tables)
 
-    def fit(x0, data, grid):
-        from ..fit import Param, least_squares
+    def call(x0, data, *solved):
+        from ..fit import Param
+        from ..fit._least_squares import finish_stage, least_squares, solve_stage
 
         params = {k: Param(x0[i], min=lo, max=hi, vary=v) for i, (k, lo, hi, v) in enumerate(meta)}
-        r = least_squares(residuals, params, args=(data,), loss=opts.loss, max_steps=opts.max_steps,
-                          absolute_sigma=True)
+        options = dict(args=(data,), loss=opts.loss, max_steps=opts.max_steps, absolute_sigma=True)
+        if stage == "solve":
+            return solve_stage(residuals, params, **options)
+        r = (finish_stage(residuals, params, solved[0], **options) if stage == "finish"
+             else least_squares(residuals, params, **options))
         # plain containers out (a serialised executable keeps its output tree)
         return {"values": r.values, "stderr": r.stderr, "covariance": r.covariance, "chi2": r.chi2,
                 "converged": r.converged, "n_steps": r.n_steps, "status": r.status,
                 "reason_codes": r.reason_codes}
 
-    return fit, (residuals, meta, opts)
+    if stage == "finish":
+        def fit(x0, data, solved, grid):
+            return call(x0, data, solved)
+    else:
+        def fit(x0, data, grid):
+            return call(x0, data)
+
+    return fit, (residuals, meta, opts) + ((stage,) if stage != "fit" else ())
 
 
-def _fit_program(problem: Problem, opts: FitOptions, batched: bool) -> Program:
-    fn, key = _fit_fn(problem, _params_meta(problem), opts)
-    if batched:
+class _Staged:
+    """A batched fit as two programs, the solver's run and the finish (final evaluation,
+    covariance): ``(x0, data, grid) -> outputs``, as one :class:`Program` would be.
+
+    Why: a warm process loads an executable on one core (XLA parses its HLO), and a batch's
+    solver was the one large executable of its process: the 200-profile table of
+    ``benchmarks/bench_startup.py`` waited for it. Its two halves load at once on two cores.
+    The numbers are those of the one program, bit for bit (tests/test_fit.py, for one fit and
+    vmapped; every bundled scene's result.json and CSVs compared, old and new)."""
+
+    def __init__(self, solve: Program, finish: Program, n_free: int):
+        self.solve, self.finish, self.n_free = solve, finish, n_free
+        self.name, self.key = solve.name, (solve.key, finish.key)
+
+    def _solved_like(self, x0):
         import jax
 
-        fn = jax.vmap(fn, in_axes=(0, 0, None))
-    # a single fit runs for milliseconds: its compile is what the user waits for (Program)
-    return Program("solve-batch" if batched else "solve", fn, key, quick_compile=not batched)
+        from ..fit._least_squares import solved_like
+
+        return jax.tree.map(lambda a: np.zeros(x0.shape[:1] + a.shape, a.dtype), solved_like(self.n_free, x0.dtype))
+
+    def prefetch(self, x0, data, grid, compile: bool = False) -> None:
+        self.solve.prefetch(x0, data, grid, compile=compile)
+        self.finish.prefetch(x0, data, self._solved_like(x0), grid, compile=compile)
+
+    def __call__(self, x0, data, grid):
+        return self.finish(x0, data, self.solve(x0, data, grid), grid)
+
+
+def _fit_program(problem: Problem, opts: FitOptions, batched: bool):
+    if not batched:
+        fn, key = _fit_fn(problem, _params_meta(problem), opts)
+        # a single fit runs for milliseconds: its compile is what the user waits for (Program)
+        return Program("solve", fn, key, quick_compile=True)
+    import jax
+
+    progs = []
+    for stage, name, axes in (("solve", "solve-batch", (0, 0, None)), ("finish", "finish-batch", (0, 0, 0, None))):
+        fn, key = _fit_fn(problem, _params_meta(problem), opts, stage)
+        progs.append(Program(name, jax.vmap(fn, in_axes=axes), key))
+    return _Staged(*progs, n_free=len(problem.free))
 
 
 def _post_fn(model, names, free, tables):
@@ -558,6 +604,9 @@ def _sharded(prog: Program, mesh, n_args: int):
 
     from ..fit._batch import BATCH_AXIS
 
+    if isinstance(prog, _Staged):  # its two programs, each sharded
+        solve, finish = _sharded(prog.solve, mesh, n_args), _sharded(prog.finish, mesh, n_args + 1)
+        return lambda x0, data, grid: finish(x0, data, solve(x0, data, grid), grid)
     key = (prog.name, repr(prog.key), mesh)
     if key not in _SHARDED:
         spread = P(BATCH_AXIS)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import _initialize_lapack
 from .._errors import FitError, ParameterError
 from ._implicit import Optimum, at_optimum, twice, value_and_jac
 from ._linalg import damped_step, qr_r, svd_small
@@ -110,7 +111,7 @@ def _float_result(dtypes, canonical_float):
 # --------------------------------------------------------------------------------------------
 # Minimisers of sum(fn(u)**2) in the internal coordinates. Each returns (u, n_steps, status,
 # fallback): ``fallback`` is None, or (u_plain, cost there, whether u differs) where ``u`` was
-# snapped onto a bound and is to be kept only if it is no worse (see ``_fit``).
+# snapped onto a bound and is to be kept only if it is no worse (see ``_finish``).
 
 
 def _cost(r):
@@ -300,7 +301,7 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     init = advance(*advance(first, jnp.asarray(0), best0, paused0))
     _, _, (u, r, steps, flag, jac), _ = jax.lax.while_loop(lambda c: c[1] != 2, body, init)
     # snap coordinates that converged onto a bound exactly onto it; the final evaluation
-    # (_fit) checks that this is no worse and falls back to ``u`` otherwise
+    # (_finish) checks that this is no worse and falls back to ``u`` otherwise
     near, ue = edge_fn(u)
     snap = near & pinned(u, r, jac) & (flag == 1)
     u_snap = jnp.where(snap, ue, u)
@@ -459,36 +460,24 @@ def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
 # --------------------------------------------------------------------------------------------
 
 
-def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask):
+def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask, stage="fit", *solved):
     """The jitted fit: ``residuals``, ``layout``, ``opts`` and the non-array leaves of ``args``
     are static, the start values, the array leaves of ``args`` and ``mask`` traced.
 
     Like ``equinox.filter_jit`` (arrays traced, everything else static), but the compiled function
     for one set of static inputs is kept (:func:`_jitted_core`) and called through ``jax.jit``'s C++
-    dispatch: a single fit of a small model spends less time in Python than in XLA."""
-    _cache_lapack()
+    dispatch: a single fit of a small model spends less time in Python than in XLA. ``stage``
+    and ``solved``: the whole fit, or one of its halves (:func:`solve_stage`)."""
+    _initialize_lapack()  # before JAX's lowering does it, importing all of scipy.linalg (_cache)
     dynamic, treedef, static = split_args(args)
-    fn = _jitted_core(residuals, layout, opts, treedef, static)
-    return fn(x0_all, dynamic, mask)
+    fn = _jitted_core(residuals, layout, opts, treedef, static, stage)
+    return fn(x0_all, dynamic, mask, *solved)
 
 
 def is_array(x) -> bool:
     """Whether a pytree leaf is an array (traced by the engine's programs; any other leaf is
     static), as ``equinox.is_array`` decides."""
     return isinstance(x, (jax.Array, np.ndarray, np.generic))
-
-
-def partition(tree):
-    """``(arrays, others)``: two trees of ``tree``'s structure, one with its array leaves (None at
-    the others), one with the others (None at the arrays): ``equinox.partition(tree, is_array)``."""
-    leaves, treedef = jax.tree.flatten(tree)
-    return (jax.tree.unflatten(treedef, [x if is_array(x) else None for x in leaves]),
-            jax.tree.unflatten(treedef, [None if is_array(x) else x for x in leaves]))
-
-
-def combine(arrays, others):
-    """The inverse of :func:`partition` (``equinox.combine``)."""
-    return jax.tree.map(lambda a, b: b if a is None else a, arrays, others, is_leaf=lambda x: x is None)
 
 
 def split_args(args):
@@ -513,11 +502,10 @@ def _jitted_core(residuals, layout, opts, treedef, static, stage="fit"):
     the whole fit, or its first or second half, ``"solve"`` or ``"finish"`` (:func:`solve_stage`)."""
 
     def run(x0_all, dynamic, mask, *solved):
-        args = join_args(dynamic, treedef, static)
-        if stage == "fit":
-            return _fit(residuals, layout, opts, x0_all, args, mask)
-        setup = _Setup(residuals, layout, opts, x0_all, args, mask)
-        return _solved(_solve(setup), x0_all.dtype) if stage == "solve" else _finish(setup, solved[0])
+        setup = _Setup(residuals, layout, opts, x0_all, dynamic, treedef, static, mask)
+        if stage == "solve":
+            return _solved(_solve(setup), x0_all.dtype)
+        return _finish(setup, solved[0] if stage == "finish" else _solve(setup))
 
     return jax.jit(run)
 
@@ -535,15 +523,15 @@ class _Setup:
     values and data through stop_gradient), the scales and the start in the internal
     coordinates. Built by each of the fit's programs that needs it (one, or the two halves)."""
 
-    def __init__(self, residuals, layout: Layout, opts: Options, x0_all, args, mask):
+    def __init__(self, residuals, layout: Layout, opts: Options, x0_all, dynamic, treedef, static, mask):
+        """``dynamic, treedef, static``: the fit's ``args`` as :func:`split_args` gives them."""
         dtype = x0_all.dtype
         free = jnp.asarray(layout.free)
         every = layout.free == tuple(range(len(layout.names)))
-        dynamic, static = partition(args)
 
         def model(x_all, dynamic, mask):
             """The raw residuals at all parameter values ``x_all`` (masked entries 0)."""
-            r = jnp.asarray(residuals(as_dict(layout.names, x_all), *combine(dynamic, static)))
+            r = jnp.asarray(residuals(as_dict(layout.names, x_all), *join_args(dynamic, treedef, static)))
             if r.ndim != 1:
                 raise FitError(f"residuals must return a 1-D array, got shape {r.shape}")
             r = r.astype(dtype)
@@ -562,12 +550,6 @@ class _Setup:
         self.layout, self.opts, self.x0_all, self.dynamic, self.mask = layout, opts, x0_all, dynamic, mask
         self.model, self.raw, self.scale = model, raw, scale
         self.u0 = to_internal(layout, x0_solve, scale)
-
-
-def _fit(residuals, layout: Layout, opts: Options, x0_all, args, mask):
-    """The fit in one program: :func:`_solve`, then :func:`_finish`."""
-    setup = _Setup(residuals, layout, opts, x0_all, args, mask)
-    return _finish(setup, _solve(setup))
 
 
 def _solve(setup: _Setup):
@@ -766,9 +748,7 @@ def solve_stage(residuals, params, *, args=(), **options):
     batched fit is, so that a later process loads the two executables at once, on two cores
     (``scene/_driver.py``)."""
     _, args, layout, opts, x0 = prepare(params, args, **fit_options(options))
-    _cache_lapack()
-    dynamic, treedef, static = split_args(args)
-    return _jitted_core(residuals, layout, opts, treedef, static, "solve")(x0, dynamic, None)
+    return _core(residuals, layout, opts, x0, args, None, "solve")
 
 
 def solved_like(n_free: int, dtype, method: str = "lm") -> tuple:
@@ -782,12 +762,4 @@ def finish_stage(residuals, params, solved, *, args=(), **options):
     """The second half of :func:`least_squares`: its :class:`FitResult` where the solver's run
     ``solved`` (:func:`solve_stage`, with the same arguments) stopped."""
     _, args, layout, opts, x0 = prepare(params, args, **fit_options(options))
-    _cache_lapack()
-    dynamic, treedef, static = split_args(args)
-    return _jitted_core(residuals, layout, opts, treedef, static, "finish")(x0, dynamic, None, solved)
-
-
-def _cache_lapack():
-    from .._cache import _initialize_lapack
-
-    _initialize_lapack()  # before JAX's lowering does it, importing all of scipy.linalg (_cache)
+    return _core(residuals, layout, opts, x0, args, None, "finish", solved)

@@ -200,7 +200,7 @@ def _fit_fn(problem: Problem, meta, opts: FitOptions, stage: str = "fit"):
     tables = tuple(b.table for b in problem.blocks)
     residuals = Residuals(problem.model, tables)
 
-    def call(x0, data, *solved):
+    def fit(x0, data, *rest):  # rest: (grid,), or (solved, grid) for the finish
         from ..fit import Param
         from ..fit._least_squares import finish_stage, least_squares, solve_stage
 
@@ -208,21 +208,14 @@ def _fit_fn(problem: Problem, meta, opts: FitOptions, stage: str = "fit"):
         options = dict(args=(data,), loss=opts.loss, max_steps=opts.max_steps, absolute_sigma=True)
         if stage == "solve":
             return solve_stage(residuals, params, **options)
-        r = (finish_stage(residuals, params, solved[0], **options) if stage == "finish"
+        r = (finish_stage(residuals, params, rest[0], **options) if stage == "finish"
              else least_squares(residuals, params, **options))
         # plain containers out (a serialised executable keeps its output tree)
         return {"values": r.values, "stderr": r.stderr, "covariance": r.covariance, "chi2": r.chi2,
                 "converged": r.converged, "n_steps": r.n_steps, "status": r.status,
                 "reason_codes": r.reason_codes}
 
-    if stage == "finish":
-        def fit(x0, data, solved, grid):
-            return call(x0, data, solved)
-    else:
-        def fit(x0, data, grid):
-            return call(x0, data)
-
-    return fit, (residuals, meta, opts) + ((stage,) if stage != "fit" else ())
+    return fit, (residuals, meta, opts, stage)
 
 
 class _Staged:
@@ -237,7 +230,6 @@ class _Staged:
 
     def __init__(self, solve: Program, finish: Program, n_free: int):
         self.solve, self.finish, self.n_free = solve, finish, n_free
-        self.name, self.key = solve.name, (solve.key, finish.key)
 
     def _solved_like(self, x0):
         import jax
@@ -261,11 +253,12 @@ def _fit_program(problem: Problem, opts: FitOptions, batched: bool):
         return Program("solve", fn, key, quick_compile=True)
     import jax
 
-    progs = []
-    for stage, name, axes in (("solve", "solve-batch", (0, 0, None)), ("finish", "finish-batch", (0, 0, 0, None))):
+    def program(stage, name, axes):
         fn, key = _fit_fn(problem, _params_meta(problem), opts, stage)
-        progs.append(Program(name, jax.vmap(fn, in_axes=axes), key))
-    return _Staged(*progs, n_free=len(problem.free))
+        return Program(name, jax.vmap(fn, in_axes=axes), key)
+
+    return _Staged(program("solve", "solve-batch", (0, 0, None)),
+                   program("finish", "finish-batch", (0, 0, 0, None)), n_free=len(problem.free))
 
 
 def _post_fn(model, names, free, tables):

@@ -1,40 +1,53 @@
-"""Compiled programs kept on disk, so that a later process starts warm.
+"""Compiled programs kept on disk, so that a later process starts warm; public JAX only.
 
 JAX compiles every fit the first time a process meets it; for the Levenberg-Marquardt core with
-a scene's model that is seconds of tracing, lowering and XLA compilation. Two caches avoid it:
+a scene's model that is seconds of tracing, lowering and XLA compilation. granjax's **program
+cache** (:class:`Program`) compiles the scene layer's few jitted programs ahead of time
+(``jax.jit(fn).lower(*args).compile()``) and serialises the executables
+(``jax.experimental.serialize_executable``) under ``<cache dir>/programs``. A later process loads
+the executable directly: no tracing, no lowering, no compilation. It changes no JAX setting.
 
-* granjax's own **program cache** (:class:`Program`): the scene layer's few jitted programs are
-  compiled ahead of time (``jax.jit(...).lower(...).compile()``) and the executables serialised
-  (``jax.experimental.serialize_executable``) under ``<cache dir>/programs``, keyed by the
-  program, its static configuration, the argument shapes and dtypes, the versions of granjax,
-  JAX and jaxlib, a fingerprint of granjax's source files and the processor. A later process
-  loads the executable directly: no tracing, no lowering, no compilation. It is on by default
-  (it changes no JAX setting).
-* JAX's **persistent compilation cache** for everything else (``granjax.fit.least_squares``
-  called from your own code): :func:`enable_compilation_cache` switches it on in the same
-  folder; the ``granjax`` command line and ``python -m granjax.demo`` do.
+An entry is keyed by the program, its static configuration, the argument shapes and dtypes, the
+versions of granjax, JAX and jaxlib, the processor, XLA's flags and a fingerprint of every source
+file of the installed granjax package (computed, so that no module can be forgotten).
+
+**Safety.** An entry is a header, an HMAC-SHA256 of its name and contents under a per-user
+secret key, and the payload. The key lives outside the cache, in
+``$XDG_CONFIG_HOME/granjax/cache.key`` (default ``~/.config/granjax/cache.key``), created with
+mode 0600 in a folder of mode 0700. Nothing is unpickled or executed before its HMAC checks out:
+a damaged, truncated, foreign or hand-made entry is never run; it is compiled again (and counted
+as ``rejected`` in :data:`compile_stats`). The cache folder must belong to the user and not be
+writable by others, and the key file must belong to the user and be readable by nobody else;
+otherwise the cache is not used and :data:`compile_stats` ``note`` says why. A read-only cache is
+used for loading. Entries are written to a temporary file and renamed, so an interrupted write
+never leaves a partial entry; temporary files of processes that died are removed at the next
+write. With the cache off (``GRANJAX_CACHE_DIR=off``) every number is the same.
 
 Where: ``$GRANJAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/granjax`` (default
-``~/.cache/granjax``). ``GRANJAX_CACHE_DIR=off`` (or ``0``/``none``/empty) disables both. The
-cache is safe to delete at any time; an entry that cannot be read is compiled again.
+``~/.cache/granjax``). ``GRANJAX_CACHE_DIR=off`` (or ``0``/``none``/empty) disables it. The cache
+is safe to delete at any time. Which JAX versions it applies to, and its one workaround, are in
+:mod:`granjax._jax_compat`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
+import hmac
 import os
 import pickle
 import platform
+import secrets
 import tempfile
 import threading
 from pathlib import Path
 
+from . import _jax_compat
+
 __all__ = ["Program", "cache_dir", "enable_compilation_cache", "compile_stats", "trim_compiled"]
 
 _OFF = {"", "0", "off", "none", "false", "no"}
-_enabled: Path | None = None
+_MAGIC = b"granjax-program/2\n"
 _lock = threading.Lock()
 _memory: dict = {}
 #: loads and compiles started by :meth:`Program.prefetch`: program id -> Future of the executable
@@ -54,15 +67,12 @@ def _worker(kind: str):
     return _workers[kind]
 
 
-#: counts of program loads: ``compiled`` in this process, ``loaded`` from disk, ``reused`` in memory;
-#: ``programs``: name, compile seconds (trace, lowering, XLA), executable bytes and the start and
-#: end (``time.time()``; two may overlap, see :meth:`Program.prefetch`) of each compiled one.
+#: counts of program loads: ``compiled`` in this process, ``loaded`` from disk, ``reused`` in
+#: memory, ``rejected`` (entries whose checksum did not match: compiled again); ``programs``:
+#: name, compile seconds (trace, lowering, XLA), executable bytes and the start and end
+#: (``time.time()``) of each compiled one; ``note``: why the disk cache is not used, if it is not.
 #: With ``GRANJAX_COMPILE_STATS=FILE`` they are written to FILE as JSON after each compile.
-compile_stats = {"compiled": 0, "loaded": 0, "reused": 0, "compile_s": 0.0, "programs": []}
-
-
-#: ids of the executables loaded from disk (kept alive by ``_memory``)
-_from_disk: set = set()
+compile_stats = {"compiled": 0, "loaded": 0, "reused": 0, "rejected": 0, "compile_s": 0.0, "programs": []}
 
 
 def _map_limit() -> int:
@@ -85,41 +95,30 @@ def _map_count() -> int:
 
 
 def trim_compiled(fraction: float = 0.6) -> bool:
-    """Drop the compiled programs held in memory when the process has used ``fraction`` of its
-    memory-map budget; return whether it did.
+    """Drop granjax's compiled programs held in memory when the process has used ``fraction`` of
+    its memory-map budget; return whether it did.
 
-    Why: every XLA CPU executable (jaxlib 0.10) keeps its machine code in about 18 separate memory
-    mappings, and nothing frees an executable while a jit cache holds it. A long-lived process
-    that compiles a few thousand programs (a notebook fitting scenes of many shapes, a test
-    suite) reaches Linux's ``vm.max_map_count`` (65,530 by default); the next ``mmap`` inside
-    XLA fails and the process dies with SIGSEGV in compilation or in ``deserialize_executable``.
-    Dropping granjax's programs and JAX's caches (``jax.clear_caches``) unmaps them; a later call
-    compiles (or loads from disk) again. Called before every compile or load; no-op where the
-    limit is unknown."""
+    Why: every XLA CPU executable keeps its machine code in many separate memory mappings, and a
+    long-lived process that compiles a few thousand programs (a notebook fitting scenes of many
+    shapes) reaches Linux's ``vm.max_map_count`` (65,530 by default); the next ``mmap`` inside
+    XLA then fails. Dropping granjax's own executables unmaps them; a later call loads (or
+    compiles) them again. JAX's own caches, which hold the user's programs too, are left alone.
+    Called before every compile or load; a no-op where the limit is unknown."""
     global _after_trim
     if not _MAP_LIMIT:
         return False
-    # after a trim that left many maps (held by objects outside these caches), the next one
-    # waits until a tenth of the budget more is used: no recompiling everything at every call
+    # after a trim that left many maps (held by objects outside this cache), the next one waits
+    # until a tenth of the budget more is used: no recompiling everything at every call
     if _map_count() < max(fraction * _MAP_LIMIT, _after_trim + 0.1 * _MAP_LIMIT):
         return False
     import gc
 
-    import jax
-
     with _lock:
         _memory.clear()
-        _from_disk.clear()
-    jax.clear_caches()
     gc.collect()
     compile_stats["trimmed"] = compile_stats.get("trimmed", 0) + 1
     _after_trim = _map_count()
     return True
-
-
-def _missing_kernel(exc) -> bool:
-    text = str(exc)
-    return "NOT_FOUND" in text and "not found" in text
 
 
 def cache_dir() -> Path | None:
@@ -134,12 +133,10 @@ def cache_dir() -> Path | None:
 def enable_compilation_cache() -> Path | None:
     """Turn on JAX's persistent compilation cache in ``cache_dir()/jax``; return it (or None).
 
-    Every compiled program is cached (no minimum compile time or size). Failures to create the
-    folder leave the cache off silently: caching is an optimisation, never an error.
-    """
-    global _enabled
-    if _enabled is not None:
-        return _enabled
+    For your own code (``granjax.fit.least_squares`` of your models): this sets JAX's global
+    ``jax_compilation_cache_dir``, so granjax never calls it itself. While it is on, granjax's
+    program cache loads entries but writes none (see :mod:`granjax._jax_compat`). Failures to
+    create the folder leave the cache off: caching is an optimisation, never an error."""
     base = cache_dir()
     if base is None:
         return None
@@ -150,27 +147,84 @@ def enable_compilation_cache() -> Path | None:
         return None
     import jax
 
-    try:
-        jax.config.update("jax_compilation_cache_dir", str(path))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except (AttributeError, ValueError):
-        return None
-    _enabled = path
+    jax.config.update("jax_compilation_cache_dir", str(path))
     return path
 
 
-#: The sources traced into the compiled programs (the fit engine, the models, the scene kinds'
-#: model classes and the driver): a changed line in any of them invalidates every program.
-TRACED_SOURCES = ("fit/*.py", "couette.py", "incline.py", "_config.py", "_cache.py", "scene/_driver.py",
-                  "scene/_couette.py", "scene/_incline.py", "scene/_spec.py", "scene/_shared_lambda.py")
+def _key_file() -> Path:
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "granjax" / "cache.key"
+
+
+def _private(path: Path, *, secret: bool) -> str | None:
+    """Why ``path`` may not be trusted (None: it may): it must belong to this user and not be
+    writable (``secret``: not readable either) by anyone else."""
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        return f"{path}: {exc.strerror}"
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return f"{path} belongs to another user"
+    if st.st_mode & (0o077 if secret else 0o022):
+        return f"{path} is {'readable' if secret else 'writable'} by other users (mode {st.st_mode & 0o777:o})"
+    return None
+
+
+@functools.lru_cache(maxsize=None)
+def _secret(path: Path) -> bytes | str:
+    """The per-user key (32 random bytes) in ``path``, created on first use; a str says why
+    there is none."""
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not path.exists():
+            fd, tmp = tempfile.mkstemp(prefix=".cache.key.", dir=path.parent)  # mode 0600
+            try:
+                os.write(fd, secrets.token_bytes(32))
+                os.close(fd)
+                try:
+                    os.link(tmp, path)  # never replaces a key another process made meanwhile
+                except FileExistsError:
+                    pass
+            finally:
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+        why = _private(path, secret=True) or _private(path.parent, secret=False)
+        if why:
+            return why
+        key = path.read_bytes()
+    except OSError as exc:
+        return f"the cache key {path} cannot be made or read: {exc.strerror or exc}"
+    return key if len(key) == 32 else f"the cache key {path} is not 32 bytes"
+
+
+def _store() -> tuple[Path, bytes] | None:
+    """``(programs folder, key)`` where the disk cache may be used, else None (``note`` says
+    why)."""
+    base = cache_dir()
+    if base is None or not _jax_compat.cache_applies():
+        return None
+    programs = base / "programs"
+    try:
+        programs.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError:
+        pass  # a read-only place: loading may still work
+    why = _private(base, secret=False) or _private(programs, secret=False)
+    key = _secret(_key_file())
+    if isinstance(key, str):
+        why = why or key
+    if why:
+        compile_stats["note"] = f"program cache not used: {why}"
+        return None
+    return programs, key
 
 
 def _source_fingerprint() -> str:
-    """A hash of the granjax sources that end up in the compiled programs."""
+    """A hash of every Python source file of the installed granjax package."""
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for p in sorted(q for pattern in TRACED_SOURCES for q in root.glob(pattern)):
+    for p in sorted(root.rglob("*.py")):
         try:
             h.update(p.relative_to(root).as_posix().encode())
             h.update(p.read_bytes())
@@ -189,51 +243,18 @@ def _cpu() -> str:
         return platform.processor()
 
 
-_ENV: str | None = None
-
-
+@functools.lru_cache(maxsize=None)
 def _environment() -> str:
-    global _ENV
-    if _ENV is None:
-        import jax
-        import jaxlib
+    import jax
+    import jaxlib
 
-        from . import __version__
+    from . import __version__
 
-        # the device count and XLA's flags too: an executable is compiled for its process's
-        # devices and flags (a crash once blamed on this was the memory-map budget, see
-        # trim_compiled)
-        _ENV = "|".join([__version__, jax.__version__, jaxlib.__version__, platform.machine(),
-                         _cpu(), jax.default_backend(), str(jax.devices()[0].device_kind),
-                         str(len(jax.devices())), os.environ.get("XLA_FLAGS", ""),
-                         str(jax.config.jax_enable_x64), _source_fingerprint()])
-    return _ENV
-
-
-def _crashed_loading(path: Path) -> bool:
-    """Whether a process died while loading ``path`` (its ``.loading-<pid>`` marker is left and
-    that process is gone): the entry is then removed, so a native crash in jaxlib's
-    deserialisation happens once per entry, not in every later process."""
-    dead = False
-    for marker in path.parent.glob(f"{path.name}.loading-*"):
-        try:
-            pid = int(marker.name.rsplit("-", 1)[1])
-            os.kill(pid, 0)  # alive (another process loading it now): leave it
-        except ProcessLookupError:
-            dead = True
-            try:
-                marker.unlink()
-            except OSError:
-                pass
-        except (ValueError, PermissionError, OSError):
-            continue
-    if dead:
-        try:
-            path.unlink()
-        except OSError:
-            pass
-        compile_stats["broken"] = compile_stats.get("broken", 0) + 1
-    return dead
+    # the device count and XLA's flags too: an executable is compiled for its process's devices
+    # and flags
+    return "|".join([__version__, jax.__version__, jaxlib.__version__, platform.machine(), _cpu(),
+                     jax.default_backend(), str(jax.devices()[0].device_kind), str(len(jax.devices())),
+                     os.environ.get("XLA_FLAGS", ""), str(jax.config.jax_enable_x64), _source_fingerprint()])
 
 
 def _signature(args) -> str:
@@ -244,164 +265,40 @@ def _signature(args) -> str:
                                         for x in leaves)
 
 
-_fresh = [0, False]  # compilations in flight past JAX's cache; whether to switch it on after them
-_fresh_lock = threading.Lock()
+def _seal(key: bytes, name: str, payload: bytes) -> bytes:
+    return hmac.new(key, name.encode() + b"\0" + payload, hashlib.sha256).digest()
+
+
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Remove ``.tmp-<pid>-*`` files of processes that no longer run (a SIGKILL mid-write)."""
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return
+    for name in names:
+        if not name.startswith(".tmp-"):
+            continue
+        try:
+            pid = int(name.split("-")[1])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            try:
+                os.unlink(folder / name)
+            except OSError:
+                pass
+        except (ValueError, IndexError, OSError):
+            continue
+
+
 _stats_lock = threading.Lock()  # compile_stats' entries of a compile, and its report file
 
 
-def _compile_fresh(lowered, options=None):
-    """``lowered.compile(compiler_options=options)`` past JAX's persistent compilation cache.
-
-    Why: an executable that JAX's cache served (deserialised from its folder) serialises, with
-    jaxlib 0.10.2 on CPU, without its kernels. The entry written from it fails in the next
-    process with NOT_FOUND "Function <kernel> not found"; that process compiles the program
-    again, which JAX's cache serves again, and the broken entry is written again: every process
-    recompiled (measured on fits/dem_shear_U0.1 from a notebook, where
-    :func:`enable_compilation_cache` is on: 7 of 7 programs broken in every run, 25 s for the
-    fit instead of 13 s). A fresh XLA compilation serialises whole. The cache is switched off
-    and its state reset while any such compilation runs (JAX reads the setting once per
-    process, so the reset is needed; two threads may compile at once, see
-    :meth:`Program.prefetch`, and the last to finish switches it on again)."""
-    import jax
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    with _fresh_lock:
-        if _fresh[0] == 0:
-            _fresh[1] = bool(jax.config.jax_enable_compilation_cache
-                             and jax.config.jax_compilation_cache_dir is not None)
-            if _fresh[1]:
-                jax.config.update("jax_enable_compilation_cache", False)
-                cc.reset_cache()
-        _fresh[0] += 1
-    try:
-        return lowered.compile(compiler_options=options)
-    finally:
-        with _fresh_lock:
-            _fresh[0] -= 1
-            if _fresh[0] == 0 and _fresh[1]:
-                jax.config.update("jax_enable_compilation_cache", True)
-                cc.reset_cache()
-
-
 #: XLA options of a program compiled with ``quick_compile`` on a CPU: XLA:CPU's elemental kernel
-#: emitters instead of its newer MLIR fusion emitters, which build an MLIR pipeline per kernel.
-#: Measured with jaxlib 0.10.2 on this project's 2-core CPU, in one process, each program
-#: compiled both ways (the 40-layer symmetric Couette benchmark scene; fits/dem_shear_U0.1):
-#:
-#: - compile CPU time: the solver 5.2 s instead of 7.3 s, its post program 1.2 s instead of 2.1 s;
-#: - one call: the benchmark solver 0.95 ms instead of 1.30 ms; the single programs of
-#:   fits/dem_shear_U0.1 0.78x-1.13x;
-#: - but vmapped fits run up to 2.3x slower (fits/dem_shear_U0.1's bootstrap batches), so batched
-#:   programs keep the default;
-#: - values: the same bits for the benchmark scene and the Couette scenes; the incline scenes'
-#:   elementary functions round differently (fitted values within 2e-11 relative, inside the
-#:   solver's tolerance).
-#:
-#: The executables serialise whole: every bundled scene compiled this way loads and runs in a
-#: later process (tests/test_cache.py checks one in a subprocess).
+#: emitters instead of its newer MLIR fusion emitters, which build an MLIR pipeline per kernel:
+#: single programs (one fit, its post quantities) compile in about two thirds of the time and
+#: run as fast; batched programs keep XLA's defaults (their vmapped loops run slower this way).
+#: Measurements: benchmarks/RESULTS.md. The executables serialise whole (tests/test_cache.py).
 QUICK_COMPILE_CPU = {"xla_cpu_use_fusion_emitters": False}
-
-
-_lapack_lock = threading.Lock()
-_lapack_ready = False
-
-
-def _initialize_lapack() -> None:
-    """jaxlib's LAPACK kernels initialised (``jax._src.lax.linalg.initialize_lapack``), without
-    importing the whole of ``scipy.linalg``.
-
-    jaxlib's ``initialize`` takes the routines from the function tables of two extension modules,
-    ``scipy.linalg.cython_blas`` and ``scipy.linalg.cython_lapack``; importing them runs
-    ``scipy/linalg/__init__.py`` first, which imports the rest of ``scipy.linalg`` (0.15-0.19 s
-    here, against 0.01 s for the two modules): a tenth of a warm ``granjax fit``, whose solver is
-    the only user of LAPACK in it (``fit/_linalg.py``). So the two modules are imported under a
-    stand-in package (the folder of ``scipy.linalg``, without running its ``__init__``), which is
-    then removed with them: a later ``import scipy.linalg`` in the process imports everything
-    as it would have (the modules are imported again, from the same shared library). The import
-    system's global lock is held meanwhile, so no other thread's import can see the stand-in.
-    Where anything of this fails, or ``scipy.linalg`` is imported already, it is the plain
-    ``initialize_lapack``. (Own code: a start-up shortcut around jaxlib's choice of import.)"""
-    global _lapack_ready
-    if _lapack_ready:
-        return
-    from jax._src.lax.linalg import initialize_lapack
-
-    with _lapack_lock:
-        if not _lapack_ready:
-            if not _initialize_lapack_alone(initialize_lapack):
-                initialize_lapack()
-            _lapack_ready = True
-
-
-def _initialize_lapack_alone(initialize) -> bool:
-    """``initialize()`` with ``scipy.linalg`` a stand-in (see :func:`_initialize_lapack`);
-    whether it ran. Nothing is left of the stand-in either way."""
-    import sys
-
-    names = ("scipy.linalg", "scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
-    if names[0] in sys.modules:
-        return False
-    try:
-        import _imp
-        import importlib.util
-        import types
-
-        # found (and scipy itself imported) before the lock: under it, only the two extension
-        # modules are imported, which no other thread imports but through scipy.linalg (whose
-        # own module in sys.modules makes this give up, below)
-        spec = importlib.util.find_spec(names[0])
-    except ImportError:
-        return False
-    if spec is None or not spec.submodule_search_locations:
-        return False
-    _imp.acquire_lock()  # re-entrant: this thread's own imports below go on
-    try:
-        if names[0] in sys.modules:
-            return False
-        stand_in = types.ModuleType(names[0])
-        stand_in.__path__ = list(spec.submodule_search_locations)
-        sys.modules[names[0]] = stand_in
-        try:
-            initialize()
-            return True
-        except Exception:  # noqa: BLE001 - the caller initialises the plain way
-            return False
-        finally:
-            for name in names:
-                sys.modules.pop(name, None)
-    finally:
-        _imp.release_lock()
-
-
-_locations_lock = threading.RLock()
-
-
-@contextlib.contextmanager
-def _without_locations():
-    """Lower granjax's programs without source locations (each operation's name stack and line).
-
-    Why: the locations become every HLO instruction's metadata, which the serialised executable
-    carries and a later process parses when it loads it: without them a batched solver's entry
-    is 22 % smaller (2.50 MB against 3.20 MB for the 200-profile table of benchmarks/
-    bench_startup.py) and loads 10 % faster, and a cold fit's lowering and compile are shorter
-    (the fits' numbers are the same bit for bit: locations are debug information). JAX has no
-    public switch for it: the lowering's own ``source_info_to_location`` is replaced, for
-    granjax's lowerings only, under a lock (two lowerings at once must not restore each other's
-    replacement), and left alone where this JAX has none of that name."""
-    try:
-        from jax._src.interpreters import mlir
-        from jax._src.lib.mlir import ir
-
-        original = mlir.source_info_to_location
-    except (ImportError, AttributeError):
-        yield
-        return
-    with _locations_lock:
-        mlir.source_info_to_location = lambda *args, **kwargs: ir.Location.unknown()
-        try:
-            yield
-        finally:
-            mlir.source_info_to_location = original
 
 
 class Program:
@@ -424,8 +321,7 @@ class Program:
 
     @functools.cached_property
     def _options(self) -> dict | None:
-        """XLA's compile options for this program (None: XLA's defaults); part of its id, so
-        found once, not at every call."""
+        """XLA's compile options for this program (None: XLA's defaults); part of its id."""
         if not self.quick_compile:
             return None
         import jax
@@ -437,8 +333,8 @@ class Program:
         return hashlib.sha256(text.encode()).hexdigest()[:40]
 
     def _path(self, ident) -> Path | None:
-        base = cache_dir()
-        return None if base is None else base / "programs" / f"{self.name}-{ident}.bin"
+        store = _store()
+        return None if store is None else store[0] / f"{self.name}-{ident}.bin"
 
     def is_ready(self, *args) -> bool:
         ident = self._id(args)
@@ -454,12 +350,9 @@ class Program:
         background thread. Nothing happens where it is in memory already or on its way. (So an
         error in tracing the program is raised here, where it was to be raised by the call.)
 
-        Why: a warm process spends a few tenths of a second in each load (parsing the program's
-        HLO; fits/dem_shear_U0.1 loads seven, 3.4 s), and the scene layer knows which programs
-        it will call before it calls them: loaded on the other core while the fits run, the time
-        is hidden. A cold process compiles a fit's solver and its post-fit quantities at once:
-        XLA's compilation releases the GIL. (Own code: standard-library worker threads for each
-        kind of job are all it takes.)"""
+        Why: the scene layer knows which programs it will call before it calls them; loaded (or
+        compiled: XLA releases the GIL) on the other core while the fits run, the time is
+        hidden."""
         ident = self._id(args)
         path = self._path(ident)
         with _lock:
@@ -470,10 +363,8 @@ class Program:
                 return
             if not compile:
                 return
-        # traced and lowered here, under the GIL as it would be in any thread, so that programs
-        # prefetched in turn reach XLA in that order (see fit_one in scene/_driver.py: the
-        # short one first, whose XLA compile then overlaps the next one's tracing); only XLA's
-        # compile, which releases the GIL, runs in the background
+        # traced and lowered here, so that programs prefetched in turn reach XLA in that order;
+        # only XLA's compile, which releases the GIL, runs in the background
         lowered = self._lower(args)
         with _lock:
             if ident not in _memory and ident not in _pending:
@@ -508,65 +399,39 @@ class Program:
             return exe
 
     def __call__(self, *args):
-        exe = self.executable(*args)
-        if id(exe) not in _from_disk:
-            return exe(*args)
-        try:
-            # a loaded program's call is waited for: its failure (below) surfaces only when the
-            # result is read, which is outside this method under asynchronous dispatch
-            import jax
-
-            return jax.block_until_ready(exe(*args))  # every call: a kernel may sit in a branch
-        except Exception as exc:  # noqa: BLE001 - only a loaded program's missing kernel is handled
-            if not _missing_kernel(exc):
-                raise
-        # jaxlib 0.10's CPU executables can be serialised without some of their kernels (one
-        # cause found and avoided: an executable JAX's persistent cache served, see
-        # _compile_fresh): calling such an entry fails with NOT_FOUND "Function <kernel> not
-        # found" (the call did nothing). The entry is dropped and the program compiled here
-        # (the functions are pure: calling again is safe).
-        ident = self._id(args)
-        path = self._path(ident)
-        with _lock:
-            current = _memory.get(ident)
-            if current is not None and current is not exe:
-                exe = current  # another thread (the chunks of a batch) compiled it already
-            else:
-                _memory.pop(ident, None)
-                if path is not None:
-                    try:
-                        path.unlink()
-                    except OSError:
-                        pass
-                compile_stats["broken"] = compile_stats.get("broken", 0) + 1
-                exe = _memory[ident] = self._compile(args, path)
-        return exe(*args)
+        return self.executable(*args)(*args)
 
     @staticmethod
     def _load(path):
-        if path is None or not path.is_file():
+        """The executable in the entry ``path``, or None (no entry, or one whose checksum does
+        not match: it is removed where the folder allows and counted as ``rejected``)."""
+        store = _store()
+        if path is None or store is None:
             return None
-        if _crashed_loading(path):
-            return None  # compiled again (and written anew) by the caller
-        marker = path.with_name(f"{path.name}.loading-{os.getpid()}")
+        try:
+            with open(path, "rb") as f:
+                data = f.read()
+        except OSError:
+            return None
+        head = len(_MAGIC) + 32
+        sealed = data[:len(_MAGIC)] == _MAGIC and len(data) > head
+        if not (sealed and hmac.compare_digest(data[len(_MAGIC):head], _seal(store[1], path.name, data[head:]))):
+            compile_stats["rejected"] += 1
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            return None
         try:
             from jax.experimental import serialize_executable
 
-            marker.touch()
-            with open(path, "rb") as f:
-                blob, in_tree, out_tree, needs_lapack = pickle.load(f)
-            if needs_lapack:  # LAPACK kernels find their routines only once initialised
-                _initialize_lapack()
+            needs_lapack, blob, in_tree, out_tree = pickle.loads(data[head:])  # sealed by us
+            if needs_lapack:
+                _jax_compat.prepare_lapack()
             exe = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
-        except Exception:  # noqa: BLE001 - a stale or corrupt entry is compiled again
+        except Exception:  # noqa: BLE001 - an entry of another jaxlib build is compiled again
             return None
-        finally:
-            try:
-                marker.unlink()
-            except OSError:
-                pass
         compile_stats["loaded"] += 1
-        _from_disk.add(id(exe))
         return exe
 
     def _lower(self, args):
@@ -576,12 +441,7 @@ class Program:
         import jax
 
         started, t = time.time(), time.perf_counter()
-        if jax.default_backend() == "cpu":
-            # before lowering: JAX's lowering of a LAPACK call initialises LAPACK itself, the
-            # plain way, importing the whole of scipy.linalg (0.3 s of a cold granjax fit)
-            _initialize_lapack()
-        with _without_locations():
-            return jax.jit(self.fn).lower(*args), started, t
+        return jax.jit(self.fn).lower(*args), started, t
 
     def _compile(self, args, path, lowered=None):
         """The executable for ``args`` (from ``lowered``, :meth:`_lower`, where given), written to
@@ -589,26 +449,12 @@ class Program:
         import time
 
         lowered, started, t = lowered or self._lower(args)
-        exe = _compile_fresh(lowered, self._options)
+        exe = lowered.compile(compiler_options=self._options)
         dt = time.perf_counter() - t
         size = 0
-        if path is not None:
-            try:
-                from jax.experimental import serialize_executable
-
-                blob, in_tree, out_tree = serialize_executable.serialize(exe)
-                # the names of its custom calls are in the serialised HLO (searching the bytes
-                # takes a millisecond; rendering the lowered module as text, 60 ms for a solver)
-                needs_lapack = b"lapack_" in blob
-                payload = pickle.dumps((blob, in_tree, out_tree, needs_lapack))
-                size = len(payload)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-                with os.fdopen(fd, "wb") as f:
-                    f.write(payload)
-                os.replace(tmp, path)
-            except Exception:  # noqa: BLE001 - caching is an optimisation, never an error
-                pass
+        store = _store()
+        if path is not None and store is not None and _jax_compat.can_serialize():
+            size = self._write(path, store[1], lowered, exe)
         report = os.environ.get("GRANJAX_COMPILE_STATS")
         with _stats_lock:  # two compiles may end at once (see prefetch)
             compile_stats["compiled"] += 1
@@ -623,5 +469,36 @@ class Program:
                     tmp.write_text(json.dumps(compile_stats, indent=1))
                     os.replace(tmp, report)
                 except Exception:  # noqa: BLE001 - e.g. a key added by another thread meanwhile
-                    pass
+                    try:
+                        tmp.unlink()
+                    except OSError:
+                        pass
         return exe
+
+    @staticmethod
+    def _write(path: Path, key: bytes, lowered, exe) -> int:
+        """Write the sealed entry (temporary file, then rename); its size, 0 where it could not
+        be written (caching is an optimisation, never an error)."""
+        tmp = None
+        try:
+            from jax.experimental import serialize_executable
+
+            blob, in_tree, out_tree = serialize_executable.serialize(exe)
+            needs_lapack = "lapack" in lowered.as_text()
+            payload = pickle.dumps((needs_lapack, blob, in_tree, out_tree))
+            data = _MAGIC + _seal(key, path.name, payload) + payload
+            _remove_stale_temporaries(path.parent)
+            fd, tmp = tempfile.mkstemp(prefix=f".tmp-{os.getpid()}-", dir=path.parent)
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+            tmp = None
+            return len(data)
+        except Exception:  # noqa: BLE001 - disk full, read-only folder, an unserialisable program
+            return 0
+        finally:
+            if tmp is not None:
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass

@@ -198,9 +198,6 @@ def fit_one(scene: str, folder: str, plots: bool = True) -> dict:
     from ._errors import DataError, GranjaxError, ParameterError
 
     try:
-        from ._cache import enable_compilation_cache
-
-        enable_compilation_cache()
         from . import fit_scene
 
         result = fit_scene(scene, progress=False)

@@ -205,35 +205,6 @@ def _figures(args):
     return write_scene_plots
 
 
-#: True in a process that ``granjax`` (the console script) owns: :func:`main` without ``argv``
-_OWN_PROCESS = False
-
-
-def _import_engine() -> None:
-    """Import JAX and granjax's fit path with Python's cyclic garbage collector paused, then
-    freeze what they built (``gc.freeze``: later collections leave those objects alone).
-
-    Why: the imports build some 700 modules' objects and no garbage, and the collector,
-    triggered every 700 new objects, walked them again and again; later collections (a cold
-    fit's tracing makes many objects) walked them too. Measured on the 2-core CPU of the
-    benchmarks, 8 interleaved rounds: a warm ``granjax fit`` of the 200-profile table of
-    ``benchmarks/bench_startup.py`` 1.07 s against 1.20 s (median), the same as with the
-    collector off for the whole process (1.09 s). Only in the console script's own process,
-    which ends when the command does: a notebook's or a test's process keeps its collector."""
-    import gc
-
-    gc.disable()
-    try:
-        import jax  # noqa: F401
-        from jax.experimental import serialize_executable  # noqa: F401
-
-        from . import fit  # noqa: F401
-        from .scene import _driver  # noqa: F401
-    finally:
-        gc.enable()
-    gc.freeze()
-
-
 def _run(args) -> int:
     from .scene import _api
     from .scene._output import check_output_dir
@@ -246,9 +217,9 @@ def _run(args) -> int:
         return EXIT_OK
     from ._errors import DataError, OutputError, ParameterError
 
-    out = args.out if getattr(args, "out", None) else _default_out(args.scene)
+    out = args.out if getattr(args, "out", None) is not None else _default_out(args.scene)
     out_error = None
-    if args.command in ("fit", "simulate") or args.out:
+    if args.command in ("fit", "simulate") or args.out is not None:
         try:
             check_output_dir(out)  # before any work: a wrong --out is reported at once
         except OutputError as exc:
@@ -261,11 +232,6 @@ def _run(args) -> int:
         raise
     if out_error is not None:
         raise out_error
-    if _OWN_PROCESS:
-        _import_engine()
-    from ._cache import enable_compilation_cache
-
-    enable_compilation_cache()
     if args.command == "fit":
         progress = False if args.no_progress or args.quiet else None
         post = ({"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples,
@@ -291,7 +257,7 @@ def _run(args) -> int:
         return EXIT_OK
     if args.command == "compare":
         table = _api.compare_scene(scene)
-        if args.out:
+        if args.out is not None:
             from .scene._output import write_output_dir
 
             write_output_dir(out, lambda tmp: table.to_csv(tmp / "compare.csv"))
@@ -333,8 +299,6 @@ def main(argv=None) -> int:
     ``fit-many``: its worker processes would inherit the blocked signals, and it stops them
     itself, see :mod:`granjax._many`)."""
     if argv is None:
-        global _OWN_PROCESS
-        _OWN_PROCESS = True
         if sys.argv[1:2] != ["fit-many"]:  # fit-many stops its cluster itself on Ctrl-C
             _signals.install()
         code = _main(None)

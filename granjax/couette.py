@@ -395,9 +395,49 @@ def _tridiagonal_of(linear_fn, m, dtype):
     return dl, d, du
 
 
+def _gtsv(dl, d, du, b):
+    """Solve the tridiagonal system ``A x = b`` by Gaussian elimination with partial pivoting.
+
+    ``dl[i] = A[i, i-1]`` (``dl[0]`` unused), ``d[i] = A[i, i]``, ``du[i] = A[i, i+1]``
+    (``du[-1]`` unused). The algorithm of LAPACK's ``dgtsv`` (row interchanges create a second
+    superdiagonal), written as two ``lax.scan`` passes of plain arithmetic, so the program holds
+    no custom call: under ``vmap`` it is elementwise work on the batch. Why not
+    ``jax.lax.linalg.tridiagonal_solve``: on the CPU it is a LAPACK custom call, and batched
+    coupled fits that ran it from two threads at once hung in XLA:CPU's thread pool (issue 39).
+    A zero pivot gives a non-finite solution, as LAPACK's ``info > 0`` does there (NaN)."""
+    m = d.shape[0]
+    if m == 1:
+        return b / d
+    # the carried row i holds entries at columns i (p) and i+1 (q) and its right-hand side s
+    nxt = (dl[1:], d[1:], jnp.concatenate([du[1:-1], jnp.zeros((1,), d.dtype)]), b[1:])
+
+    def eliminate(carry, row):
+        p, q, s = carry
+        a, bb, c, r = row  # row i+1: columns i, i+1, i+2
+        keep = jnp.abs(p) >= jnp.abs(a)  # no interchange: row i is the pivot row
+        fact = jnp.where(keep, a / p, p / a)
+        u = (jnp.where(keep, p, a), jnp.where(keep, q, bb), jnp.where(keep, 0.0, c),
+             jnp.where(keep, s, r))
+        carry = (jnp.where(keep, bb - fact * q, q - fact * bb), jnp.where(keep, c, -fact * c),
+                 jnp.where(keep, r - fact * s, s - fact * r))
+        return carry, u
+
+    (p_last, _, s_last), (up, uq, uw, us) = jax.lax.scan(eliminate, (d[0], du[0], b[0]), nxt)
+    x_last = s_last / p_last
+
+    def substitute(carry, row):
+        x1, x2 = carry  # x_{i+1}, x_{i+2}
+        p, q, w, s = row
+        x = (s - q * x1 - w * x2) / p
+        return (x, x1), x
+
+    _, xs = jax.lax.scan(substitute, (x_last, jnp.zeros((), d.dtype)), (up, uq, uw, us), reverse=True)
+    return jnp.concatenate([xs, x_last[None]])
+
+
 def _tridiagonal_solve(linear_fn, b):
     dl, d, du = _tridiagonal_of(linear_fn, b.shape[0], b.dtype)
-    return jax.lax.linalg.tridiagonal_solve(dl, d, du, b[:, None])[:, 0]
+    return _gtsv(dl, d, du, b)
 
 
 def _newton(residual_fn, x0):

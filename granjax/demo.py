@@ -100,7 +100,6 @@ def replace_block(text: str, block: str) -> str:
 
 
 def main(argv=None) -> int:
-    from ._cache import enable_compilation_cache
     from ._errors import GranjaxError
     from .plot import write_scene_plots
     from .scene import fit_scene
@@ -108,7 +107,6 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     readme = "--readme" in argv
     argv = [a for a in argv if a != "--readme"]
-    enable_compilation_cache()
     root = _fits_dir(argv)
     scenes = sorted(root.glob("*/scene.toml"))
     failures = 0

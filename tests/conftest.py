@@ -14,6 +14,12 @@ def pytest_configure(config):
         # result depends on which worker filled a shared cache first. (This was first turned off
         # for worker crashes in jaxlib; their cause was the memory-map budget, see below.)
         os.environ["GRANJAX_CACHE_DIR"] = "off"
+    if "XDG_CONFIG_HOME" not in os.environ:
+        # the program cache's key (granjax._cache) of the tests that switch the cache on lives
+        # in a folder of the test session's own, not in the user's ~/.config
+        import tempfile
+
+        os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="granjax-test-config-")
     os.environ.setdefault("MPLBACKEND", "Agg")
 
 
@@ -22,9 +28,14 @@ def pytest_runtest_teardown(item, nextitem):
     # maps each: without this it reaches vm.max_map_count (65,530) and dies with SIGSEGV inside
     # XLA (granjax._cache.trim_compiled explains; Program does the same before each compile).
     # Half the budget here leaves room for a test's own compiles that happen outside Program.
+    # granjax drops only its own programs; the tests' own jax.jit calls fill JAX's caches, which
+    # the test session (not the library) empties at the same moment
     from granjax._cache import trim_compiled
 
-    trim_compiled(0.5)
+    if trim_compiled(0.5):
+        import jax
+
+        jax.clear_caches()
 
 
 ROOT = Path(__file__).resolve().parents[1]

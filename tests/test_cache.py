@@ -1,5 +1,5 @@
 """The compiled-program cache (granjax._cache.Program): a later call loads the serialised
-executable; an entry that cannot run (a kernel missing from it) is dropped and compiled again."""
+executable; a damaged, foreign or hand-made entry is never run; the cache uses public JAX only."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from pathlib import Path
 
-from granjax import _cache
+from granjax import _cache, _jax_compat
 
 
 def _program(tag):
@@ -63,213 +64,267 @@ def test_a_prefetched_program_is_loaded_once_for_every_thread_that_needs_it(tmp_
     assert not _cache._pending
 
 
-def test_a_program_prefetched_to_compile_is_compiled_once_in_the_background(tmp_path, monkeypatch):
-    """``prefetch(..., compile=True)`` of a program that is not on disk compiles it in a thread
-    of its own while this thread compiles another; the call that needs it waits for that one
-    compile (no second one), and JAX's persistent cache, switched off around every fresh
-    compile, is on again once both are done."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
 
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+
+def _entry(tmp_path, tag):
+    (path,) = (tmp_path / "programs").glob(f"test-{tag}-*.bin")
+    return path
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """A program cache of this test's own, and its key outside it."""
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
     monkeypatch.setattr(_cache, "_memory", {})
-    before = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
-    jax.config.update("jax_enable_compilation_cache", True)
-    try:
-        _compiled_in_the_background(tmp_path, monkeypatch)
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before[0])
-        jax.config.update("jax_enable_compilation_cache", before[1])
-        cc.reset_cache()
+    _cache._secret.cache_clear()
+    yield tmp_path / "cache"
+    _cache._secret.cache_clear()
 
 
-def _compiled_in_the_background(tmp_path, monkeypatch):
-    import threading
-    import time
-
-    started, threads = [], set()
-    real = _cache._compile_fresh
-
-    def compile_fresh(lowered, options=None):
-        started.append(time.perf_counter())
-        threads.add(threading.current_thread().name)
-        time.sleep(0.3)  # both compiles are under way at once
-        return real(lowered, options)
-
-    monkeypatch.setattr(_cache, "_compile_fresh", compile_fresh)
+@pytest.mark.parametrize("damage", ["flip", "truncate", "empty", "other_name"])
+def test_a_damaged_entry_is_compiled_again_never_run(cache, damage):
+    """An entry changed on disk (one bit, cut short, emptied, or a valid entry of another
+    program under this one's name) fails its checksum: compiled again, counted as rejected,
+    the same numbers."""
     x = np.linspace(0.0, 1.0, 11)
-    compiled = _cache.compile_stats["compiled"]
-    background = _program("background-compile")
-    background.prefetch(x, compile=True)
-    background.prefetch(x, compile=True)  # on its way: nothing more
-    here = np.asarray(_cache.Program("test-foreground", lambda x: jnp.cos(x) + 1.0, ("fg",))(x))
-    out = np.asarray(background(x))
-    assert _cache.compile_stats["compiled"] == compiled + 2
-    assert len(threads) == 2 and any(t.startswith("granjax-compile") for t in threads)
-    assert abs(started[1] - started[0]) < 0.3  # the two overlapped
-    assert not _cache._pending
-    assert jax.config.jax_enable_compilation_cache and _cache._fresh[0] == 0
-    np.testing.assert_array_equal(out, np.cumsum(np.sin(x)) * 2.0)
-    np.testing.assert_array_equal(here, np.cos(x) + 1.0)
-    assert len(list((tmp_path / "programs").glob("test-background-compile-*.bin"))) == 1
-
-
-def test_programs_prefetched_to_compile_in_turn_reach_xla_in_that_order_and_compile_at_once(
-        tmp_path, monkeypatch):
-    """Two programs prefetched with ``compile=True`` one after the other (a fit's solver, then
-    its post-fit quantities) are lowered in the calling thread, in that order, and compiled by
-    XLA in two background threads at the same time; each is compiled once, and the calls find
-    them compiled."""
-    import threading
-    import time
-
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(_cache, "_memory", {})
-    events, real = [], _cache._compile_fresh
-
-    def compile_fresh(lowered, options=None):
-        events.append((lowered.as_text().count("cosine"), threading.current_thread().name,
-                       time.perf_counter()))
-        time.sleep(1.0)  # the second compile starts while the first is under way
-        return real(lowered, options)
-
-    monkeypatch.setattr(_cache, "_compile_fresh", compile_fresh)
-    x = np.linspace(0.0, 1.0, 11)
-    compiled = _cache.compile_stats["compiled"]
-    first = _cache.Program("test-first", lambda x: jnp.cos(x) * 3.0, ("first",))
-    second = _program("second")
-    first.prefetch(x, compile=True)
-    second.prefetch(x, compile=True)
-    assert np.asarray(second(x)).tolist() == (np.cumsum(np.sin(x)) * 2.0).tolist()
-    assert np.asarray(first(x)).tolist() == (np.cos(x) * 3.0).tolist()
-    assert _cache.compile_stats["compiled"] == compiled + 2
-    assert [e[0] > 0 for e in events] == [True, False]  # the first program reached XLA first
-    assert all(e[1].startswith("granjax-compile") for e in events)
-    assert len({e[1] for e in events}) == 2 and events[1][2] - events[0][2] < 1.0  # at once
-    assert not _cache._pending
-
-
-class _Pending:
-    """An asynchronously dispatched result whose program fails when it is waited for."""
-
-    def block_until_ready(self):
-        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function wrapped_broadcast.5 not found (type id: 1)")
-
-
-@pytest.mark.parametrize("when", ["at the call", "when the result is read"])
-def test_an_entry_missing_a_kernel_is_compiled_again(tmp_path, monkeypatch, when):
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
-    x = np.linspace(0.0, 1.0, 5)
-    monkeypatch.setattr(_cache, "_memory", {})  # compiled here, written to this tmp_path
-    prog = _program("broken")
-    expected = np.asarray(prog(x))
-    monkeypatch.setattr(_cache, "_memory", {})
-
-    def broken(*args):
-        if when == "when the result is read":
-            return _Pending()
-        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function broadcast_copy_fusion not found (type id: 1)")
-
-    real_load = _cache.Program._load
-
-    def load(path):
-        exe = real_load(path)
-        assert exe is not None
-        _cache._from_disk.add(id(broken))
-        return broken
-
-    monkeypatch.setattr(_cache.Program, "_load", staticmethod(load))
-    before = _cache.compile_stats.get("broken", 0)
-    got = np.asarray(_program("broken")(x))
+    expected = np.asarray(_program("damaged")(x))
+    path = _entry(cache, "damaged")
+    data = bytearray(path.read_bytes())
+    if damage == "flip":
+        data[len(data) // 2] ^= 0x10
+    elif damage == "truncate":
+        data = data[: len(data) // 3]
+    elif damage == "empty":
+        data = bytearray()
+    else:
+        _cache.Program("test-other", lambda x: jnp.cos(x), ("test", "other"))(x)
+        data = bytearray(_entry(cache, "other").read_bytes())
+    path.write_bytes(bytes(data))
+    _cache._memory.clear()
+    stats = dict(_cache.compile_stats)
+    got = np.asarray(_program("damaged")(x))
     np.testing.assert_array_equal(got, expected)
-    assert _cache.compile_stats["broken"] == before + 1
-    assert len(list((tmp_path / "programs").glob("test-broken-*.bin"))) == 1  # written anew
+    assert _cache.compile_stats["rejected"] == stats["rejected"] + 1
+    assert _cache.compile_stats["compiled"] == stats["compiled"] + 1
+    assert _cache.compile_stats["loaded"] == stats["loaded"]
+    _cache._memory.clear()
+    np.asarray(_program("damaged")(x))  # written anew: the next process loads it
+    assert _cache.compile_stats["loaded"] == stats["loaded"] + 1
 
 
-def test_threads_that_meet_one_broken_entry_compile_it_once(tmp_path, monkeypatch):
-    """The chunks of a batch call one program from several threads: where its loaded entry is
-    missing a kernel, the first thread compiles it again and the others use that."""
-    import threading
+def test_a_hand_made_entry_never_runs_its_code(cache, tmp_path):
+    """A pickle put into the cache by someone else (it would create a file when unpickled) is
+    rejected by its missing HMAC before anything is unpickled."""
+    import pickle
 
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    x = np.linspace(0.0, 1.0, 5)
+    _program("evil")(x)
+    path = _entry(cache, "evil")
+    witness = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(witness), "w"))
+
+    for payload in (pickle.dumps(Evil()), _cache._MAGIC + b"\0" * 32 + pickle.dumps(Evil())):
+        path.write_bytes(payload)
+        _cache._memory.clear()
+        np.testing.assert_array_equal(np.asarray(_program("evil")(x)), np.cumsum(np.sin(x)) * 2.0)
+        assert not witness.exists()
+
+
+def test_an_entry_sealed_with_another_users_key_is_rejected(cache, tmp_path, monkeypatch):
+    x = np.linspace(0.0, 1.0, 5)
+    _program("keyed")(x)
+    _cache._memory.clear()
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "other-user"))
+    _cache._secret.cache_clear()
+    rejected = _cache.compile_stats["rejected"]
+    _program("keyed")(x)
+    assert _cache.compile_stats["rejected"] == rejected + 1
+
+
+def test_the_key_is_private_and_outside_the_cache(cache, tmp_path):
+    _program("key")(np.ones(3))
+    key = tmp_path / "config" / "granjax" / "cache.key"
+    assert key.is_file() and len(key.read_bytes()) == 32
+    assert os.stat(key).st_mode & 0o077 == 0 and os.stat(key.parent).st_mode & 0o077 == 0
+    assert not any(p.name == "cache.key" for p in cache.rglob("*"))
+
+
+@pytest.mark.parametrize("what", ["cache", "key"])
+def test_a_cache_others_may_write_is_not_used(cache, tmp_path, what):
+    """A cache folder writable by other users (or a key readable by them) could hold entries
+    someone else made: the cache is then not used at all, and compile_stats says why."""
+    x = np.linspace(0.0, 1.0, 4)
+    _program("open")(x)
+    if what == "cache":
+        os.chmod(cache, 0o777)
+    else:
+        os.chmod(tmp_path / "config" / "granjax" / "cache.key", 0o644)
+    _cache._secret.cache_clear()
+    _cache._memory.clear()
+    stats = dict(_cache.compile_stats)
+    np.testing.assert_array_equal(np.asarray(_program("open")(x)), np.cumsum(np.sin(x)) * 2.0)
+    assert _cache.compile_stats["loaded"] == stats["loaded"]
+    assert _cache.compile_stats["compiled"] == stats["compiled"] + 1
+    assert ("writable by other users" if what == "cache" else "readable by other users") in _cache.compile_stats["note"]
+    assert not _program("open").is_ready(x) or _cache._memory
+
+
+def test_loading_writes_nothing_so_a_read_only_cache_serves(cache):
+    """A load leaves the cache folder exactly as it was (no marker files: a read-only cache is
+    used, and an interrupted load leaves nothing that invalidates a good entry)."""
     x = np.linspace(0.0, 1.0, 6)
-    monkeypatch.setattr(_cache, "_memory", {})
-    expected = np.asarray(_program("broken-threads")(x))
-    monkeypatch.setattr(_cache, "_memory", {})
-    gate = threading.Barrier(3)
-
-    def broken(*args):
-        gate.wait(timeout=30)  # all three threads hold the broken entry before any compiles
-        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function broadcast_copy_fusion not found (type id: 1)")
-
-    def load(path):
-        _cache._from_disk.add(id(broken))
-        return broken
-
-    monkeypatch.setattr(_cache.Program, "_load", staticmethod(load))
-    compiled = _cache.compile_stats["compiled"]
-    out = [None] * 3
-
-    def call(i):
-        out[i] = np.asarray(_program("broken-threads")(x))
-
-    threads = [threading.Thread(target=call, args=(i,)) for i in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(60)
-    assert _cache.compile_stats["compiled"] == compiled + 1
-    for got in out:
-        np.testing.assert_array_equal(got, expected)
+    _program("ro")(x)
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in (cache / "programs").iterdir())
+    _cache._memory.clear()
+    loaded = _cache.compile_stats["loaded"]
+    _program("ro")(x)
+    assert _cache.compile_stats["loaded"] == loaded + 1
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in (cache / "programs").iterdir()) == before
 
 
-def test_other_runtime_errors_are_not_swallowed(tmp_path, monkeypatch):
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", "off")
-    prog = _cache.Program("test-raise", lambda x: x, ("test", "raise"))
-
-    class Boom(RuntimeError):
-        pass
-
-    def exe(*args):
-        raise Boom("RESOURCE_EXHAUSTED: out of memory")
-
-    monkeypatch.setattr(prog, "executable", lambda *args: exe)
-    _cache._from_disk.add(id(exe))
-    try:
-        prog(np.zeros(2))
-    except Boom:
-        pass
-    else:  # pragma: no cover
-        raise AssertionError("the error was swallowed")
-
-
-def test_an_entry_whose_loader_died_is_compiled_again(tmp_path, monkeypatch):
-    """A process that crashed in jaxlib's native deserialisation leaves its ``.loading-<pid>``
-    marker: the next process removes that entry and compiles the program again (once)."""
+def test_failed_and_interrupted_writes_leave_no_temporary_files(cache, monkeypatch):
+    """A write that fails (a full disk) removes its temporary file; the temporary file of a
+    process that died mid-write (SIGKILL) is removed by the next write."""
     import subprocess
     import sys
 
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(_cache, "_memory", {})
-    x = np.linspace(0.0, 1.0, 6)
-    expected = np.asarray(_program("died")(x))
-    (entry,) = (tmp_path / "programs").glob("test-died-*.bin")
+    x = np.linspace(0.0, 1.0, 7)
+    _program("tmp-a")(x)
+    programs = cache / "programs"
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True, check=True).stdout.strip()
-    (entry.parent / f"{entry.name}.loading-{dead}").touch()
-    alive = entry.parent / f"{entry.name}.loading-{os.getpid()}-x"  # not a pid: ignored
-    alive.touch()
-    monkeypatch.setattr(_cache, "_memory", {})
-    stats = dict(_cache.compile_stats)
-    got = np.asarray(_program("died")(x))
-    np.testing.assert_array_equal(got, expected)
-    assert _cache.compile_stats["compiled"] == stats["compiled"] + 1
-    assert _cache.compile_stats["loaded"] == stats["loaded"]
-    assert not list(entry.parent.glob(f"{entry.name}.loading-{dead}"))
-    assert entry.is_file()  # written anew
-    monkeypatch.setattr(_cache, "_memory", {})
-    np.asarray(_program("died")(x))  # a later process loads it again
-    assert _cache.compile_stats["loaded"] == stats["loaded"] + 1
+    (programs / f".tmp-{dead}-abc").write_bytes(b"partial")
+    (programs / f".tmp-{os.getpid()}-mine").write_bytes(b"being written")  # alive: left alone
+
+    real_fdopen = os.fdopen
+
+    def full_disk(fd, *args, **kwargs):
+        f = real_fdopen(fd, *args, **kwargs)
+
+        class Full:
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                f.close()
+
+            def write(self, data):
+                raise OSError(28, "No space left on device")
+
+        return Full()
+
+    monkeypatch.setattr(_cache.os, "fdopen", full_disk)
+    np.asarray(_program("tmp-b")(x))  # runs although its entry could not be written
+    monkeypatch.setattr(_cache.os, "fdopen", real_fdopen)
+    names = sorted(p.name for p in programs.iterdir())
+    assert names == sorted([_entry(cache, "tmp-a").name, f".tmp-{os.getpid()}-mine"])
+
+
+def test_the_key_of_an_entry_covers_every_source_file_of_the_package(tmp_path, monkeypatch):
+    """The fingerprint is computed over every .py file of the package (no hand-kept list): a
+    change in any module, a plotting one too, gives other entries."""
+    import shutil
+
+    import granjax
+
+    copy = tmp_path / "granjax"
+    shutil.copytree(Path(granjax.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(_cache, "__file__", str(copy / "_cache.py"))
+    first = _cache._source_fingerprint()
+    assert first == _cache._source_fingerprint()
+    for name in ("plot/_common.py", "scene/_load.py", "_text.py"):
+        with open(copy / name, "a") as f:
+            f.write("\n# changed\n")
+        assert _cache._source_fingerprint() != first
+        first = _cache._source_fingerprint()
+
+
+def test_with_the_cache_off_the_numbers_are_the_same(cache, monkeypatch):
+    x = np.linspace(0.0, 2.0, 13)
+    on = np.asarray(_program("onoff")(x))
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", "off")
+    _cache._memory.clear()
+    off = np.asarray(_program("onoff")(x))
+    np.testing.assert_array_equal(on, off)
+
+
+_JAX_CACHE_PROBE = '''
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import granjax
+from granjax import _cache, _jax_compat
+x = np.linspace(0.0, 1.0, 8)
+if sys.argv[1] == "on":
+    granjax.enable_compilation_cache()  # the user's choice: JAX's persistent cache on
+progs = [_cache.Program(f"test-jaxcache-{t}", lambda x, t=t: jnp.cumsum(jnp.sin(x)) + len(t), ("jc", t))
+         for t in sys.argv[2:]]
+outs = [np.asarray(p(x)).tolist() for p in progs]
+print(json.dumps({"can": _jax_compat.can_serialize(), "outs": outs,
+                  **{k: v for k, v in _cache.compile_stats.items() if k != "programs"}}))
+'''
+
+
+def test_while_jax_s_persistent_cache_is_on_no_entry_is_written(cache, tmp_path):
+    """An executable JAX's persistent cache served serialises without its kernels (jaxlib 0.10):
+    while the user has that cache on, granjax writes no entries (it still loads its own)."""
+    import json
+    import subprocess
+    import sys
+
+    probe = tmp_path / "probe.py"
+    probe.write_text(_JAX_CACHE_PROBE)
+
+    def run(*argv):
+        out = subprocess.run([sys.executable, str(probe), *argv], env=dict(os.environ), capture_output=True,
+                             text=True, check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first = run("off", "a")
+    assert first["can"] and first["compiled"] == 1
+    second = run("on", "a", "b")
+    assert not second["can"] and second["loaded"] == 1 and second["compiled"] == 1
+    assert [p.name.split("-")[2] for p in (cache / "programs").glob("test-jaxcache-*")] == ["a"]
+    assert second["outs"][0] == first["outs"][0]
+
+
+def test_where_the_cache_does_not_apply_programs_are_plain_jit(cache, monkeypatch):
+    monkeypatch.setattr(_jax_compat, "TESTED", ())
+    x = np.linspace(0.0, 1.0, 5)
+    np.testing.assert_array_equal(np.asarray(_program("untested")(x)), np.cumsum(np.sin(x)) * 2.0)
+    assert not (cache / "programs").exists() or not list((cache / "programs").iterdir())
+
+
+def test_the_package_uses_no_private_jax_and_replaces_no_jax_or_scipy_function():
+    """No ``jax._src`` import, and no assignment to an attribute of a JAX or SciPy module, in any
+    source file of the package (the program cache once patched JAX's lowering)."""
+    import ast
+    import re
+
+    import granjax
+
+    root = Path(granjax.__file__).parent
+    offenders = []
+    for path in sorted(root.rglob("*.py")):
+        text = path.read_text()
+        if re.search(r"jax\._src|jax\.interpreters|jaxlib\.(?!__version__)", text):
+            offenders.append(f"{path.name}: private JAX")
+        for node in ast.walk(ast.parse(text)):
+            targets = node.targets if isinstance(node, ast.Assign) else (
+                [node.target] if isinstance(node, (ast.AugAssign, ast.AnnAssign)) else [])
+            for t in targets:
+                base = t
+                while isinstance(base, ast.Attribute):
+                    base = base.value
+                if isinstance(t, ast.Attribute) and isinstance(base, ast.Name) and base.id in (
+                        "jax", "jnp", "lax", "jaxlib", "scipy", "mlir", "xla_client"):
+                    offenders.append(f"{path.name}:{node.lineno}")
+        if "clear_caches" in text or "gc.freeze" in text:
+            offenders.append(f"{path.name}: clears or freezes caches")
+    assert offenders == []
 
 
 # Skipped off Linux only: there is no vm.max_map_count (nor /proc/self/maps) to measure, and
@@ -282,7 +337,6 @@ def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatc
     # vm.max_map_count and died with SIGSEGV inside XLA. Here the budget is set just above the
     # current use, 40 programs are compiled, and trimming must give the maps back.
     monkeypatch.setattr(_cache, "_memory", {})
-    monkeypatch.setattr(_cache, "_from_disk", set())
     monkeypatch.setattr(_cache, "_after_trim", 0)
     progs = [_cache.Program(f"test-maps-{i}", lambda x, i=i: jnp.cumsum(jnp.sin(x)) * i, ("maps", i))
              for i in range(40)]
@@ -300,6 +354,9 @@ def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatc
     assert _cache.trim_compiled(0.9)
     assert _cache.compile_stats["trimmed"] == trimmed + 1
     assert _cache._memory == {}
+    # granjax gives its executables back; JAX's own lowering caches, which also hold the user's
+    # programs, are the caller's to empty (the test session does, as here: tests/conftest.py)
+    jax.clear_caches()
     assert _cache._map_count() < before + (grown - before) / 2
     # a program called after the trim compiles again and gives the same numbers
     np.testing.assert_array_equal(np.asarray(progs[3](x)), np.cumsum(np.sin(x)) * 3)
@@ -325,59 +382,6 @@ def test_maps_held_elsewhere_do_not_make_every_call_trim(monkeypatch):
 def test_no_trim_where_the_map_limit_is_unknown(monkeypatch):
     monkeypatch.setattr(_cache, "_MAP_LIMIT", 0)
     assert not _cache.trim_compiled(0.0)
-
-
-_PROBE = '''
-import json, sys
-import jax, jax.numpy as jnp, numpy as np
-import granjax
-from granjax import _cache
-granjax.enable_compilation_cache()  # JAX's persistent cache on, as in the CLI and the notebooks
-
-def fn(x, y):
-    def body(c, _):
-        return jnp.tanh(c @ y) + jnp.sort(c, axis=0) * 0.1, None
-    z, _ = jax.lax.scan(body, x, None, length=5)
-    return jnp.linalg.solve(y @ y.T + 3 * jnp.eye(y.shape[0]), z).sum() + jnp.cumsum(z).max()
-
-args = (jnp.asarray(np.linspace(0, 1, 64).reshape(8, 8)), jnp.asarray(np.eye(8) + 0.1))
-if sys.argv[1] == "jit":  # the same program compiled by plain jax.jit: JAX's cache holds it
-    out = jax.jit(fn).lower(*args).compile()(*args)
-else:
-    out = _cache.Program("probe", fn, "probe-v1")(*args)
-stats = {k: v for k, v in _cache.compile_stats.items() if k != "programs"}
-print(json.dumps({"out": float(out), **stats}))
-'''
-
-
-def test_a_program_that_jax_s_cache_holds_is_written_whole(tmp_path):
-    """A program compiled while JAX's persistent cache already holds it (a granjax upgrade that
-    leaves the program unchanged, a deleted programs/ folder) is written so that the next
-    process loads and runs it: no NOT_FOUND "Function ... not found", no compiling again.
-
-    Before _compile_fresh, jaxlib 0.10.2 serialised the executable JAX's cache served without
-    its kernels; every later process found the entry broken and compiled again (this probe:
-    "broken": 1 in the third process)."""
-    import json
-    import subprocess
-    import sys
-
-    env = dict(os.environ, GRANJAX_CACHE_DIR=str(tmp_path))
-    probe = tmp_path / "probe.py"
-    probe.write_text(_PROBE)
-
-    def run(mode):
-        out = subprocess.run([sys.executable, str(probe), mode], env=env, capture_output=True, text=True,
-                             check=True).stdout
-        return json.loads(out.strip().splitlines()[-1])
-
-    first = run("jit")
-    assert list((tmp_path / "jax").iterdir()), "JAX's persistent cache wrote nothing"
-    second = run("program")  # JAX's cache could serve it; granjax compiles it afresh
-    assert second["compiled"] == 1 and second["loaded"] == 0
-    third = run("program")
-    assert third["loaded"] == 1 and third["compiled"] == 0 and third.get("broken", 0) == 0, third
-    assert first["out"] == second["out"] == third["out"]
 
 
 _QUICK_PROBE = '''
@@ -425,29 +429,6 @@ def test_a_quick_compiled_program_is_written_whole_and_runs_in_a_later_process(t
     assert second["outs"][1] == first["outs"][0]
 
 
-def test_quick_compile_sets_xla_options_on_a_cpu_only_for_programs_that_ask(tmp_path, monkeypatch):
-    """``quick_compile`` programs are compiled with QUICK_COMPILE_CPU (on this CPU backend), the
-    others with XLA's defaults; the option is part of the program's cache entry."""
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(_cache, "_memory", {})
-    seen = []
-    real = _cache._compile_fresh
-
-    def spy(lowered, options=None):
-        seen.append(options)
-        return real(lowered, options)
-
-    monkeypatch.setattr(_cache, "_compile_fresh", spy)
-    x = np.linspace(0.0, 1.0, 5)
-    fn = lambda x: jnp.cumsum(jnp.sin(x)) * 2.0  # noqa: E731
-    quick = _cache.Program("test-quick", fn, ("test", "quick"), quick_compile=True)
-    plain = _cache.Program("test-quick", fn, ("test", "quick"))
-    assert jax.default_backend() == "cpu"
-    np.testing.assert_array_equal(np.asarray(quick(x)), np.asarray(plain(x)))
-    assert seen == [_cache.QUICK_COMPILE_CPU, None]
-    assert quick._id((x,)) != plain._id((x,))
-
-
 _LAPACK_PROBE = '''
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
@@ -459,20 +440,15 @@ def fn(a):  # one LAPACK call each (geqrf, gesdd) on a CPU
 
 a = np.vander(np.linspace(0.5, 2.0, 7), 4)
 r, s = _cache.Program("lapack-probe", fn, "lapack-probe-v1")(a)
-loaded_without = "scipy.linalg" not in sys.modules
-import scipy.linalg, scipy.linalg.cython_lapack  # the real package, whole, as ever
 print(json.dumps({"r": np.asarray(r).tolist(), "s": np.asarray(s).tolist(),
-                  "loaded": _cache.compile_stats["loaded"],
-                  "scipy_linalg_after": [loaded_without, hasattr(scipy.linalg, "cython_lapack"),
-                                         scipy.linalg.svdvals(a).tolist()]}))
+                  "loaded": _cache.compile_stats["loaded"]}))
 '''
 
 
-def test_a_lapack_program_loads_without_importing_scipy_linalg_which_still_imports_whole(tmp_path):
+def test_a_lapack_program_loaded_by_a_later_process_runs(tmp_path):
     """A later process that loads a program with LAPACK calls initialises jaxlib's LAPACK
-    kernels without importing ``scipy.linalg`` (``_cache._initialize_lapack``): the program runs
-    with NumPy's factors, no ``scipy.linalg`` module is left behind, and importing
-    ``scipy.linalg`` afterwards gives the whole package."""
+    kernels first (``_jax_compat.prepare_lapack``, by lowering one LAPACK operation): the
+    program runs with NumPy's factors."""
     import json
     import subprocess
     import sys
@@ -492,45 +468,5 @@ def test_a_lapack_program_loads_without_importing_scipy_linalg_which_still_impor
     np.testing.assert_allclose(np.abs(second["r"]), np.abs(np.linalg.qr(a, mode="r")), rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(second["s"], np.linalg.svd(a, compute_uv=False), rtol=1e-13)
     assert second["r"] == first["r"] and second["s"] == first["s"]
-    loaded_without, whole, svdvals = second["scipy_linalg_after"]
-    assert loaded_without and whole
-    np.testing.assert_allclose(svdvals, second["s"], rtol=1e-13)
 
 
-def test_programs_are_lowered_without_source_locations_and_the_lowering_is_restored(tmp_path, monkeypatch):
-    """granjax's programs are lowered without source locations (``_cache._without_locations``):
-    the serialised executable carries no name stack of this test's function, computes what a
-    plain ``jax.jit`` computes, bit for bit, and JAX's own lowering keeps its locations
-    afterwards, also after a lowering that raised."""
-    from jax._src.interpreters import mlir
-    from jax.experimental import serialize_executable
-
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
-    original = mlir.source_info_to_location
-
-    def marked(x):
-        with jax.named_scope("granjax_marker_scope"):
-            return jnp.sin(x) * jnp.exp(-x) * 2.0
-
-    def plain(fn, x):
-        """JAX's own lowering of a new function that calls ``fn``, serialised."""
-        return serialize_executable.serialize(jax.jit(lambda x: fn(x) + 1.0).lower(x).compile())[0]
-
-    x = np.linspace(0.0, 1.0, 9)
-    ours = np.asarray(_cache.Program("test-noloc", marked, ("test", "noloc"))(x))
-    assert mlir.source_info_to_location is original
-    (path,) = (tmp_path / "programs").glob("test-noloc-*.bin")
-    blob = path.read_bytes()
-    assert b"granjax_marker_scope" not in blob  # (the file's name is there once: the pickled
-    # Python side of the executable names the function traced, "marked at .../test_cache.py")
-    np.testing.assert_array_equal(ours, np.asarray(jax.jit(marked)(x)))
-    after = plain(marked, x)  # the control: JAX's own lowering writes both into its executable
-    assert b"granjax_marker_scope/sin" in after and after.count(b"test_cache.py") > 1
-
-    def broken(x):
-        raise ValueError("raised while tracing")
-
-    with pytest.raises(ValueError, match="raised while tracing"):
-        _cache.Program("test-noloc-broken", broken, ("test", "broken"))(x)
-    assert mlir.source_info_to_location is original
-    assert b"granjax_marker_scope/sin" in plain(marked, x + 1.0)

@@ -128,15 +128,74 @@ def test_new_empty_and_earlier_result_folders_are_written(lab, tmp_path, capsys)
     assert (empty / "result.json").exists()
 
 
-def test_a_result_of_before_manifests_is_replaced(lab, tmp_path, capsys):
+def test_a_result_json_without_manifest_is_user_data(lab, tmp_path, capsys):
+    """A folder with a result.json of granjax's format but no manifest (the old "pre-manifest"
+    rule replaced it, deleting every .csv/.json/.png): refused, nothing touched."""
     old = tmp_path / "old"
     old.mkdir()
     (old / "result.json").write_text(json.dumps({"format": "granjax-result/1"}))
     (old / "velocity.csv").write_text("n,v\n")
     (old / "couette_velocity.png").write_bytes(b"\x89PNG")
-    assert _run(["fit", lab / "scene.toml", "--out", old, "--no-plots", "-q"], capsys)[0] == 0
-    assert not (old / "couette_velocity.png").exists()  # replaced whole
-    assert json.loads((old / "result.json").read_text())["format"] == "granjax-result/2"
+    before = _tree(old)
+    rc, err = _run(["fit", lab / "scene.toml", "--out", old, "--no-plots", "-q"], capsys)
+    assert rc == 2 and "manifest" in err and "copied result" in err
+    assert _tree(old) == before
+
+
+def test_a_copied_result_is_never_deleted(lab, tmp_path, capsys):
+    """``cp out/* lab/`` copies a result without its hidden manifest into the folder of the
+    scene's own table; --out there must not cost the user the table."""
+    out = tmp_path / "res"
+    assert _run(["fit", lab / "scene.toml", "--out", out, "--no-plots", "-q"], capsys)[0] == 0
+    for p in out.iterdir():
+        if not p.name.startswith("."):
+            shutil.copy(p, lab / p.name)
+    before = _tree(lab)
+    rc, err = _run(["fit", lab / "scene.toml", "--out", lab, "--no-plots", "-q"], capsys)
+    assert rc == 2 and _tree(lab) == before
+    # the whole folder copied, manifest included (cp -r), then one result file edited by hand
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    with open(copy / "result.json", "a") as f:
+        f.write("\n")
+    before = _tree(copy)
+    rc, err = _run(["fit", lab / "scene.toml", "--out", copy, "--no-plots", "-q"], capsys)
+    assert rc == 2 and "changed since granjax wrote" in err and "result.json" in err
+    assert _tree(copy) == before
+    # a listed file replaced by a symlink to the user's table: refused, the table untouched
+    shutil.rmtree(copy)
+    shutil.copytree(out, copy)
+    os.remove(copy / "result.json")
+    os.symlink(lab / "velocity.csv", copy / "result.json")
+    table = (lab / "velocity.csv").read_bytes()
+    assert _run(["fit", lab / "scene.toml", "--out", copy, "--no-plots", "-q"], capsys)[0] == 2
+    assert (lab / "velocity.csv").read_bytes() == table and os.path.islink(copy / "result.json")
+
+
+def test_a_format_1_manifest_is_replaced_only_when_its_files_are_older(lab, tmp_path, capsys):
+    out = tmp_path / "res"
+    assert _run(["fit", lab / "scene.toml", "--out", out, "--no-plots", "-q"], capsys)[0] == 0
+    names = sorted(p.name for p in out.iterdir() if p.name != ".granjax-manifest.json")
+    manifest = out / ".granjax-manifest.json"
+    manifest.write_text(json.dumps({"format": "granjax-result/1", "files": names}))
+    late = time.time() + 5
+    os.utime(out / names[0], (late, late))  # edited after the manifest was written
+    before = _tree(out)
+    rc, err = _run(["fit", lab / "scene.toml", "--out", out, "--no-plots", "-q"], capsys)
+    assert rc == 2 and "older granjax" in err and _tree(out) == before
+    os.utime(out / names[0], (late - 3600, late - 3600))
+    assert _run(["fit", lab / "scene.toml", "--out", out, "--no-plots", "-q"], capsys)[0] == 0
+    meta = json.loads(manifest.read_text())
+    assert meta["format"] == "granjax-result/manifest-2"
+    for name, rec in meta["files"].items():
+        assert rec["sha256"] == hashlib.sha256((out / name).read_bytes()).hexdigest()
+
+
+def test_an_empty_out_name_is_bad_input(lab, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    before = _tree(tmp_path)
+    rc, err = _run(["fit", lab / "scene.toml", "--out", "", "--no-plots"], capsys)
+    assert rc == 2 and "empty name" in err and _tree(tmp_path) == before
 
 
 def test_concurrent_writers_end_with_one_complete_result(lab, tmp_path):

@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._cache import _initialize_lapack
 from .._errors import FitError, ParameterError
 from ._implicit import Optimum, at_optimum, twice, value_and_jac
 from ._linalg import damped_step, qr_r, svd_small
@@ -468,7 +467,6 @@ def _core(residuals, layout: Layout, opts: Options, x0_all, args, mask, stage="f
     for one set of static inputs is kept (:func:`_jitted_core`) and called through ``jax.jit``'s C++
     dispatch: a single fit of a small model spends less time in Python than in XLA. ``stage``
     and ``solved``: the whole fit, or one of its halves (:func:`solve_stage`)."""
-    _initialize_lapack()  # before JAX's lowering does it, importing all of scipy.linalg (_cache)
     dynamic, treedef, static = split_args(args)
     fn = _jitted_core(residuals, layout, opts, treedef, static, stage)
     return fn(x0_all, dynamic, mask, *solved)

@@ -4,10 +4,13 @@
 
 * a path that does not exist yet (it is created, with missing parent folders),
 * an empty folder,
-* a folder that holds an earlier granjax result: every entry is listed in the
-  :data:`MANIFEST` granjax wrote there (or, for results written before manifests existed, the
-  folder holds ``result.json`` with granjax's ``format`` key and nothing but ``.json``, ``.csv``
-  and ``.png`` files). That result is replaced whole.
+* a folder that holds an earlier granjax result: its :data:`MANIFEST` lists every entry, each
+  a regular file whose size and SHA-256 are the ones granjax recorded when it wrote it. That
+  result is replaced whole. A folder with a ``result.json`` but no manifest (a result copied
+  with ``cp out/* data/``, which skips the hidden manifest), a file changed since granjax wrote
+  it, or a manifest that cannot be read is user data: it is refused like any other folder.
+  (Manifests of format 1, written before the checksums, list names only: such a folder is
+  replaced only where every listed file is no newer than the manifest, which granjax wrote last.)
 
 Anything else (a file, a folder with other files, an unwritable place) is an
 :class:`~granjax.OutputError` (exit 2) raised *before* any fitting, and nothing is touched.
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import os
 import shutil
@@ -37,7 +41,8 @@ __all__ = ["MANIFEST", "RESULT_FORMAT", "check_output_dir", "write_output_dir"]
 
 MANIFEST = ".granjax-manifest.json"
 RESULT_FORMAT = "granjax-result/"
-_LEGACY_SUFFIXES = (".json", ".csv", ".png")
+#: the manifest's own format: 2 records each file's size and SHA-256 (1 listed names only)
+MANIFEST_FORMAT = RESULT_FORMAT + "manifest-2"
 
 
 def _resolve(out) -> Path:
@@ -67,44 +72,88 @@ def _state(target: Path, shown: str) -> str:
         raise OutputError(f"Output folder {shown} cannot be read: {safe(exc.strerror)}.") from None
     if not entries:
         return "empty"
-    manifest = target / MANIFEST
-    if manifest.is_file() and not manifest.is_symlink():
-        try:
-            listed = set(json.loads(manifest.read_text("utf-8"))["files"])
-        except (OSError, ValueError, KeyError, TypeError):
-            listed = None
-        if listed is not None:
-            foreign = [e for e in entries if e != MANIFEST and e not in listed]
-            if not foreign:
-                return "granjax"
-            raise OutputError(f"Output folder {shown} holds an earlier granjax result and also "
-                              f"files granjax did not write ({', '.join(safe(e) for e in foreign[:5])}"
-                              f"{', ...' if len(foreign) > 5 else ''}); nothing was changed. {_hint()} "
-                              "or move those files out.")
-    if _legacy_result(target, entries):
+    if _granjax_result(target, entries, shown):
         return "granjax"
+    hint = _hint()
+    if "result.json" in entries and MANIFEST not in entries:
+        hint = ("it holds a result.json but no granjax manifest (.granjax-manifest.json), so "
+                "granjax cannot tell your files from its own: a copied result is your data. "
+                + hint)
     raise OutputError(f"Output folder {shown} already holds files that granjax did not write "
                       f"({', '.join(safe(e) for e in entries[:5])}{', ...' if len(entries) > 5 else ''}); "
-                      f"nothing was changed. {_hint()}.")
+                      f"nothing was changed. {hint}.")
 
 
-def _legacy_result(target: Path, entries) -> bool:
-    """A result folder of granjax before manifests: result.json with the format key and only
-    regular .json/.csv/.png files."""
-    res = target / "result.json"
-    if "result.json" not in entries or res.is_symlink() or not res.is_file():
+def _names_only(target: Path, manifest: Path, names, shown: str) -> dict:
+    """A format-1 manifest (names, no checksums) as format 2, where the files are provably as
+    granjax left them: granjax wrote the manifest last, so every listed file must be a regular
+    file no newer than it (a file edited, or copied in after it, is newer); else OutputError."""
+    try:
+        written = os.stat(manifest).st_mtime_ns
+        out = {}
+        for name in names:
+            p = target / name
+            st = os.lstat(p)
+            if not os.path.isfile(p) or p.is_symlink() or st.st_mtime_ns > written:
+                raise OutputError(f"Output folder {shown} holds a result of an older granjax "
+                                  f"whose manifest has no checksums, and {safe(name)} is newer "
+                                  "than it, so granjax cannot prove it is its own; nothing was "
+                                  "changed. Delete that folder yourself if it is an old result, "
+                                  "or give --out another folder.")
+            out[name] = {"bytes": st.st_size, "sha256": _digest(p)}
+        return out
+    except OutputError:
+        raise
+    except OSError:
+        return {}
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _granjax_result(target: Path, entries, shown: str) -> bool:
+    """Whether ``target`` is exactly a result granjax wrote: a manifest of the current format
+    whose entries are all the folder's other entries, each a regular file (not a link) with the
+    recorded size and SHA-256. OutputError where it is a granjax result with more (or changed)
+    files in it."""
+    manifest = target / MANIFEST
+    if MANIFEST not in entries or manifest.is_symlink() or not manifest.is_file():
         return False
     try:
-        fmt = json.loads(res.read_text("utf-8")).get("format", "")
-    except (OSError, ValueError, AttributeError):
+        meta = json.loads(manifest.read_text("utf-8"))
+        files = meta["files"]
+        fmt = meta["format"]
+    except (OSError, ValueError, KeyError, TypeError):
         return False
-    if not str(fmt).startswith(RESULT_FORMAT):
+    if fmt == RESULT_FORMAT + "1" and isinstance(files, list):
+        files = _names_only(target, manifest, files, shown)
+    elif fmt != MANIFEST_FORMAT or not isinstance(files, dict):
         return False
-    for e in entries:
-        p = target / e
-        if p.is_symlink() or not p.is_file() or not e.endswith(_LEGACY_SUFFIXES):
-            return False
-    return True
+    foreign = [e for e in entries if e != MANIFEST and e not in files]
+    changed = []
+    for name, rec in files.items():
+        p = target / name
+        try:
+            ok = (isinstance(rec, dict) and name in entries and not p.is_symlink() and p.is_file()
+                  and os.path.getsize(p) == rec.get("bytes") and _digest(p) == rec.get("sha256"))
+        except OSError:
+            ok = False
+        if not ok and name in entries:
+            changed.append(name)
+    if not foreign and not changed:
+        return True
+    bad = foreign + changed
+    what = ("files granjax did not write" if foreign else "") + \
+           (" and " if foreign and changed else "") + \
+           ("files changed since granjax wrote them" if changed else "")
+    raise OutputError(f"Output folder {shown} holds an earlier granjax result and also {what} "
+                      f"({', '.join(safe(e) for e in bad[:5])}{', ...' if len(bad) > 5 else ''}); "
+                      f"nothing was changed. {_hint()} or move those files out.")
 
 
 def check_output_dir(out) -> Path:
@@ -112,6 +161,9 @@ def check_output_dir(out) -> Path:
 
     Called before fitting, so that a user learns at once that ``--out`` is wrong."""
     shown = safe(out, 200)
+    if not os.fspath(out).strip():
+        raise OutputError("The output folder is an empty name; give --out a folder (a new one, "
+                          "an empty one or one that holds an earlier granjax result).")
     target = _resolve(out)
     _state(target, shown)
     parent = target.parent
@@ -140,8 +192,9 @@ def _parent_lock(parent: Path):
 
 
 def _write_manifest(tmp: Path) -> None:
-    files = sorted(e for e in os.listdir(tmp) if e != MANIFEST)
-    (tmp / MANIFEST).write_text(json.dumps({"format": RESULT_FORMAT + "1", "files": files}, indent=1) + "\n",
+    files = {e: {"bytes": os.path.getsize(tmp / e), "sha256": _digest(tmp / e)}
+             for e in sorted(os.listdir(tmp)) if e != MANIFEST}
+    (tmp / MANIFEST).write_text(json.dumps({"format": MANIFEST_FORMAT, "files": files}, indent=1) + "\n",
                                 encoding="utf-8")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["safe", "safe_message"]
+__all__ = ["safe", "safe_lines", "safe_message"]
 
 #: Longest token (a run without whitespace) shown whole; longer ones are cut with an ellipsis.
 MAX_TOKEN = 80
@@ -29,7 +29,7 @@ def _cut(token: str, limit: int) -> str:
 def safe(value, limit: int = MAX_TOKEN) -> str:
     """``str(value)`` with non-printable characters escaped (``\\x1b``, ``\\t`` and newlines
     included) and cut to ``limit`` characters with an ellipsis."""
-    text = _CONTROL.sub(_escape, str(value)).replace("\t", "\\t")
+    text = _CONTROL.sub(_escape, str(value)).replace("\t", "\\t").replace("\n", "\\n")
     return _cut(text, limit)
 
 
@@ -39,3 +39,9 @@ def safe_message(text, limit: int = MAX_TOKEN * 3) -> str:
     text = " ".join(str(text).split())
     text = _CONTROL.sub(_escape, text)
     return " ".join(_cut(tok, limit) for tok in text.split(" "))
+
+
+def safe_lines(text) -> str:
+    """Printed text of many lines (a report) made safe: the line structure kept, every other
+    control character (escape sequences, carriage returns, tabs) escaped, nothing cut."""
+    return "\n".join(_CONTROL.sub(_escape, line).replace("\t", "\\t") for line in str(text).split("\n"))

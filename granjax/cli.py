@@ -16,6 +16,7 @@ import os
 import sys
 
 from . import _signals  # stdlib only: installed by main() before anything heavy is imported
+from ._text import safe
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_BUG = 0, 1, 2, 3
 
@@ -187,8 +188,12 @@ def _parser():
 
 
 def _say(args, text):
+    """Print ``text`` (unless -q), its control characters escaped: a scene's title, a path or a
+    column name from the user never reaches the terminal raw."""
     if not getattr(args, "quiet", False):
-        print(text, flush=True)
+        from ._text import safe_lines
+
+        print(safe_lines(text), flush=True)
 
 
 def _default_out(scene: str):
@@ -213,7 +218,7 @@ def _run(args) -> int:
         sc = _api.validate_scene(args.scene)
         tables = ", ".join(f"{k} ({t.n_rows} rows" + (f", {t.n_profiles} profiles" if t.multi else "") + ")"
                            for k, t in sc.tables.items())
-        _say(args, f"{args.scene}: valid {sc.kind} scene; tables: {tables}")
+        _say(args, f"{safe(args.scene, 400)}: valid {sc.kind} scene; tables: {tables}")
         return EXIT_OK
     from ._errors import DataError, OutputError, ParameterError
 
@@ -245,7 +250,7 @@ def _run(args) -> int:
         res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post)
         path = res.write(out, figures=_figures(args))
         _say(args, res.report())
-        _say(args, f"wrote {path}/result.json")
+        _say(args, f"wrote {safe(path, 400)}/result.json")
         if res.failed:
             print("granjax: failed: " + _message(res.failure() + f" (the result is in {path})"), file=sys.stderr)
             return EXIT_FAIL
@@ -253,7 +258,7 @@ def _run(args) -> int:
     if args.command == "simulate":
         res = _api.simulate_scene(scene, fidelity=args.fidelity)
         path = res.write(out, figures=_figures(args))
-        _say(args, f"wrote {path}/result.json and {len(res.curves)} table(s)")
+        _say(args, f"wrote {safe(path, 400)}/result.json and {len(res.curves)} table(s)")
         return EXIT_OK
     if args.command == "compare":
         table = _api.compare_scene(scene)

@@ -56,6 +56,8 @@ Inside ``jit``/``vmap`` no exception can be raised: the result carries ``exists`
 from __future__ import annotations
 
 import functools
+import math
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -64,6 +66,7 @@ import numpy as np
 
 from . import _config
 from ._errors import NoSolutionError, ParameterError
+from ._text import safe
 
 _config.ensure()
 
@@ -126,8 +129,58 @@ class CouetteProfile(NamedTuple):
 
 def density(phi, *, rho_cp, a):
     r"""Density profile from the free volume, (delta) with (delphi):
-    :math:`\rho_n = \rho_{cp}(1 - a\,\phi_n)` with :math:`a = \delta_*\phi_0/d`."""
+    :math:`\rho_n = \rho_{cp}(1 - a\,\phi_n)` with :math:`a = \delta_*\phi_0/d`.
+
+    Raises :class:`~granjax.ParameterError` where an argument is not numeric."""
+    for name, value in (("phi", phi), ("rho_cp", rho_cp), ("a", a)):
+        _check_real(f"density: {name}", value)
     return rho_cp * (1.0 - a * phi)
+
+
+def _what(value) -> str:
+    """A short, safe description of an argument for a message (never a long value verbatim)."""
+    if isinstance(value, str):
+        return f"the string {safe(repr(value), 40)}"
+    if value is None or isinstance(value, (bool, np.bool_, numbers.Number)):
+        return safe(repr(value), 40)
+    shape = getattr(value, "shape", None)
+    if shape is not None:
+        return f"an array of shape {tuple(shape)} and dtype {safe(getattr(value, 'dtype', '?'), 40)}"
+    return f"a {safe(type(value).__name__, 40)}"
+
+
+def _check_real(name, value) -> None:
+    """ParameterError unless ``value`` (where concrete) is a real number or an array of them
+    (integer or float dtype; not bool, complex, text or objects)."""
+    if isinstance(value, (jax.Array, np.ndarray, np.generic)):  # no copy off a device
+        dtype = value.dtype
+    elif isinstance(value, bool):
+        dtype = None
+    else:
+        try:
+            dtype = np.asarray(value).dtype
+        except Exception:  # a ragged list, an object NumPy cannot read
+            dtype = None
+    if dtype is None or not (jnp.issubdtype(dtype, jnp.integer) or jnp.issubdtype(dtype, jnp.floating)):
+        raise ParameterError(f"{name} must be a real number or an array of real numbers, got {_what(value)}.")
+
+
+def _whole(name, value, minimum=None, *, allow_none=False) -> int | None:
+    """``value`` as an int (a whole float too), or ParameterError naming ``name``; ``minimum``:
+    the least value accepted (None: the caller checks the range)."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)):
+        number = int(value)
+    elif isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        number = int(value)
+    else:
+        number = None
+    if number is None or (minimum is not None and number < minimum):
+        bound = "" if minimum is None else f" >= {minimum}"
+        raise ParameterError(f"{name} must be {'None or ' if allow_none else ''}a whole number{bound}, "
+                             f"got {_what(value)}.")
+    return number
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -577,6 +630,17 @@ def _is_concrete(*xs):
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
+def _layers_like(n) -> bool:
+    """Whether ``n`` is read by NumPy as numbers (an int, a float or an array of them)."""
+    if isinstance(n, (bool, np.bool_, str, bytes)) or n is None:
+        return False
+    try:
+        kind = (n.dtype if isinstance(n, (jax.Array, np.ndarray, np.generic)) else np.asarray(n).dtype).kind
+    except Exception:  # a ragged list, an object NumPy cannot read
+        return False
+    return kind in "iuf"
+
+
 def profile(
     n,
     *,
@@ -614,9 +678,17 @@ def profile(
         NoSolutionError: (eager calls only) the model has no positive decaying solution for
             these parameters. Under ``jit``/``vmap`` the result's ``exists``/``status`` say so.
     """
-    if fidelity not in FIDELITIES:
-        raise ParameterError(f"unknown fidelity {fidelity!r}; choose one of {FIDELITIES}")
-    n_np = None if isinstance(n, jax.core.Tracer) else np.asarray(n)
+    if not isinstance(fidelity, str) or fidelity not in FIDELITIES:
+        shown = safe(repr(fidelity), 40) if isinstance(fidelity, str) else _what(fidelity)
+        raise ParameterError(f"unknown fidelity {shown}; choose one of {FIDELITIES}")
+    for name, value in (("lam", lam), ("lam_star", lam_star), ("log_v0", log_v0)):
+        _check_real(name, value)
+    wall_at = _whole("wall_at", wall_at, allow_none=True)
+    n_layers = _whole("n_layers", n_layers, 0, allow_none=True)
+    tail = _whole("tail", tail)
+    n_np = None if isinstance(n, jax.core.Tracer) else np.asarray(n) if _layers_like(n) else None
+    if n_np is None and not isinstance(n, jax.core.Tracer):
+        raise ParameterError(f"n must be integer layer indices (an int or an array of ints), got {_what(n)}.")
     if n_np is not None:
         if not np.issubdtype(n_np.dtype, np.integer):
             if np.any(n_np != np.round(n_np)):

@@ -1,6 +1,7 @@
 """granjax fit-many: many scenes over a 2-worker dask LocalCluster give exactly what `granjax fit`
 gives for each (run in its own process), a bad scene is recorded and does not stop the others,
-the output folder's rules, the run without dask, a remote scheduler, and Ctrl-C.
+the output folder's rules, the run without dask, a remote scheduler, Ctrl-C, SIGTERM and SIGHUP,
+and the worker count.
 
 JAX's persistent compilation cache is off in every process here (GRANJAX_CACHE_DIR=off), so
 each process compiles its own programs.
@@ -8,6 +9,7 @@ each process compiles its own programs.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -80,6 +82,34 @@ def runs(tmp_path_factory, bad_scene):
                              "--no-plots", "-q") for s in pair}
         refs.update({s: _done(p) for s, p in procs.items()})
     return {"tmp": tmp, "scenes": scenes, "many": many_result, "refs": refs}
+
+
+@contextlib.contextmanager
+def _killed_at_exit(proc):
+    """The run's whole session killed on leaving, if it is still there (a failed test)."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _spy_cluster(monkeypatch, probe) -> list:
+    """fit-many's LocalCluster replaced by one that records ``probe(cluster, client, kwargs)``
+    once it is up."""
+    import distributed
+
+    seen = []
+    real = distributed.LocalCluster
+
+    class Spy(real):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            with distributed.Client(self) as client:
+                seen.append(probe(self, client, kwargs))
+
+    monkeypatch.setattr(distributed, "LocalCluster", Spy)
+    return seen
 
 
 def test_fit_many_is_granjax_fit_per_scene(runs):
@@ -170,18 +200,9 @@ def test_local_cluster_workers_run_without_dask_profiler(bad_scene, tmp_path, mo
     thread's stack every 10 ms, for a dashboard fit-many's cluster does not have), and the
     caller's dask config is as it was. (One bad scene: nothing is compiled.)"""
     import dask
-    import distributed
 
-    seen = []
-    real = distributed.LocalCluster
-
-    class Spy(real):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            with distributed.Client(self) as client:
-                seen.append(client.run(lambda: dask.config.get("distributed.worker.profile.enabled")))
-
-    monkeypatch.setattr(distributed, "LocalCluster", Spy)
+    seen = _spy_cluster(monkeypatch, lambda cluster, client, kwargs: client.run(
+        lambda: dask.config.get("distributed.worker.profile.enabled")))
     before = dask.config.get("distributed.worker.profile.enabled")
     code = _many.fit_many([bad_scene], tmp_path / "o", workers=1, plots=False, progress=False,
                           say=lambda text: None)
@@ -212,6 +233,157 @@ def test_ctrl_c_stops_cleanly(tmp_path):
     time.sleep(2)
     left = subprocess.run(["pgrep", "-s", str(proc.pid)], capture_output=True, text=True).stdout
     assert left == ""
+
+
+DEM_SHEAR = "fits/dem_shear_U0.1/scene.toml"
+
+
+def _alive_in_session(sid):
+    """The processes of session ``sid`` that are not zombies (from /proc)."""
+    alive = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":  # state, ppid, pgrp, session
+            alive.append(int(entry))
+    return alive
+
+
+def _session_ends(sid, guard=60):
+    """The processes left in session ``sid``, after waiting up to ``guard`` s for them to go (the
+    resource tracker exits after its parent; a hang guard, not a timing assertion)."""
+    deadline = time.monotonic() + guard
+    while _alive_in_session(sid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return _alive_in_session(sid)
+
+
+def _wait_for(predicate, proc, guard=240):
+    deadline = time.monotonic() + guard
+    while not predicate():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "hang guard"
+        time.sleep(0.05)
+
+
+def _complete(out):
+    """The scene folders in ``out`` (each must hold result.json) and that nothing else is there
+    but the marker: no summary.csv, no temporary folder or file."""
+    entries = sorted(p.name for p in out.iterdir())
+    folders = [e for e in entries if not e.startswith(".")]
+    assert [e for e in entries if e.startswith(".")] == [_many.MARKER], entries
+    assert _many.SUMMARY not in folders
+    for name in folders:
+        assert (out / name / "result.json").is_file(), name
+    return folders
+
+
+def _interrupted_line(err, signame):
+    """The one line of stderr: granjax's, naming the interruption; returns the finished count."""
+    assert "Traceback" not in err and "leaked semaphore" not in err, err
+    assert "resource_tracker" not in err, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    how = "" if signame == "SIGINT" else f" ({signame})"
+    assert len(lines) == 1 and lines[0].startswith(f"granjax: interrupted{how}: "), err
+    assert lines[0].endswith(", no summary.csv written"), err
+    return int(lines[0].split(": ", 2)[2].split(" of ")[0])
+
+
+@pytest.mark.parametrize("signame, to_group", [("SIGTERM", False), ("SIGTERM", True),
+                                               ("SIGHUP", True), ("SIGINT", True)])
+def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
+    """SIGTERM (to the process, or to its process group as `kill -TERM -PGID`), SIGHUP (a
+    terminal's hang-up: the group) and SIGINT, once the first scene's folder is in: exit 128 +
+    the signal, one granjax line that counts the finished scenes, the finished folders complete,
+    no summary, no temporary file, no traceback, no leaked-semaphore warning, no process left."""
+    sig = getattr(signal, signame)
+    out = tmp_path / "o"
+    scenes = [INCLINE, COUETTE, DEM_SHEAR]
+    names = _many.folder_names(scenes)
+    proc = _granjax("fit-many", *scenes, "--out", str(out), "--workers", "2", "--no-plots",
+                    "--no-progress", start_new_session=True)
+    with _killed_at_exit(proc):
+        _wait_for(lambda: any((out / n / "result.json").is_file() for n in names), proc)
+        (os.killpg if to_group else os.kill)(proc.pid, sig)
+        code, stdout, err = _done(proc, timeout=120)
+    assert code == 128 + sig, err
+    assert stdout == ""
+    finished = _interrupted_line(err, signame)
+    folders = _complete(out)
+    assert 1 <= finished == len(folders) < len(scenes), (finished, folders)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]  # nothing next to --out
+    assert _session_ends(proc.pid) == []
+
+
+def test_sighup_ignored_by_nohup_stays_ignored(tmp_path):
+    """Started with SIGHUP ignored (as by nohup), a hang-up of the group stops neither the run
+    nor its workers; a SIGTERM then does (and is what the line and the exit code name)."""
+    out = tmp_path / "o"
+    scenes = [INCLINE, COUETTE, DEM_SHEAR]
+    names = _many.folder_names(scenes)
+    proc = _granjax("fit-many", *scenes, "--out", str(out), "--workers", "2", "--no-plots",
+                    "--no-progress", start_new_session=True,
+                    preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    with _killed_at_exit(proc):
+        _wait_for(lambda: any((out / n / "result.json").is_file() for n in names), proc)
+        os.killpg(proc.pid, signal.SIGHUP)  # were it handled, it would be the stop (it came first)
+        proc.send_signal(signal.SIGTERM)
+        code, _, err = _done(proc, timeout=120)
+    assert code == 143, err
+    assert 1 <= _interrupted_line(err, "SIGTERM") == len(_complete(out)) < len(scenes)
+    assert _session_ends(proc.pid) == []
+
+
+def test_stop_signal_while_the_cluster_starts_is_not_lost(tmp_path):
+    """A SIGTERM that comes while the cluster starts (the marker is written, no scene submitted)
+    is held back, not dropped: the run stops once the cluster is up, with exit 143."""
+    out = tmp_path / "o"
+    proc = _granjax("fit-many", INCLINE, COUETTE, "--out", str(out), "--workers", "2",
+                    "--no-plots", "--no-progress", start_new_session=True)
+    with _killed_at_exit(proc):
+        _wait_for((out / _many.MARKER).is_file, proc)
+        proc.send_signal(signal.SIGTERM)
+        code, _, err = _done(proc, timeout=120)
+    assert code == 143, err
+    assert _interrupted_line(err, "SIGTERM") == len(_complete(out))
+    assert _session_ends(proc.pid) == []
+
+
+def test_sigterm_without_dask(tmp_path):
+    """Without dask (one process) SIGTERM stops as Ctrl-C does: exit 143, the finished folder
+    kept and counted, no summary, no temporary folder."""
+    hide = ("import sys; sys.modules['distributed'] = sys.modules['dask'] = None; "
+            "from granjax.cli import main; sys.exit(main(sys.argv[1:]))")
+    out = tmp_path / "o"
+    proc = _granjax("fit-many", INCLINE, COUETTE, "--out", str(out), "--no-plots",
+                    "--no-progress", code=hide, start_new_session=True)
+    with _killed_at_exit(proc):
+        _wait_for((out / _many.folder_names([INCLINE])[0] / "result.json").is_file, proc)
+        proc.send_signal(signal.SIGTERM)
+        code, _, err = _done(proc, timeout=120)
+    assert code == 143, err
+    note, rest = err.split("\n", 1)
+    assert "dask is not installed" in note
+    assert _interrupted_line(rest, "SIGTERM") == len(_complete(out)) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+def test_workers_never_more_than_scenes(bad_scene, tmp_path, monkeypatch):
+    """--workers 16 for one scene starts one worker process (and the default, one per core, is
+    capped the same way). (One bad scene: nothing is compiled.)"""
+    assert _many.worker_count(16, 1) == 1 and _many.worker_count(None, 1) == 1
+    assert _many.worker_count(2, 5) == 2 and _many.worker_count(16, 3) == 3
+    seen = _spy_cluster(monkeypatch, lambda cluster, client, kwargs: (
+        kwargs["n_workers"], len(client.scheduler_info()["workers"]), len(cluster.workers)))
+    code = _many.fit_many([bad_scene], tmp_path / "o", workers=16, plots=False, progress=False,
+                          say=lambda text: None)
+    assert code == 2
+    assert seen == [(1, 1, 1)]
 
 
 # ------------------------------------------------------------------------------ in this process

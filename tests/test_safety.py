@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from granjax import DataError, OutputError
@@ -382,3 +383,128 @@ def test_ctrl_c_is_clean_at_any_moment(delay, tmp_path):
     assert "interrupted" in stderr
     assert not out.exists()
     assert sorted(x.name for x in tmp_path.iterdir()) in (["cache", "s"], ["s"])  # no temporary folders
+
+
+# ------------------------------------------------------------------ dialects, comments, limits
+
+
+def _fit_values(scene_text, table_name, table_bytes, tmp_path):
+    d = tmp_path / "dialect"
+    d.mkdir(exist_ok=True)
+    (d / table_name).write_bytes(table_bytes)
+    (d / "scene.toml").write_text(scene_text)
+    sc = validate_scene(d / "scene.toml")
+    return sc.tables["velocity"]
+
+
+def test_european_csv_tsv_and_comment_lines_are_read_as_documented(tmp_path):
+    """``format = "csv;"`` (';' and decimal commas) and ``format = "tsv"`` read the same numbers
+    as a plain CSV; '#' lines before the header are comments, counted in tables.<name>."""
+    plain = "n,v,v_err\n0,0.5,0.01\n1,0.25,0.01\n2,0.125,0.01\n3,0.0625,0.01\n"
+    ref = _fit_values(SCENE, "velocity.csv", plain.encode(), tmp_path)
+    euro = plain.replace(",", ";").replace(".", ",")
+    t = _fit_values(SCENE + 'format = "csv;"\n', "velocity.csv", euro.encode(), tmp_path)
+    for c in ("n", "v", "v_err"):
+        np.testing.assert_array_equal(t[c], ref[c])
+    t = _fit_values(SCENE.replace("velocity.csv", "velocity.tsv"), "velocity.tsv",
+                    plain.replace(",", "\t").encode(), tmp_path)
+    np.testing.assert_array_equal(t["v"], ref["v"])
+    t = _fit_values(SCENE, "velocity.csv", ("# run 12, glass beads\n#operator: A\n" + plain).encode(), tmp_path)
+    np.testing.assert_array_equal(t["v"], ref["v"])
+    assert t.comment_lines == 2 and t.n_rows == 4
+    # an old-Mac (CR-only) file is read row by row too
+    t = _fit_values(SCENE, "velocity.csv", plain.replace("\n", "\r").encode(), tmp_path)
+    np.testing.assert_array_equal(t["v"], ref["v"])
+
+
+def test_comment_lines_are_counted_in_result_json(lab, tmp_path, capsys):
+    (lab / "velocity.csv").write_text("# measured 2026-12-01\n" + (GOOD / "velocity.csv").read_text())
+    out = tmp_path / "res"
+    assert _run(["fit", lab / "scene.toml", "--out", out, "--no-plots", "-q"], capsys)[0] == 0
+    assert json.loads((out / "result.json").read_text())["tables"]["velocity"]["comment_lines"] == 1
+
+
+def test_rows_are_counted_whatever_the_line_endings(tmp_path, capsys):
+    """A CR-only file of more rows than the limit is refused from its line count, before it is
+    parsed (it passed as one line and was read whole)."""
+    from granjax.scene import _tables
+
+    d = tmp_path / "cr"
+    d.mkdir()
+    (d / "velocity.csv").write_bytes(b"n,v\r" + b"1,2\r" * (_tables.LIMITS.rows + 5))
+    (d / "scene.toml").write_text(SCENE)
+    rc, err = _run(["validate", d / "scene.toml"], capsys)
+    assert rc == 2 and f"more than {_tables.LIMITS.rows} rows" in err
+
+
+def test_parquet_counts_are_checked_from_its_footer_before_reading(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from granjax.scene import _load, _tables
+
+    d = tmp_path / "pq"
+    d.mkdir()
+    cols = {"n": np.arange(50.0), "v": np.exp(-np.arange(50.0))}
+    cols.update({f"extra{i}": np.zeros(50) for i in range(30)})
+    pq.write_table(pa.table(cols), d / "velocity.parquet")
+    (d / "scene.toml").write_text(SCENE.replace("velocity.csv", "velocity.parquet"))
+    small = dataclasses.replace(_tables.LIMITS, cells=1000)
+    monkeypatch.setattr(_tables, "LIMITS", small)
+    monkeypatch.setattr(_load, "LIMITS", small)
+
+    def never(*args, **kwargs):
+        raise AssertionError("the table was read")
+
+    monkeypatch.setattr(pq, "read_table", never)
+    rc, err = _run(["validate", d / "scene.toml"], capsys)
+    assert rc == 2 and "50 rows x 32 columns" in err and "1000 cells" in err
+
+
+def test_a_glob_walks_a_bounded_number_of_folders(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    from granjax.scene import _load, _tables
+
+    for i in range(30):
+        (tmp_path / "runs" / f"day{i}").mkdir(parents=True)
+    shutil.copy(GOOD / "velocity.csv", tmp_path / "runs" / "day7" / "velocity.csv")
+    (tmp_path / "scene.toml").write_text(SCENE.replace('"velocity.csv"', '"runs/*/*.csv"'))
+    assert validate_scene(tmp_path / "scene.toml").tables["velocity"].n_rows > 0
+    small = dataclasses.replace(_tables.LIMITS, glob_dirs=10)
+    monkeypatch.setattr(_load, "LIMITS", small)
+    rc, err = _run(["validate", tmp_path / "scene.toml"], capsys)
+    assert rc == 2 and "walks more than 10 folders" in err
+
+
+def test_validate_splits_thousands_of_profiles_by_one_sort(tmp_path):
+    """Table.groups gives every profile's rows as a scan per profile would (the scan made
+    validate quadratic in the number of profiles)."""
+    rng = np.random.default_rng(0)
+    rows = ["profile_id,n,v"]
+    for k in rng.permutation(3000):
+        rows += [f"p{k},{i},{np.exp(-i / 3):.6f}" for i in range(4)]
+    (tmp_path / "velocity.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "scene.toml").write_text(SCENE)
+    t = validate_scene(tmp_path / "scene.toml").tables["velocity"]
+    assert len(t.groups) == 3000 == t.n_profiles
+    for pid in ("p0", "p1234", "p2999"):
+        np.testing.assert_array_equal(t.groups[pid], np.flatnonzero(t.profile_id == pid))
+    assert t.profile("p17").n_rows == 4
+
+
+def test_the_report_escapes_what_the_user_wrote(tmp_path, capsys):
+    """A scene's title with terminal escapes and newlines, and a path with them, are printed
+    escaped: no raw control character reaches the terminal."""
+    d = tmp_path / "esc\x1b]0;pwned\x07dir"
+    d.mkdir()
+    shutil.copy(GOOD / "velocity.csv", d / "velocity.csv")
+    (d / "scene.toml").write_text('title = "run \\u001b[2J\\nfake: converged"\n' + SCENE)
+    rc = main(["fit", str(d / "scene.toml"), "--out", str(tmp_path / "o\x1b[31mred"), "--no-plots"])
+    cap = capsys.readouterr()
+    assert rc == 0
+    text = cap.out + cap.err
+    assert "\x1b" not in text and "\x07" not in text
+    assert "\\x1b[2J" in text and "\nfake: converged" not in text

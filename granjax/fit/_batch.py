@@ -12,7 +12,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._errors import DataError, ParameterError
-from ._least_squares import _core, fit_options, is_array, prepare
+from ._least_squares import _core, check_call, fit_options, is_array, prepare
 from ._result import FitResult
 
 __all__ = ["fit_batch", "fit_ragged"]
@@ -159,6 +159,7 @@ def fit_batch(residuals, params, args_batched, *, in_axes=0, mask=None, chunk_si
     from ``x.addressable_shards``, or gather every member into every process (NumPy arrays)
     with ``jax.experimental.multihost_utils.process_allgather(result, tiled=True)``.
     """
+    check_call(residuals, **fit_options(options))
     _, args, layout, opts, x0 = prepare(params, args_batched, **fit_options(options))
     mesh = _mesh(devices)
     if mesh is not None:

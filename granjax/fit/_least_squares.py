@@ -11,18 +11,23 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._errors import FitError, ParameterError
+from .._errors import FitError, GranjaxError, ParameterError
+from .._text import safe
 from ._implicit import Optimum, at_optimum, twice, value_and_jac
 from ._linalg import damped_step, qr_r, svd_small
 from ._losses import check_loss, robust_residuals
 from ._params import (
     Layout,
     Param,
+    _kind,
+    _real_scalar,
     as_dict,
     as_params,
     distance_to_bounds,
@@ -681,6 +686,97 @@ def fit_options(options: dict) -> dict:
     return {**_DEFAULTS, **options}
 
 
+def check_call(residuals, *, method="lm", loss="linear", f_scale=1.0, absolute_sigma=True,
+               max_steps=None, rtol=None, atol=None, learning_rate=1e-2) -> None:
+    """The types and ranges of a fit's residual function and options (:func:`least_squares`'
+    keywords), checked before anything is traced; :class:`~granjax.ParameterError` names the
+    argument. The parameters are checked by :func:`~granjax.fit._params.as_params`."""
+    if not callable(residuals):
+        raise ParameterError(f"residuals must be a function residuals(values, *args) returning an "
+                             f"array, got {_kind(residuals)}.")
+    for name, value, choices in (("method", method, METHODS), ("loss", loss, None)):
+        if not isinstance(value, str):
+            from ._losses import LOSSES
+
+            known = METHODS if choices is not None else tuple(sorted(LOSSES))
+            raise ParameterError(f"{name} must be one of {', '.join(map(repr, known))}, got {_kind(value)}.")
+
+    def real(value):
+        return _real_scalar(value) and not isinstance(value, jax.core.Tracer) and math.isfinite(float(value))
+
+    if not (real(f_scale) and float(f_scale) > 0):
+        raise ParameterError(f"f_scale must be a finite number > 0, got {_kind(f_scale)}.")
+    if not isinstance(absolute_sigma, (bool, np.bool_)):
+        raise ParameterError(f"absolute_sigma must be True or False, got {_kind(absolute_sigma)}.")
+    if max_steps is not None and not (real(max_steps) and float(max_steps) == int(max_steps)
+                                      and int(max_steps) >= 1):
+        raise ParameterError(f"max_steps must be None or a whole number >= 1, got {_kind(max_steps)}.")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if tol is not None and not (real(tol) and float(tol) >= 0):
+            raise ParameterError(f"{name} must be None or a finite number >= 0, got {_kind(tol)}.")
+    if not (real(learning_rate) and float(learning_rate) > 0):
+        raise ParameterError(f"learning_rate must be a finite number > 0, got {_kind(learning_rate)}.")
+
+
+def check_output(residuals, layout: Layout, x0, args) -> None:
+    """Evaluates ``residuals`` abstractly (``jax.eval_shape``, nothing computed) at the start
+    values, once per residual function, parameter names and shapes of ``args``: a function that
+    cannot be called as ``residuals(values, *args)`` or returns no numeric array raises
+    :class:`~granjax.ParameterError` before the fit is compiled. Skipped under a trace (the
+    fit's own trace then reports it) and where the function's own code raises (the same error
+    is raised, unchanged, by the fit)."""
+    dynamic, treedef, static = split_args(args)
+    if isinstance(x0, jax.core.Tracer) or any(isinstance(d, jax.core.Tracer) for d in dynamic):
+        return
+    shapes = tuple(None if d is None else (tuple(np.shape(d)), d.dtype) for d in dynamic)
+    key = (residuals, len(args), layout.names, treedef, static, shapes, tuple(np.shape(x0)), x0.dtype)
+    try:
+        hash(key)
+    except TypeError:
+        problem = _output_problem(*key)
+    else:
+        problem = _output_problem_cached(*key)
+    if problem is not None:
+        raise ParameterError(problem)
+
+
+def _output_problem(residuals, n_args, names, treedef, static, shapes, x0_shape, x0_dtype) -> str | None:
+    try:
+        signature = inspect.signature(residuals)
+    except (TypeError, ValueError):
+        signature = None
+    if signature is not None:
+        try:
+            signature.bind(None, *([None] * n_args))
+        except TypeError:
+            return (f"residuals{safe(signature, 120)} cannot be called as residuals(values, *args) "
+                    f"with {n_args} argument(s) in args.")
+    found = {}
+
+    def call(x_all, dynamic):
+        r = residuals(as_dict(names, x_all), *join_args(dynamic, treedef, static))
+        try:
+            return jnp.asarray(r)
+        except (TypeError, ValueError):
+            found["kind"] = _kind(r)
+            return jnp.zeros(0)
+
+    spec = [None if s is None else jax.ShapeDtypeStruct(*s) for s in shapes]
+    try:
+        jax.eval_shape(call, jax.ShapeDtypeStruct(x0_shape, x0_dtype), spec)
+    except GranjaxError:
+        raise
+    except Exception:  # the function's own error: the fit raises it as it always has
+        return None
+    if "kind" in found:
+        return (f"residuals must return a 1-D numeric array (residuals / sigma), but at the start "
+                f"values it returned {found['kind']}.")
+    return None
+
+
+_output_problem_cached = functools.lru_cache(maxsize=256)(_output_problem)
+
+
 def least_squares(
     residuals,
     params,
@@ -731,11 +827,16 @@ def least_squares(
     optimum, so reverse mode needs ``residuals`` reverse-differentiable in ``args`` only. The
     formula assumes the fit converged to a minimum (else it is applied where the solver stopped).
     When nothing is differentiated none of this is compiled (``jax.custom_jvp`` rules).
+
+    Bad arguments (``residuals`` not a function, or returning no numeric array at the start
+    values; a parameter or option of the wrong type or out of range) raise
+    :class:`~granjax.ParameterError` before anything is compiled.
     """
-    _, args, layout, opts, x0 = prepare(
-        params, args, **fit_options(dict(
-            method=method, loss=loss, f_scale=f_scale, absolute_sigma=absolute_sigma,
-            max_steps=max_steps, rtol=rtol, atol=atol, learning_rate=learning_rate)))
+    options = dict(method=method, loss=loss, f_scale=f_scale, absolute_sigma=absolute_sigma,
+                   max_steps=max_steps, rtol=rtol, atol=atol, learning_rate=learning_rate)
+    check_call(residuals, **options)
+    _, args, layout, opts, x0 = prepare(params, args, **fit_options(options))
+    check_output(residuals, layout, x0, args)
     return _core(residuals, layout, opts, x0, args, None)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any
 
 import jax
@@ -24,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import ParameterError
+from .._text import safe
 
 __all__ = ["Param"]
 
@@ -38,14 +40,70 @@ def _concrete_float(value) -> float | None:
         return None
 
 
+def _kind(value) -> str:
+    """A short, safe description of a value's type for a message (never the value itself when it
+    is long: a string or an array is named by its type and size)."""
+    if isinstance(value, str):
+        return f"the string {safe(repr(value), 40)}"
+    if value is None:
+        return "None"
+    shape = getattr(value, "shape", None)
+    if shape is not None and tuple(shape) != ():
+        return f"an array of shape {tuple(shape)}"
+    if isinstance(value, (numbers.Number, np.generic)) or shape is not None:
+        return f"{safe(type(value).__name__, 40)} {safe(repr(value), 40)}"
+    return f"a {safe(type(value).__name__, 40)}"
+
+
+def _real_scalar(value) -> bool:
+    """Whether ``value`` is one real number: a Python int or float, a NumPy/JAX scalar or 0-d
+    array of an integer or float dtype, or a scalar JAX tracer of one (bools and complex numbers
+    are not)."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, float)):
+        return True
+    dtype, shape = getattr(value, "dtype", None), getattr(value, "shape", None)
+    if dtype is None or shape is None:
+        return isinstance(value, numbers.Real) and not isinstance(value, np.bool_)
+    try:
+        numeric = jnp.issubdtype(dtype, jnp.integer) or jnp.issubdtype(dtype, jnp.floating)
+    except TypeError:
+        return False
+    return tuple(shape) == () and bool(numeric)
+
+
+def _type_problem(value, min, max, vary) -> str | None:
+    """What is wrong with the types of a Param's fields, or None (values, bounds and their order
+    are checked by :meth:`Param._check`, which names the parameter)."""
+    if not _real_scalar(value):
+        return f"value must be a real number, got {_kind(value)}"
+    for label, bound in (("min", min), ("max", max)):
+        if bound is not None and (isinstance(bound, jax.core.Tracer) or not _real_scalar(bound)):
+            return f"{label} must be None or a real number, got {_kind(bound)}"
+    if not isinstance(vary, (bool, np.bool_)):
+        return f"vary must be True or False, got {_kind(vary)}"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class Param:
-    """A fit parameter: start (or fixed) value, optional bounds, and whether it varies."""
+    """A fit parameter: start (or fixed) value, optional bounds, and whether it varies.
+
+    ``value`` is one real number (or a scalar JAX array, also a traced one); ``min`` and ``max``
+    are None or real numbers; ``vary`` is a bool. Other types raise
+    :class:`~granjax.ParameterError` here; the values themselves (finite, ``min < max``, a
+    varying start inside its bounds) are checked where the parameter is used, with its name."""
 
     value: Any
     min: float | None = dataclasses.field(default=None, kw_only=True)
     max: float | None = dataclasses.field(default=None, kw_only=True)
     vary: bool = dataclasses.field(default=True, kw_only=True)
+
+    def __post_init__(self):
+        problem = _type_problem(self.value, self.min, self.max, self.vary)
+        if problem is not None:
+            raise ParameterError(f"Param: {problem}.")
 
     def replace(self, **changes) -> Param:
         return dataclasses.replace(self, **changes)
@@ -54,27 +112,33 @@ class Param:
         lo = -math.inf if self.min is None else float(self.min)
         hi = math.inf if self.max is None else float(self.max)
         if math.isnan(lo) or math.isnan(hi) or not lo < hi:
-            raise ParameterError(f"parameter {name!r}: need min < max, got min={lo}, max={hi}")
+            raise ParameterError(f"parameter {safe(repr(name))}: need min < max, got min={lo}, max={hi}")
         value = _concrete_float(self.value)
         if value is None:
             return
         if not math.isfinite(value):
-            raise ParameterError(f"parameter {name!r}: value must be finite, got {value}")
+            raise ParameterError(f"parameter {safe(repr(name))}: value must be finite, got {value}")
         if self.vary and not lo <= value <= hi:
             raise ParameterError(
-                f"parameter {name!r}: start value {value} outside its bounds [{lo}, {hi}]"
+                f"parameter {safe(repr(name))}: start value {value} outside its bounds [{lo}, {hi}]"
             )
 
 
 def as_params(params) -> dict[str, Param]:
     """Accept ``{name: Param | number}``; check every parameter (where values are concrete)."""
     if not isinstance(params, dict) or not params:
-        raise ParameterError("params must be a non-empty dict name -> Param")
+        got = "an empty dict" if isinstance(params, dict) else _kind(params)
+        raise ParameterError(f"params must be a non-empty dict name -> Param, got {got}")
     out = {}
     for name, p in params.items():
         if not isinstance(name, str):
-            raise ParameterError(f"parameter names must be strings, got {name!r}")
-        p = p if isinstance(p, Param) else Param(p)
+            raise ParameterError(f"parameter names must be strings, got {_kind(name)}")
+        if not isinstance(p, Param):
+            problem = _type_problem(p, None, None, True)
+            if problem is not None:
+                raise ParameterError(f"parameter {safe(repr(name))}: give a Param or a real number, "
+                                     f"got {_kind(p)}.")
+            p = Param(p)
         p._check(name)
         out[name] = p
     return out

@@ -2,9 +2,150 @@
 
 from __future__ import annotations
 
-from ._load import Scene, load_scene
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from .._errors import DataError, ParameterError
+from .._text import safe
+from ._load import Scene, did_you_mean, load_scene
 
 __all__ = ["fit_scene", "simulate_scene", "compare_scene", "validate_scene", "load_scene"]
+
+#: The Couette fidelities ``fit_scene(fidelity=...)`` accepts (``"auto"``: fit each, choose by
+#: AIC); ``simulate_scene`` takes the first three. ``None``: the scene's own.
+FIDELITY_CHOICES = ("one_sided", "symmetric", "coupled", "auto")
+
+#: The most draws, and the most warmup steps, per chain that ``fit_scene(posterior=...)``
+#: accepts: a guard against a typo (a million is hours of sampling and gigabytes of draws for a
+#: scene's model; the default is 1000).
+MAX_POSTERIOR_DRAWS = 1_000_000
+
+#: The most chains ``fit_scene(posterior=...)`` accepts (default 4; the chains run in threads).
+MAX_POSTERIOR_CHAINS = 1000
+
+#: The most tempered replicas per chain ``posterior={"temperatures": K}`` accepts (``"auto"``
+#: switches to 8).
+MAX_POSTERIOR_REPLICAS = 64
+
+#: The widest cutoff constraint, in ln h, ``posterior={"cutoff_width": s}`` accepts. The width
+#: ``s`` is the scale of ``max(0, ln h_stop(theta) - ln h) / s``: at ``s = 1`` a run that flowed
+#: may already have h_stop up to e = 2.7 times its own thickness at one standard deviation, so a
+#: wider one no longer constrains the law's cutoff at all (the default is 0.01, 1 % of h; see
+#: :mod:`granjax.scene._posterior`).
+MAX_CUTOFF_WIDTH = 1.0
+
+#: The options of ``fit_scene(posterior={...})`` (those of
+#: :func:`granjax.scene._posterior.attach_posterior`).
+POSTERIOR_OPTIONS = ("num_warmup", "num_samples", "num_chains", "seed", "temperatures", "cutoff_width")
+
+#: ``seed`` is a JAX PRNG seed: a signed 64-bit integer.
+_SEED_RANGE = (-(2**63), 2**63 - 1)
+
+
+def _shown(value) -> str:
+    """A short, safe description of a user's value for a message (never a long value verbatim)."""
+    if isinstance(value, str):
+        return f"the string {safe(repr(value), 40)}"
+    if value is None or isinstance(value, (bool, numbers.Number)):
+        return safe(repr(value), 40)
+    shape = getattr(value, "shape", None)
+    if shape is not None and tuple(shape) == ():
+        return safe(repr(value), 40)
+    return f"a {safe(type(value).__name__, 40)}"
+
+
+def _is_bool(value) -> bool:
+    return isinstance(value, (bool, np.bool_))
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not _is_bool(value)
+
+
+def _check_fidelity(where, fidelity, choices):
+    if fidelity is not None and not (isinstance(fidelity, str) and fidelity in choices):
+        raise ParameterError(f"{where}: fidelity must be None (the scene's) or one of "
+                             f"{', '.join(map(repr, choices))}, got {_shown(fidelity)}.")
+
+
+def _check_progress(where, progress):
+    if progress is not None and not _is_bool(progress):
+        raise ParameterError(f"{where}: progress must be True, False or None (bars only on a "
+                             f"terminal), got {_shown(progress)}.")
+
+
+def _posterior_options(posterior) -> dict | None:
+    """The checked options of ``fit_scene(posterior=...)`` for ``attach_posterior``, or None
+    for no posterior (None, False or an empty dict, as before). ParameterError, before any fit,
+    names the bad key or value and what is accepted."""
+    listed = ", ".join(POSTERIOR_OPTIONS)
+    if posterior is None or _is_bool(posterior):
+        return {} if posterior else None
+    if not isinstance(posterior, Mapping):
+        raise ParameterError(f"fit_scene: posterior must be True, None or a dict of options ({listed}), "
+                             f"got {_shown(posterior)}.")
+    if not posterior:
+        return None
+    out = {}
+    for key, value in posterior.items():
+        if key not in POSTERIOR_OPTIONS:
+            hint = did_you_mean(key, POSTERIOR_OPTIONS) if isinstance(key, str) else ""
+            raise ParameterError(f"fit_scene: unknown posterior option {safe(repr(key), 40)}{hint}; "
+                                 f"the options are {listed}.")
+        out[key] = _posterior_value(key, value)
+    return out
+
+
+def _posterior_value(key, value):
+    where = f"fit_scene: posterior option {key}"
+    if key in ("num_warmup", "num_samples", "num_chains"):
+        top = MAX_POSTERIOR_CHAINS if key == "num_chains" else MAX_POSTERIOR_DRAWS
+        if not (_is_int(value) and 1 <= value <= top):
+            raise ParameterError(f"{where} must be a whole number from 1 to {top:,}, got {_shown(value)}.")
+        return int(value)
+    if key == "seed":
+        lo, hi = _SEED_RANGE
+        if value is not None and not (_is_int(value) and lo <= value <= hi):
+            raise ParameterError(f"{where} must be None or a whole number (a signed 64-bit integer), "
+                                 f"got {_shown(value)}.")
+        return None if value is None else int(value)
+    if key == "temperatures":
+        return _temperatures(where, value)
+    # cutoff_width
+    real = isinstance(value, numbers.Real) and not _is_bool(value)
+    if not (real and math.isfinite(value) and 0 < value <= MAX_CUTOFF_WIDTH):
+        raise ParameterError(f"{where} must be a number > 0 and <= {MAX_CUTOFF_WIDTH:g} (a width in ln h; "
+                             f"default 0.01), got {_shown(value)}.")
+    return float(value)
+
+
+def _temperatures(where, value):
+    """``"auto"``, a number of replicas, or a ladder of inverse temperatures (1 first)."""
+    top = MAX_POSTERIOR_REPLICAS
+    if isinstance(value, str) and value == "auto":
+        return value
+    if _is_int(value):
+        if not 1 <= value <= top:
+            raise ParameterError(f"{where} must be 'auto' or a whole number of replicas from 1 to {top}, "
+                                 f"got {_shown(value)}.")
+        return int(value)
+    ladder = None
+    if (isinstance(value, Sequence) and not isinstance(value, (str, bytes))) or hasattr(value, "__array__"):
+        try:
+            ladder = tuple(float(b) for b in value)
+        except (TypeError, ValueError):
+            ladder = None
+    if ladder is None:
+        raise ParameterError(f"{where} must be 'auto', a whole number of replicas from 1 to {top}, or a "
+                             f"list of inverse temperatures, got {_shown(value)}.")
+    if not (1 <= len(ladder) <= top and ladder[0] == 1.0 and all(0 < b <= 1 for b in ladder)
+            and all(b < a for a, b in zip(ladder, ladder[1:]))):
+        raise ParameterError(f"{where}: a list of inverse temperatures must start at 1 and decrease "
+                             f"strictly within (0, 1], at most {top} of them, got {safe(ladder, 120)}.")
+    return ladder
 
 
 def _options(scene):
@@ -14,14 +155,52 @@ def _options(scene):
     return FitOptions(loss=o.get("loss", "linear"), max_steps=o.get("max_steps"))
 
 
-def _progress(progress):
-    """A factory ``(desc, total) -> update(n | None)`` of tqdm bars on stderr, or None.
+#: seconds between two progress lines where stderr is not a terminal (a pipeline, a log file)
+PROGRESS_LINE_S = 5.0
 
-    ``progress``: None shows bars only when stderr is a terminal; True always; False never."""
+
+def _progress_lines(desc, total):
+    """``update(n | None)`` printing one line to stderr at most every :data:`PROGRESS_LINE_S`
+    seconds (fits done of the total, the fidelity in ``desc``, seconds elapsed), and a last one
+    when the work took longer than that: progress for a log, where a bar would be noise."""
+    import sys
+    import threading
+    import time
+
+    start = time.monotonic()
+    state = {"done": 0, "last": start}
+    lock = threading.Lock()
+
+    def say(now, word):
+        print(f"granjax: {word} {desc}: {state['done']} of {total} fits, {now - start:.0f} s",
+              file=sys.stderr, flush=True)
+
+    def update(n):
+        now = time.monotonic()
+        with lock:
+            if n is None:
+                if now - start >= PROGRESS_LINE_S:
+                    say(now, "fitted")
+                return
+            state["done"] += n
+            if now - state["last"] >= PROGRESS_LINE_S:
+                state["last"] = now
+                say(now, "fitting")
+
+    return update
+
+
+def _progress(progress):
+    """A factory ``(desc, total) -> update(n | None)`` of progress reports on stderr, or None.
+
+    ``progress``: None shows a tqdm bar where stderr is a terminal and a line every few seconds
+    where it is not (:func:`_progress_lines`); True always a bar; False nothing."""
     import sys
 
-    if progress is False or (progress is None and not sys.stderr.isatty()):
+    if progress is False:
         return None
+    if progress is None and not sys.stderr.isatty():
+        return _progress_lines
 
     def make(desc, total):
         from tqdm.auto import tqdm
@@ -67,14 +246,25 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
     multi-profile tables (None: only on a terminal). ``posterior``: True, or a dict of
     :func:`granjax.fit.sample`'s ``num_warmup``, ``num_samples``, ``num_chains``, ``seed`` and
     ``temperatures`` (or ``"auto"``), and ``cutoff_width`` (incline cutoff constraints), also
-    samples the posterior of the fitted model (:mod:`granjax.scene._posterior`).
+    samples the posterior of the fitted model (:mod:`granjax.scene._posterior`); counts are
+    whole numbers from 1 to :data:`MAX_POSTERIOR_DRAWS` (:data:`MAX_POSTERIOR_CHAINS` chains,
+    :data:`MAX_POSTERIOR_REPLICAS` replicas), ``cutoff_width`` in (0, :data:`MAX_CUTOFF_WIDTH`].
+    A wrong ``fidelity``, ``progress`` or ``posterior`` raises :class:`~granjax.ParameterError`
+    before anything is loaded or fitted.
     """
+    _check_fidelity("fit_scene", fidelity, FIDELITY_CHOICES)
+    _check_progress("fit_scene", progress)
+    post = _posterior_options(posterior)
     sc = load_scene(scene, data, base_dir=base_dir)
     opts = _options(sc)
     if sc.kind == "couette":
         from . import _couette
 
         p = _couette.plan(sc, fidelity)
+        if post is not None and p.multi:
+            raise DataError(f"fit_scene: posterior samples one fit, but the Couette scene {sc.label} is a "
+                            f"table of {len(p.ids)} profile(s), each fitted on its own (give one profile "
+                            "per scene).")
         fits, choices = _couette.fit(sc, p, opts, _progress(progress))
         res = _couette.result(sc, p, fits, choices, opts)
     else:
@@ -82,15 +272,18 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
 
         p = _incline.plan(sc)
         res = _incline.fit(sc, p, opts, _progress(progress))
-    if posterior:
+    if post is not None:
         from ._posterior import attach_posterior
 
-        attach_posterior(res, **({} if posterior is True else dict(posterior)))
+        attach_posterior(res, **post)
     return res
 
 
 def simulate_scene(scene, data=None, *, fidelity=None, base_dir=None):
-    """Model curves for the scene's parameter values (no fit), at the data's positions."""
+    """Model curves for the scene's parameter values (no fit), at the data's positions;
+    ``fidelity`` (Couette): ``"one_sided"``, ``"symmetric"``, ``"coupled"`` or None (the
+    scene's; ``auto`` there means ``one_sided``)."""
+    _check_fidelity("simulate_scene", fidelity, FIDELITY_CHOICES[:3])
     sc = load_scene(scene, data, base_dir=base_dir)
     if sc.kind == "couette":
         from . import _couette
@@ -111,6 +304,7 @@ def compare_scene(scene, data=None, *, base_dir=None, progress=None):
     linear one. AIC = -2 ln L + 2k (see :class:`~granjax.scene.Statistics`); ``delta_aic`` is
     relative to the best model of the same data.
     """
+    _check_progress("compare_scene", progress)
     sc = load_scene(scene, data, base_dir=base_dir)
     opts = _options(sc)
     if sc.kind == "couette":

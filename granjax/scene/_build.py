@@ -85,7 +85,7 @@ def table_info(scene, outcome_or_outcomes) -> dict:
     out = {}
     for name, t in scene.tables.items():
         info = {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
-                "notes": list(t.notes)}
+                "comment_lines": t.comment_lines, "notes": list(t.notes)}
         block = next((b for b in outs[0].problem.blocks if b.table == name), None)
         if block is not None:
             rule = dict(block.rule)

@@ -369,7 +369,8 @@ def _profiles(scene):
     ids = sorted(set().union(*(set(t.ids) for t in with_ids.values())), key=natural_key)
     probs = Problems(f"scene {scene.label}")
     for name, t in with_ids.items():
-        missing = [p for p in ids if p not in set(t.ids)]
+        present = set(t.ids)
+        missing = [p for p in ids if p not in present]
         if missing:
             probs.add(f"table {name!r} has no rows for profile_id {', '.join(safe(m) for m in missing[:5])} "
                       "that another table has", file=t.files[0] if t.files else None)

@@ -363,7 +363,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
         blocks.append(Block("profile", x, pt.columns["v"], sig, not rule["absolute_sigma"], rule,
                             np.arange(pt.n_rows)))
         for p in profiles:
-            idx = np.flatnonzero(pt.profile_id == p)
+            idx = pt.groups[p]
             meta[p] = (float(pt.columns["theta_deg"][idx[0]]), float(pt.columns["h"][idx[0]]), len(idx))
             slip_hints[p] = float(pt.columns["v"][idx[np.argmin(pt.columns["z"][idx])]])
             if family_fitted:
@@ -747,7 +747,7 @@ def _profile_tables(scene, p, o):
                             C.FR, C.FR_ERR_USED, "chi2")}
     extra = {C.V_SLIP: [], C.V_SLIP_ERR: [], "Fr_law": [], "Fr_law_err": [], C.H_OVER_H_STOP: []}
     for i, pid in enumerate(m.profiles):
-        idx = np.flatnonzero(pt.profile_id == pid)
+        idx = pt.groups[pid]
         th_deg, h, n = p.data.profile_meta[pid]
         u, ue = _depth_average(block.x["z"][idx], block.y[idx], sig[idx], h)
         conv = float(froude_conversion(np.radians(th_deg), h, m.g, m.convention))

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
-import glob as _glob
+import fnmatch
 import math
 import os
 import re
@@ -120,6 +120,8 @@ class Table:
     notes: list = dataclasses.field(default_factory=list)
     error_model: dict = dataclasses.field(default_factory=dict)
     has_ids: bool = False
+    #: comment lines (starting with '#', before the header) in the table's files
+    comment_lines: int = 0
 
     @property
     def n_rows(self) -> int:
@@ -153,8 +155,20 @@ class Table:
                                    profile_id=self.profile_id[mask], file_index=self.file_index[mask],
                                    row=self.row[mask])
 
+    @functools.cached_property
+    def groups(self) -> dict:
+        """Profile id -> indices of its rows (ascending): one sort, O(N log N), so that a table
+        of thousands of profiles is split in one pass, not one scan of the rows per profile."""
+        if len(self.profile_id) == 0:
+            return {}
+        keys, inverse = np.unique(self.profile_id.astype(str), return_inverse=True)
+        order = np.argsort(inverse, kind="stable")
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(inverse, minlength=len(keys)))])
+        first = {k: self.profile_id[order[a]] for k, a in zip(keys, bounds[:-1])}
+        return {first[k]: order[a:b] for k, a, b in zip(keys, bounds[:-1], bounds[1:])}
+
     def profile(self, pid) -> "Table":
-        return self.subset(self.profile_id == pid)
+        return self.subset(self.groups.get(pid, np.zeros(0, dtype=int)))
 
     def to_pandas(self):
         """The canonical rows as a pandas DataFrame (with ``profile_id``, ``_file``, ``_row``)."""
@@ -198,13 +212,90 @@ def _read_toml(path: Path) -> dict:
         raise DataError(f"Scene file {msg}.")
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            raw = f.read()
+        text = raw.decode("utf-8")
+        why = _toml_shape(text)
+        if why:
+            raise DataError(f"Scene file {safe(path, 200)}: {why}.")
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise DataError(f"Scene file {safe(path, 200)} is not valid TOML: {safe(exc, 200)}.") from None
     except UnicodeDecodeError:
         raise DataError(f"Scene file {safe(path, 200)} is not UTF-8 text.") from None
     except OSError as exc:
         raise DataError(f"Scene file {safe(path, 200)} cannot be read: {safe(exc.strerror)}.") from None
+
+
+_KEY_BREAKS = frozenset(" \t\r\n=,[]{}")
+
+
+def _toml_shape(text: str) -> str | None:
+    """Why the TOML parser must not see ``text`` (None: it may), found in one linear pass
+    before parsing: nesting of tables, arrays and inline tables deeper than
+    ``LIMITS.toml_depth`` (Python's parser recurses: RecursionError), a dotted key of more
+    parts than that, or a bare key or value longer than ``LIMITS.toml_token`` characters
+    (the parser's work grows with the square of a dotted key's length). Quoted strings and
+    comments are skipped."""
+    depth = dots = run = 0
+    i, n = 0, len(text)
+    line = 1
+    while i < n:
+        c = text[i]
+        if c in "\"'":
+            quote = text[i:i + 3] if text[i:i + 3] in ('"""', "'''") else c
+            j = i + len(quote)
+            while j < n and not text.startswith(quote, j):
+                if text[j] == "\n":
+                    line += 1
+                    if len(quote) == 1:
+                        break  # an unterminated string: the parser reports it
+                j += 2 if (text[j] == "\\" and quote[0] == '"') else 1
+            i = j + len(quote)
+            continue
+        if c == "#":
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+            continue
+        if c == "\n":
+            line += 1
+        if c in "[{":
+            depth += 1
+            if depth > LIMITS.toml_depth:
+                return f"line {line}: tables or arrays nested more than {LIMITS.toml_depth} deep"
+        elif c in "]}":
+            depth -= 1
+        if c in _KEY_BREAKS:
+            dots = run = 0
+        else:
+            run += 1
+            dots += c == "."
+            if dots >= LIMITS.toml_depth:
+                return f"line {line}: a dotted key of more than {LIMITS.toml_depth} parts"
+            if run > LIMITS.toml_token:
+                return f"line {line}: a key or value longer than {LIMITS.toml_token} characters"
+        i += 1
+    return None
+
+
+#: keys whose value may be infinite (a bound that is no bound); every other number of a scene
+#: must be finite, and none may be NaN
+_INFINITE_OK = frozenset({"min", "max"})
+
+
+def _number_problems(raw, probs, where=()) -> None:
+    """Every number in the scene finite (NaN nowhere; +-inf only for bounds), named by its key."""
+    if isinstance(raw, dict):
+        for k, v in raw.items():
+            _number_problems(v, probs, (*where, str(k)))
+    elif isinstance(raw, (list, tuple)):
+        for k, v in enumerate(raw):
+            _number_problems(v, probs, (*where, str(k)))
+    elif isinstance(raw, (float, np.floating)) and not math.isfinite(raw):
+        key = ".".join(safe(w) for w in where) or "(top level)"
+        if math.isnan(raw):
+            probs.add(f"key {key}: NaN is not a value granjax can use; give a number")
+        elif not where or where[-1] not in _INFINITE_OK:
+            probs.add(f"key {key}: {raw} is not a value granjax can use; give a finite number")
 
 
 def _schema_problems(raw: dict, label: str) -> Problems:
@@ -257,7 +348,9 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
         for name in data:
             raw_data.setdefault(name, {})
         raw = {**raw, "data": raw_data}
-    _schema_problems(raw, label).raise_if_any()
+    probs = _schema_problems(raw, label)
+    _number_problems(raw, probs)
+    probs.raise_if_any()
 
     kind = raw["scene"]
     probs = Problems(f"scene {label}")
@@ -342,7 +435,10 @@ def _resolve_paths(spec_path, base: Path, name: str, probs) -> list[Path]:
         p = Path(item)
         p = p if p.is_absolute() else base / p
         if any(ch in item for ch in "*?["):
-            hits = sorted((Path(h) for h in _glob.iglob(str(p))), key=lambda q: natural_key(q.name))
+            hits = _bounded_glob(p, name, probs)
+            if hits is None:
+                return []
+            hits = sorted(hits, key=lambda q: natural_key(q.name))
             if not hits:
                 probs.add(f"key data.{name}.path: the pattern matches no file", file=p)
             out.extend(hits)
@@ -352,6 +448,62 @@ def _resolve_paths(spec_path, base: Path, name: str, probs) -> list[Path]:
             probs.add(f"key data.{name}.path names more than {LIMITS.files} files")
             return []
     return out
+
+
+#: folders a table's glob pattern never walks: the kernel's and the devices' pseudo-files
+_NO_WALK = ("/proc", "/sys", "/dev")
+
+
+def _bounded_glob(pattern: Path, name: str, probs) -> list[Path] | None:
+    """The files ``pattern`` matches (``glob`` rules: ``*``, ``?``, ``[...]`` within one path
+    component, hidden names only where the component starts with a dot), walked level by level
+    with a budget (``LIMITS.glob_dirs`` folders, ``LIMITS.glob_entries`` entries,
+    ``LIMITS.files`` matches) and never into /proc, /sys or /dev; None with a problem recorded
+    where the budget runs out."""
+    parts = pattern.parts
+    level = [Path(parts[0])]
+    dirs = entries = 0
+    for k, part in enumerate(parts[1:], 1):
+        last = k == len(parts) - 1
+        nxt = []
+        if not any(ch in part for ch in "*?["):
+            nxt = [d / part for d in level if (d / part).exists() and (last or (d / part).is_dir())]
+        else:
+            for d in level:
+                real = os.path.realpath(d)
+                if any(real == r or real.startswith(r + os.sep) for r in _NO_WALK):
+                    probs.add(f"key data.{name}.path: the pattern reaches {safe(real)}, whose "
+                              "pseudo-files granjax does not read", file=pattern)
+                    return None
+                dirs += 1
+                if dirs > LIMITS.glob_dirs:
+                    probs.add(f"key data.{name}.path: the pattern walks more than "
+                              f"{LIMITS.glob_dirs} folders; make it narrower", file=pattern)
+                    return None
+                try:
+                    with os.scandir(d) as it:
+                        for e in it:
+                            entries += 1
+                            if entries > LIMITS.glob_entries:
+                                probs.add(f"key data.{name}.path: the pattern looks at more than "
+                                          f"{LIMITS.glob_entries} folder entries; make it narrower",
+                                          file=pattern)
+                                return None
+                            if e.name.startswith(".") and not part.startswith("."):
+                                continue
+                            if fnmatch.fnmatchcase(e.name, part):
+                                try:
+                                    if last or e.is_dir():
+                                        nxt.append(d / e.name)
+                                except OSError:
+                                    continue
+                except OSError:
+                    continue
+        if len(nxt) > LIMITS.files:
+            probs.add(f"key data.{name}.path names more than {LIMITS.files} files", file=pattern)
+            return None
+        level = nxt
+    return level
 
 
 def _canonical_id(x) -> str:
@@ -578,7 +730,8 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   profile_id=np.concatenate([p[1] for p in parts]), files=files,
                   file_index=np.concatenate([p[2] for p in parts]).astype(int),
                   row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
-                  error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts))
+                  error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts),
+                  comment_lines=sum(r.comment_lines for r in raws))
     table = _finish(table, units, scene_kind, probs)
     if table is None or len(probs.items) > n_before:
         return None
@@ -650,8 +803,7 @@ def _finish(table: Table, units, scene_kind, probs) -> Table | None:
     # duplicates, table size and plausibility, per profile
     uniq = [c for c in row_schema.get("x-unique", []) if c in table.columns]
     min_rows = int(row_schema.get("x-min-rows", 2))
-    for pid in table.ids:
-        idx = np.flatnonzero(table.profile_id == pid)
+    for pid, idx in _profiles(table):
         where = f" profile {safe(pid)!r}" if pid != "all" else ""
         for c in uniq:
             vals = table.columns[c][idx]
@@ -679,13 +831,18 @@ def _finish(table: Table, units, scene_kind, probs) -> Table | None:
     return table
 
 
+def _profiles(table: Table):
+    """``(profile id, row indices)`` of every profile, in the natural order of the ids."""
+    groups = table.groups
+    return [(pid, groups[pid]) for pid in table.ids]
+
+
 def _data_the_model_cannot_describe(table: Table, probs) -> None:
     """Velocity profiles with no positive velocity at all: no flow the models could describe."""
     col = {"couette_velocity": "v", "profile": "v"}.get(table.kind)
     if col is None:
         return
-    for pid in table.ids:
-        idx = np.flatnonzero(table.profile_id == pid)
+    for pid, idx in _profiles(table):
         v = table.columns[col][idx]
         if len(v) and not np.any(v > 0):
             where = f" profile {safe(pid)!r}" if pid != "all" else ""

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from .._text import safe
+
 __all__ = ["report"]
 
 
@@ -19,7 +21,7 @@ def _pm(value, err, unit="") -> str:
 def report(r) -> str:
     lines = [f"{r.scene} scene {r.scene_file or ''}: {r.model}".replace("  ", " ")]
     if r.title:
-        lines.append(f"  {r.title}")
+        lines.append(f"  {safe(r.title, 400)}")
     st = r.statistics
     if st is not None:
         verdict = {"converged": "converged", "at_bound": "converged, with a parameter at a bound",

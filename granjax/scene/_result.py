@@ -311,7 +311,22 @@ class SceneResult:
         """Write result.json, the CSV tables and (with ``figures``, a callable ``(result,
         folder)`` such as :func:`granjax.plot.write_scene_plots`) the figures into ``out_dir``,
         following the output contract (:mod:`granjax.scene._output`): atomically, and never over
-        files granjax did not write."""
+        files granjax did not write. An ``out_dir`` that is not a path raises
+        :class:`~granjax.OutputError`, a ``figures`` that is not callable
+        :class:`~granjax.ParameterError`, before anything is written."""
+        import os
+
+        from .._errors import OutputError, ParameterError
+        from .._text import safe
+
+        if not isinstance(out_dir, (str, os.PathLike)) or not isinstance(os.fspath(out_dir), str):
+            got = "None" if out_dir is None else f"an object of type {safe(type(out_dir).__name__, 40)}"
+            raise OutputError(f"The output folder must be a path (a str or a pathlib.Path), got {got}; "
+                              "nothing was written.")
+        if figures is not None and not callable(figures):
+            got = f"an object of type {safe(type(figures).__name__, 40)}"
+            raise ParameterError("write: figures must be None or a function (result, folder), such as "
+                                 f"granjax.plot.write_scene_plots, got {got}; nothing was written.")
 
         def fill(tmp: Path):
             (tmp / "result.json").write_text(self.to_json(), encoding="utf-8")

@@ -16,6 +16,7 @@ import dataclasses
 import io
 import math
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -30,12 +31,17 @@ __all__ = ["LIMITS", "RawTable", "read_table", "from_frame", "to_float", "check_
 class Limits:
     """Input limits, generous for real data, checked before anything is allocated for them."""
 
-    file_bytes: int = 1 << 30  #: largest table file (1 GiB)
-    rows: int = 10_000_000  #: most rows in one table (all its files together)
+    file_bytes: int = 1 << 28  #: largest table file (256 MiB)
+    rows: int = 2_000_000  #: most rows in one table (all its files together), whatever the line endings
+    cells: int = 20_000_000  #: most cells (rows x columns) of one table file, checked before reading it
     layer: int = 1_000_000  #: largest Couette layer index n (and options.wall_at)
     scene_bytes: int = 1 << 20  #: largest scene file (1 MiB)
     files: int = 100_000  #: most files a table's path/glob may name
     columns: int = 1_000  #: most columns in one table file
+    glob_dirs: int = 10_000  #: most folders a table's glob pattern may walk
+    glob_entries: int = 1_000_000  #: most folder entries a table's glob pattern may look at
+    toml_depth: int = 32  #: deepest nesting of a scene file's tables, arrays and dotted keys
+    toml_token: int = 1_024  #: longest bare key or value (outside quotes) in a scene file
 
 
 LIMITS = Limits()
@@ -53,6 +59,7 @@ class RawTable:
     names: list
     columns: dict
     n_rows: int
+    comment_lines: int = 0
 
 
 def _kind_of(mode: int) -> str:
@@ -95,27 +102,37 @@ def check_readable_file(path: Path, probs, what: str = "file", max_bytes: int | 
 
 
 def _count_lines(path: Path, stop: int) -> int:
-    """Newlines in the file, counted in chunks (stops counting beyond ``stop``)."""
+    """Line breaks in the file, whatever their kind (``\\n``, ``\\r\\n`` or a lone ``\\r``, old
+    Mac files), counted in chunks (stops counting beyond ``stop``)."""
     count = 0
+    last = b""
     with open(path, "rb") as f:
         while count <= stop:
             chunk = f.read(1 << 22)
             if not chunk:
                 break
-            count += chunk.count(b"\n")
+            crlf = chunk.count(b"\r\n") + (last == b"\r" and chunk[:1] == b"\n")
+            count += chunk.count(b"\n") + chunk.count(b"\r") - crlf
+            last = chunk[-1:]
     return count
 
 
 def _is_comment(cells) -> bool:
+    """A comment line: only before the header, a line whose first cell starts with ``#``."""
     return bool(cells) and cells[0].lstrip().startswith("#")
 
 
-def _strip_comment(cells):
-    """A data row with a trailing ``# comment`` cell removed (everything from that cell on)."""
-    for i, c in enumerate(cells):
-        if c.lstrip().startswith("#"):
-            return cells[:i]
-    return cells
+def _wrong_format_hint(text: str, names) -> str:
+    """Why a header of one column may be a file of another dialect (for the message)."""
+    first = text.lstrip("\ufeff").split("\n", 1)[0]
+    if len(names) == 1:
+        if "\t" in first:
+            return ("; the header has tabs: a tab-separated file (TSV) is read with "
+                    "format = \"tsv\" in its data table")
+        if ";" in first:
+            return ("; the header has semicolons: a CSV of the European kind (';' between fields, "
+                    "decimal commas) is read with format = \"csv;\" in its data table")
+    return ""
 
 
 def _check_header(names, label, probs) -> bool:
@@ -138,7 +155,16 @@ def _check_header(names, label, probs) -> bool:
 
 
 def _decode(raw: bytes, label, probs) -> str | None:
-    if b"\x00" in raw[:1 << 16]:
+    head = raw[:1 << 16]
+    if head.startswith(b"PK\x03\x04") or head.startswith(b"\xd0\xcf\x11\xe0"):
+        probs.add("is a spreadsheet (Excel) file, not a CSV text table: export it as CSV (UTF-8)",
+                  file=label)
+        return None
+    if head.startswith((b"\xff\xfe", b"\xfe\xff")) or (b"\x00" in head and head[1::2].count(0) > len(head) // 4):
+        probs.add("is UTF-16 text; granjax reads UTF-8: save the table as UTF-8 (in Excel: "
+                  "'CSV UTF-8'), or convert it with iconv -f UTF-16 -t UTF-8", file=label)
+        return None
+    if b"\x00" in head:
         probs.add("is a binary file (NUL bytes), not a CSV text table", file=label)
         return None
     try:
@@ -148,33 +174,47 @@ def _decode(raw: bytes, label, probs) -> str | None:
         return None
 
 
-def _read_csv_small(path: Path, label: str, probs) -> RawTable | None:
+_DIALECTS = {"csv": ",", "csv;": ";", "tsv": "\t"}
+
+
+def _read_csv_small(path: Path, label: str, probs, delimiter: str = ",") -> RawTable | None:
     with open(path, "rb") as f:
         text = _decode(f.read(), label, probs)
     if text is None:
         return None
-    reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True)
+    reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True, delimiter=delimiter)
     names = None
     rows = []
     bad = 0
+    comments = 0
     try:
         for cells in reader:
-            if not cells or all(not c.strip() for c in cells) or _is_comment(cells):
+            if not cells or all(not c.strip() for c in cells):
                 continue
             if names is None:
+                if _is_comment(cells):
+                    comments += 1
+                    continue
                 names = [c.strip() for c in cells]
                 while names and not names[-1]:  # a trailing comma in the header
                     names.pop()
                 if not _check_header(names, label, probs):
                     return None
+                if len(names) * max(_count_lines(path, LIMITS.rows + 1) - comments, 0) > LIMITS.cells:
+                    probs.add(f"has more than {LIMITS.cells} cells ({len(names)} columns); larger "
+                              "tables are not read", file=label)
+                    return None
                 continue
-            cells = _strip_comment(cells)
             if len(cells) > len(names) and not any(c.strip() for c in cells[len(names):]):
                 cells = cells[:len(names)]
             if len(cells) != len(names):
                 bad += 1
                 if bad <= 3:
-                    probs.add(f"has {len(cells)} field(s) where the header has {len(names)}",
+                    hint = _wrong_format_hint(text, names) if len(names) == 1 else ""
+                    if not hint and not rows and len(names) == 1:
+                        hint = ("; the first line has one field: is it a title above the header? "
+                                "Remove it, or start it with '#' (a comment line before the header)")
+                    probs.add(f"has {len(cells)} field(s) where the header has {len(names)}{hint}",
                               file=label, row=len(rows) + 1)
                 rows.append(None)
                 continue
@@ -194,10 +234,19 @@ def _read_csv_small(path: Path, label: str, probs) -> RawTable | None:
         col = np.empty(len(rows), dtype=object)
         col[:] = [r[j] for r in rows]
         cols[name] = col
-    return RawTable(label, names, cols, len(rows))
+    if len(names) == 1 and rows:
+        hint = _wrong_format_hint(text, names)
+        if hint:
+            probs.add(f"has a single column {safe(names[0], 60)!r}{hint}", file=label)
+            return None
+    if delimiter == ";":
+        for name in names:  # decimal commas
+            cols[name] = np.array([c.replace(",", ".") if isinstance(c, str) else c for c in cols[name]],
+                                  dtype=object)
+    return RawTable(label, names, cols, len(rows), comments)
 
 
-def _read_csv_large(path: Path, label: str, probs) -> RawTable | None:
+def _read_csv_large(path: Path, label: str, probs, delimiter: str = ",") -> RawTable | None:
     import pandas as pd  # only for large files: its C parser keeps numbers as float arrays
 
     with open(path, "rb") as f:
@@ -206,27 +255,38 @@ def _read_csv_large(path: Path, label: str, probs) -> RawTable | None:
     if text is None:
         return None
     names = None
-    for cells in csv.reader(io.StringIO(text, newline=""), skipinitialspace=True):
+    skip = 0  # lines before the header: blank or comments
+    for cells in csv.reader(io.StringIO(text, newline=""), skipinitialspace=True, delimiter=delimiter):
         if cells and not _is_comment(cells) and any(c.strip() for c in cells):
             names = [c.strip() for c in cells]
             break
+        skip += 1
     if names is None:
         probs.add("is empty (no header line)", file=label)
         return None
+    comments = skip
     while names and not names[-1]:
         names.pop()
     if not _check_header(names, label, probs):
         return None
+    if len(names) * _count_lines(path, LIMITS.rows + 1) > LIMITS.cells:
+        probs.add(f"has more than {LIMITS.cells} cells ({len(names)} columns); larger tables are "
+                  "not read", file=label)
+        return None
+    hint = _wrong_format_hint(text, names)
+    if hint:
+        probs.add(f"has a single column {safe(names[0], 60)!r}{hint}", file=label)
+        return None
     try:
-        df = pd.read_csv(path, comment="#", skipinitialspace=True, keep_default_na=False,
+        df = pd.read_csv(path, skiprows=skip, sep=delimiter, skipinitialspace=True, keep_default_na=False,
                          na_filter=False, encoding="utf-8-sig", engine="c", low_memory=False,
-                         usecols=range(len(names)))
+                         decimal="," if delimiter == ";" else ".", usecols=range(len(names)))
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError,
             OSError) as exc:
         probs.add(f"cannot be read as CSV ({safe(str(exc).strip().splitlines()[0])})", file=label)
         return None
     cols = {name: df.iloc[:, j].to_numpy() for j, name in enumerate(names)}
-    return RawTable(label, names, cols, len(df))
+    return RawTable(label, names, cols, len(df), comments)
 
 
 def _read_parquet(path: Path, label: str, probs) -> RawTable | None:
@@ -236,9 +296,16 @@ def _read_parquet(path: Path, label: str, probs) -> RawTable | None:
         probs.add("reading Parquet needs pyarrow (pip install 'granjax[parquet]')", file=label)
         return None
     try:
-        meta = pq.read_metadata(path)
+        meta = pq.read_metadata(path)  # the footer only: counts before any column is read
         if meta.num_rows > LIMITS.rows:
             probs.add(f"has {meta.num_rows} rows; at most {LIMITS.rows} are read", file=label)
+            return None
+        if meta.num_columns > LIMITS.columns:
+            probs.add(f"has {meta.num_columns} columns; at most {LIMITS.columns} are read", file=label)
+            return None
+        if meta.num_rows * meta.num_columns > LIMITS.cells:
+            probs.add(f"has {meta.num_rows} rows x {meta.num_columns} columns; tables of more than "
+                      f"{LIMITS.cells} cells are not read", file=label)
             return None
         table = pq.read_table(path)
     except Exception as exc:  # noqa: BLE001 - pyarrow raises many types for corrupt files
@@ -261,7 +328,8 @@ def read_table(path: Path, fmt: str | None, probs) -> RawTable | None:
     st = check_readable_file(path, probs)
     if st is None:
         return None
-    fmt = fmt or ("parquet" if path.suffix.lower() in (".parquet", ".pq") else "csv")
+    fmt = fmt or ("parquet" if path.suffix.lower() in (".parquet", ".pq") else
+                  "tsv" if path.suffix.lower() in (".tsv", ".tab") else "csv")
     if fmt == "parquet":
         return _read_parquet(path, label, probs)
     try:
@@ -271,7 +339,7 @@ def read_table(path: Path, fmt: str | None, probs) -> RawTable | None:
                       "(split it into several files or profiles)", file=label)
             return None
         reader = _read_csv_small if st.st_size <= SMALL_CSV_BYTES else _read_csv_large
-        return reader(path, label, probs)
+        return reader(path, label, probs, _DIALECTS[fmt])
     except OSError as exc:
         probs.add(f"cannot be read ({safe(exc.strerror or exc)})", file=label)
         return None
@@ -304,6 +372,10 @@ def from_frame(frame, label: str, probs) -> RawTable | None:
     return RawTable(label, names, cols, n)
 
 
+#: a number as tables write it: ASCII digits, one optional sign, point and exponent (no '_'
+#: digit separators, no full-width or other non-ASCII digits, which Python's float() accepts)
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", re.ASCII)
+
 _MISSING = frozenset({"", "nan", "na", "n/a", "null", "none", "inf", "+inf", "-inf", "infinity",
                       "-infinity", "+infinity"})
 
@@ -320,16 +392,21 @@ def to_float(col: np.ndarray):
     vals = np.full(len(col), np.nan)
     bad = np.zeros(len(col), bool)
     missing = np.zeros(len(col), bool)
-    try:  # fast path: every entry converts
+    try:  # fast path: every entry converts (and is written as a plain decimal number)
         vals = np.asarray(col, dtype=float)
-        missing = ~np.isfinite(vals)
-        return vals, bad, missing
+        if all(isinstance(x, str) and _NUMBER.fullmatch(x.strip()) for x in col):
+            missing = ~np.isfinite(vals)
+            return vals, bad, missing
+        vals = np.full(len(col), np.nan)
     except (ValueError, TypeError):
         pass
     for i, x in enumerate(col):
         s = str(x).strip()
         if s.lower() in _MISSING:
             missing[i] = True
+            continue
+        if not _NUMBER.fullmatch(s):  # float() also takes '1_000' and non-ASCII digits
+            bad[i] = True
             continue
         try:
             v = float(s)

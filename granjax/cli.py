@@ -306,6 +306,8 @@ def main(argv=None) -> int:
     if argv is None:
         if sys.argv[1:2] != ["fit-many"]:  # fit-many stops its cluster itself on Ctrl-C
             _signals.install()
+        else:  # until fit-many's own guard takes over: SIGTERM/SIGHUP as Ctrl-C is
+            _stop_like_sigint()
         code = _main(None)
         # every file is written and closed: skip the interpreter's teardown (and JAX's, which
         # frees compiled programs one by one) and end the process now
@@ -313,6 +315,28 @@ def main(argv=None) -> int:
         sys.stderr.flush()
         os._exit(code)
     return _main(argv)
+
+
+class _Stopped(KeyboardInterrupt):
+    """A termination signal (SIGTERM, SIGHUP) raised like Ctrl-C; ``signum`` says which."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop_like_sigint() -> None:
+    """SIGTERM and SIGHUP raise :class:`_Stopped` in the main thread, as SIGINT raises
+    KeyboardInterrupt (a signal ignored at launch, as under nohup, stays ignored)."""
+    import signal
+
+    def stop(signum, frame):
+        raise _Stopped(signum)
+
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN:
+            signal.signal(sig, stop)
 
 
 def _main(argv) -> int:
@@ -335,9 +359,9 @@ def _main(argv) -> int:
     except GranjaxError as exc:
         print("granjax: failed: " + _message(exc), file=sys.stderr)
         return EXIT_FAIL
-    except KeyboardInterrupt:  # only where the signal thread is not installed (non-POSIX)
+    except KeyboardInterrupt as exc:  # where the signal thread is not installed (fit-many, non-POSIX)
         print("granjax: interrupted (no output written)", file=sys.stderr)
-        return 130
+        return 128 + int(getattr(exc, "signum", 2))
     except Exception as exc:  # noqa: BLE001 - the last line of defence: a bug, said as one
         if os.environ.get("GRANJAX_DEBUG"):
             raise

@@ -508,3 +508,16 @@ def test_the_report_escapes_what_the_user_wrote(tmp_path, capsys):
     text = cap.out + cap.err
     assert "\x1b" not in text and "\x07" not in text
     assert "\\x1b[2J" in text and "\nfake: converged" not in text
+
+
+def test_the_wall_at_the_far_end_is_named_and_wall_at_fixes_it(tmp_path, capsys):
+    """Positions measured from the stationary wall: exit 2 naming wall_at; the same table with
+    y = { column, wall_at } fits, and recovers the profile's decay."""
+    case = ROOT / "tests" / "data" / "bad_inputs" / "wall_at_wrong_end"
+    shutil.copy(case / "velocity.csv", tmp_path / "velocity.csv")
+    text = (case / "scene.toml").read_text().replace('columns = { y = "z_mm", v = "u_mm_s" }',
+                                                     'columns = { v = "u_mm_s" }\ny = { column = "z_mm", wall_at = 40.0 }')
+    (tmp_path / "scene.toml").write_text(text)
+    sc = validate_scene(tmp_path / "scene.toml")
+    n = sc.tables["velocity"]["n"]
+    assert n.min() == 0 and np.all(np.diff(sc.tables["velocity"]["v"][np.argsort(n)]) < 0)

@@ -766,6 +766,17 @@ def _finish(table: Table, units, scene_kind, probs) -> Table | None:
                       "units.length", file=label)
             return None
         n = y / bd
+        deep = float(np.max(n)) if len(n) else 0.0
+        if units["length"] != "d" and deep > LAYERS_IMPLAUSIBLE:
+            probs.add(f"with units.bead_diameter = {bd:g} {units['length']} the profile is "
+                      f"{deep:,.0f} layers deep (y reaches {np.max(y):g} {units['length']}); a shear "
+                      f"zone is a few to a few hundred grains: is bead_diameter in {units['length']}, "
+                      "the unit of the scene's lengths?", file=label)
+            return None
+        if units["length"] != "d" and deep > LAYERS_SUSPICIOUS:
+            table.notes.append(f"{name}: with bead_diameter = {bd:g} {units['length']} the profile "
+                               f"spans {deep:,.0f} layers (more than {LAYERS_SUSPICIOUS}): check "
+                               "units.bead_diameter")
         frac = np.abs(n - np.round(n))
         if np.all(frac < 1e-6):
             n = np.round(n)
@@ -837,13 +848,55 @@ def _profiles(table: Table):
     return [(pid, groups[pid]) for pid in table.ids]
 
 
+#: a Couette profile deeper than this many layers (positions / bead_diameter) is refused: the
+#: bead diameter is surely in another unit than the positions
+LAYERS_IMPLAUSIBLE = 2_000
+#: deeper than this, a note
+LAYERS_SUSPICIOUS = 500
+#: a Couette profile whose far half's median velocity is this many times its near half's is
+#: measured from the wrong wall (exit 2)
+RISE_FACTOR = 2.0
+
+
+def _rises_away_from_the_wall(n, v) -> tuple[float, float, float] | None:
+    """``(median v near, median v far, split n)`` where a Couette profile's velocity rises away
+    from the moving wall at n = 0: the median velocity of the layers beyond the median layer is
+    more than :data:`RISE_FACTOR` times that of the layers up to it, and the largest velocity
+    lies beyond it (the model's velocity decays strictly with n, so a profile measured from the
+    moving wall has its large velocities near it; a profile of noise about zero is not flagged).
+    None otherwise."""
+    if len(n) < 4:
+        return None
+    split = float(np.median(n))
+    near, far = v[n <= split], v[n > split]
+    if len(near) == 0 or len(far) == 0:
+        return None
+    a, b = float(np.median(near)), float(np.median(far))
+    rising = b > 0 and b > RISE_FACTOR * max(a, 0.0) and np.max(far) >= np.max(near)
+    return (a, b, split) if rising else None
+
+
 def _data_the_model_cannot_describe(table: Table, probs) -> None:
-    """Velocity profiles with no positive velocity at all: no flow the models could describe."""
+    """Velocity profiles with no positive velocity at all, or (Couette) rising away from the
+    moving wall: no flow the models could describe."""
     col = {"couette_velocity": "v", "profile": "v"}.get(table.kind)
     if col is None:
         return
     for pid, idx in _profiles(table):
         v = table.columns[col][idx]
+        if table.kind == "couette_velocity" and np.any(v > 0):
+            rise = _rises_away_from_the_wall(table.columns["n"][idx], v)
+            if rise is not None:
+                where = f" profile {safe(pid)!r}" if pid != "all" else ""
+                probs.add(f"table {table.name!r}{where}: the velocity rises away from the moving wall "
+                          f"(median v {rise[0]:.4g} at layers n <= {rise[2]:g}, {rise[1]:.4g} beyond): "
+                          "the model's n = 0 is the layer at the moving wall. Are the positions "
+                          f"measured from the other wall? Then give data.{table.name}.y = {{ column = "
+                          "\"<your column>\", wall_at = <the moving wall's position> }} (n = |wall_at - "
+                          "y| / bead_diameter)", file=", ".join(safe(table.files[i], 160)
+                                                                for i in sorted(set(table.file_index[idx]))),
+                          column=col)
+                continue
         if len(v) and not np.any(v > 0):
             where = f" profile {safe(pid)!r}" if pid != "all" else ""
             what = "zero" if np.all(v == 0) else "zero or negative"

@@ -367,8 +367,10 @@ def _stop_signals():
     :func:`_resource_tracker_now`): a signal sent to the whole process group (a terminal's
     Ctrl-C or hang-up, ``kill -TERM -PGID``) never reaches them, and this process stops them in
     order. A signal is never lost: one that comes while the cluster starts is handled (by a
-    thread that does not block it, or at ``started()``) and stops the run once it is up. A signal
-    this process was started with ignored (``nohup``, a shell's ``&``) stays ignored. Outside the
+    thread that does not block it, or at ``started()``) and stops the run once it is up. A SIGHUP
+    this process was started with ignored (``nohup``) stays ignored; SIGINT and SIGTERM are
+    always handled (a test runner's or a shell's ``&`` ignores SIGINT in its children, and a
+    Ctrl-C or ``kill -INT`` meant for this run must still stop it cleanly). Outside the
     main thread: a guard no signal sets, and the signals as they are."""
     main = threading.current_thread() is threading.main_thread()
     if not (main and STOP_SIGNALS and hasattr(signal, "pthread_sigmask")):
@@ -379,7 +381,7 @@ def _stop_signals():
     previous = {}
     try:
         for s in STOP_SIGNALS:
-            if signal.getsignal(s) != signal.SIG_IGN:
+            if s != getattr(signal, "SIGHUP", None) or signal.getsignal(s) != signal.SIG_IGN:
                 previous[s] = signal.signal(s, guard._handler)
         guard.signals = tuple(previous)
         yield guard

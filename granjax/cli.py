@@ -327,7 +327,7 @@ class _Stopped(KeyboardInterrupt):
 
 def _stop_like_sigint() -> None:
     """SIGTERM and SIGHUP raise :class:`_Stopped` in the main thread, as SIGINT raises
-    KeyboardInterrupt (a signal ignored at launch, as under nohup, stays ignored)."""
+    KeyboardInterrupt (a SIGHUP ignored at launch, as under nohup, stays ignored)."""
     import signal
 
     def stop(signum, frame):
@@ -335,7 +335,7 @@ def _stop_like_sigint() -> None:
 
     for name in ("SIGTERM", "SIGHUP"):
         sig = getattr(signal, name, None)
-        if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN:
+        if sig is not None and (name != "SIGHUP" or signal.getsignal(sig) is not signal.SIG_IGN):
             signal.signal(sig, stop)
 
 

@@ -38,6 +38,7 @@ import os
 import pickle
 import platform
 import secrets
+import stat
 import tempfile
 import threading
 from pathlib import Path
@@ -48,6 +49,8 @@ __all__ = ["Program", "cache_dir", "enable_compilation_cache", "compile_stats", 
 
 _OFF = {"", "0", "off", "none", "false", "no"}
 _MAGIC = b"granjax-program/2\n"
+#: largest entry read (a solver's is a few MB): a larger file is rejected from its size, unread
+MAX_ENTRY_BYTES = 1 << 28
 _lock = threading.Lock()
 _memory: dict = {}
 #: loads and compiles started by :meth:`Program.prefetch`: program id -> Future of the executable
@@ -265,8 +268,10 @@ def _signature(args) -> str:
                                         for x in leaves)
 
 
-def _seal(key: bytes, name: str, payload: bytes) -> bytes:
-    return hmac.new(key, name.encode() + b"\0" + payload, hashlib.sha256).digest()
+def _seal(key: bytes, name: str, payload) -> bytes:
+    mac = hmac.new(key, name.encode() + b"\0", hashlib.sha256)
+    mac.update(payload)
+    return mac.digest()
 
 
 def _remove_stale_temporaries(folder: Path) -> None:
@@ -408,14 +413,17 @@ class Program:
         store = _store()
         if path is None or store is None:
             return None
-        try:
-            with open(path, "rb") as f:
-                data = f.read()
+        try:  # never blocks (a FIFO put there) and reads no more than MAX_ENTRY_BYTES
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+            with os.fdopen(fd, "rb") as f:
+                st = os.fstat(f.fileno())
+                data = f.read() if stat.S_ISREG(st.st_mode) and st.st_size <= MAX_ENTRY_BYTES else b""
         except OSError:
             return None
         head = len(_MAGIC) + 32
+        view = memoryview(data)
         sealed = data[:len(_MAGIC)] == _MAGIC and len(data) > head
-        if not (sealed and hmac.compare_digest(data[len(_MAGIC):head], _seal(store[1], path.name, data[head:]))):
+        if not (sealed and hmac.compare_digest(view[len(_MAGIC):head], _seal(store[1], path.name, view[head:]))):
             compile_stats["rejected"] += 1
             try:
                 path.unlink()
@@ -425,7 +433,7 @@ class Program:
         try:
             from jax.experimental import serialize_executable
 
-            needs_lapack, blob, in_tree, out_tree = pickle.loads(data[head:])  # sealed by us
+            needs_lapack, blob, in_tree, out_tree = pickle.loads(view[head:])  # sealed by us
             if needs_lapack:
                 _jax_compat.prepare_lapack()
             exe = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)

@@ -32,6 +32,8 @@ import threading
 import uuid
 from pathlib import Path
 
+from ._text import safe
+
 __all__ = ["COLUMNS", "MARKER", "STOP_SIGNALS", "SUMMARY", "add_parser", "fit_one", "fit_many",
            "folder_names", "main", "worker_count"]
 
@@ -608,7 +610,7 @@ def fit_many(scenes, out, *, scheduler=None, workers=None, plots=True, progress=
         _write_atomically(out / SUMMARY, summary_text(scenes, done))
     counts = {s: sum(r["status"] == s for r in done) for s in STATUS_EXIT}
     say(f"granjax: {len(scenes)} scene(s): "
-        + ", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; wrote {out / SUMMARY}")
+        + ", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; wrote {safe(out / SUMMARY, 400)}")
     return exit_code(done)
 
 
@@ -620,7 +622,7 @@ class _Interrupted(KeyboardInterrupt):
         self.finished, self.total = finished, total
         how = "" if self.signum == signal.SIGINT else f" ({signal.Signals(self.signum).name})"
         super().__init__(f"granjax: interrupted{how}: {finished} of {total} scene(s) finished "
-                         f"in {out}, no {SUMMARY} written")
+                         f"in {safe(out, 400)}, no {SUMMARY} written")
 
 
 def main(args) -> int:

@@ -78,6 +78,9 @@ def _profile(n=(0, 1, 2), **kw):
 
 P = ParameterError
 CASES = [
+    # fit_scene's data: a dict of tables, else a DataError (was a bare ValueError/TypeError)
+    *[pytest.param(_fit(data=d), DataError, ["data must be a dict"], id=f"data-{i}")
+      for i, d in enumerate(("x", [1, 2], 5))],
     # fit_scene: posterior, fidelity and progress, checked before the scene is even read
     pytest.param(_fit(posterior="yes"), P, ["posterior", "'yes'", "num_samples", "cutoff_width"], id="posterior-str"),
     pytest.param(_fit(posterior=1), P, ["posterior", "True, None or a dict"], id="posterior-int"),

@@ -470,3 +470,29 @@ def test_a_lapack_program_loaded_by_a_later_process_runs(tmp_path):
     assert second["r"] == first["r"] and second["s"] == first["s"]
 
 
+
+
+def test_an_oversized_or_special_entry_is_rejected_unread(cache, monkeypatch):
+    """An entry larger than MAX_ENTRY_BYTES (a sparse 8 GB file once took 23 GB) or one that is
+    not a regular file (a FIFO would block the read) is rejected from its metadata."""
+    x = np.linspace(0.0, 1.0, 6)
+    _program("big")(x)
+    path = _entry(cache, "big")
+    monkeypatch.setattr(_cache, "MAX_ENTRY_BYTES", 1000)
+    _cache._memory.clear()
+    rejected = _cache.compile_stats["rejected"]
+    real_read = _cache.os.fdopen
+
+    def fdopen(fd, *args, **kwargs):
+        f = real_read(fd, *args, **kwargs)
+        f.read = lambda *a: (_ for _ in ()).throw(AssertionError("read"))
+        return f
+
+    monkeypatch.setattr(_cache.os, "fdopen", fdopen)
+    np.testing.assert_array_equal(np.asarray(_program("big")(x)), np.cumsum(np.sin(x)) * 2.0)
+    assert _cache.compile_stats["rejected"] == rejected + 1
+    monkeypatch.setattr(_cache.os, "fdopen", real_read)
+    os.remove(path)
+    os.mkfifo(path)
+    _cache._memory.clear()
+    np.testing.assert_array_equal(np.asarray(_program("big")(x)), np.cumsum(np.sin(x)) * 2.0)

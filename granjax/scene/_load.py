@@ -342,6 +342,9 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
     else:
         raise DataError(f"A scene is a path to a TOML file or a dict, got {safe(type(scene).__name__)}.")
     label = safe(path, 200) if path is not None else "<scene dict>"
+    if data is not None and not isinstance(data, dict):
+        raise DataError(f"data must be a dict of table name -> DataFrame, dict of columns or path, "
+                        f"got {safe(type(data).__name__)}.")
     data = dict(data or {})
     raw_data = dict(raw.get("data", {}) or {}) if isinstance(raw.get("data", {}), dict) else raw.get("data")
     if isinstance(raw_data, dict):
@@ -447,6 +450,14 @@ def _resolve_paths(spec_path, base: Path, name: str, probs) -> list[Path]:
         if len(out) > LIMITS.files:
             probs.add(f"key data.{name}.path names more than {LIMITS.files} files")
             return []
+    seen: dict = {}
+    for p in out:
+        key = os.path.realpath(p)
+        if key in seen:
+            probs.add(f"key data.{name}.path names the file {safe(p, 160)} more than once"
+                      + (f" (also as {safe(seen[key], 160)})" if str(seen[key]) != str(p) else ""))
+            return []
+        seen[key] = p
     return out
 
 
@@ -656,6 +667,11 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             if "y" in cols and src != "y":
                 probs.add(f"data.{name}.y computes column 'y' from {safe(src)!r}, but the file has "
                           "a column 'y' too", file=label)
+                continue
+            if "n" in cols:
+                probs.add(f"data.{name}.y computes the positions from {safe(src)!r}, but the table "
+                          "has a column 'n' (layers), which would be used instead: drop one of the two",
+                          file=label)
                 continue
             cols["y"] = float(ytr.get("scale", 1.0)) * np.abs(float(ytr.get("wall_at", 0.0)) - vals)
         for cname, value in constants.items():

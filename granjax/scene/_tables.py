@@ -42,6 +42,8 @@ class Limits:
     glob_entries: int = 1_000_000  #: most folder entries a table's glob pattern may look at
     toml_depth: int = 32  #: deepest nesting of a scene file's tables, arrays and dotted keys
     toml_token: int = 1_024  #: longest bare key or value (outside quotes) in a scene file
+    name_chars: int = 1_000  #: longest column name in a table's header
+    header_bytes: int = 1 << 16  #: longest header line (and comment lines before it) of a CSV file
 
 
 LIMITS = Limits()
@@ -142,7 +144,11 @@ def _check_header(names, label, probs) -> bool:
         return False
     seen: dict[str, int] = {}
     for i, name in enumerate(names, 1):
-        if not name:
+        if len(name) > LIMITS.name_chars:
+            probs.add(f"header column {i} is a name of {len(name):,} characters; names of more than "
+                      f"{LIMITS.name_chars} are not read (is the first line a header?)", file=label)
+            ok = False
+        elif not name:
             probs.add(f"header column {i} has no name", file=label)
             ok = False
         elif name in seen:
@@ -181,6 +187,10 @@ def _read_csv_small(path: Path, label: str, probs, delimiter: str = ",") -> RawT
     with open(path, "rb") as f:
         text = _decode(f.read(), label, probs)
     if text is None:
+        return None
+    if len(text) > LIMITS.header_bytes and not re.search(r"[\r\n]", text[:LIMITS.header_bytes]):
+        probs.add(f"has no line break in its first {LIMITS.header_bytes // 1024} KiB: the header "
+                  "line is longer than granjax reads (is it a CSV table?)", file=label)
         return None
     reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True, delimiter=delimiter)
     names = None
@@ -250,9 +260,13 @@ def _read_csv_large(path: Path, label: str, probs, delimiter: str = ",") -> RawT
     import pandas as pd  # only for large files: its C parser keeps numbers as float arrays
 
     with open(path, "rb") as f:
-        head = f.read(1 << 16)
+        head = f.read(LIMITS.header_bytes)
     text = _decode(head, label, probs)
     if text is None:
+        return None
+    if "\n" not in text and "\r" not in text:
+        probs.add(f"has no line break in its first {LIMITS.header_bytes // 1024} KiB: the header "
+                  "line is longer than granjax reads (is it a CSV table?)", file=label)
         return None
     names = None
     skip = 0  # lines before the header: blank or comments

@@ -136,10 +136,11 @@ def cache_dir() -> Path | None:
 def enable_compilation_cache() -> Path | None:
     """Turn on JAX's persistent compilation cache in ``cache_dir()/jax``; return it (or None).
 
-    For your own code (``granjax.fit.least_squares`` of your models): this sets JAX's global
-    ``jax_compilation_cache_dir``, so granjax never calls it itself. While it is on, granjax's
-    program cache loads entries but writes none (see :mod:`granjax._jax_compat`). Failures to
-    create the folder leave the cache off: caching is an optimisation, never an error."""
+    For your own code (``granjax.fit.least_squares`` of your models, in a notebook): this sets
+    JAX's global ``jax_compilation_cache_dir``, so granjax never calls it itself. While it is on,
+    granjax's program cache keeps every program it compiles, except one that JAX's cache served
+    (see :mod:`granjax._jax_compat`). Failures to create the folder leave the cache off:
+    caching is an optimisation, never an error."""
     base = cache_dir()
     if base is None:
         return None
@@ -151,6 +152,9 @@ def enable_compilation_cache() -> Path | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(path))
+    # every program, however quick to compile (JAX's defaults keep only those over 1 s)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
 
 
@@ -457,12 +461,18 @@ class Program:
         import time
 
         lowered, started, t = lowered or self._lower(args)
-        exe = lowered.compile(compiler_options=self._options)
+        with _jax_compat.served() as hit:
+            exe = lowered.compile(compiler_options=self._options)
         dt = time.perf_counter() - t
         size = 0
         store = _store()
-        if path is not None and store is not None and _jax_compat.can_serialize():
-            size = self._write(path, store[1], lowered, exe)
+        if path is not None and store is not None:
+            if hit():  # JAX's persistent cache served it: it would serialise without kernels
+                compile_stats["note"] = (f"program {self.name} came from JAX's persistent compilation "
+                                         "cache and is not kept in granjax's (jaxlib 0.10 serialises "
+                                         "such an executable incompletely)")
+            else:
+                size = self._write(path, store[1], lowered, exe)
         report = os.environ.get("GRANJAX_COMPILE_STATS")
         with _stats_lock:  # two compiles may end at once (see prefetch)
             compile_stats["compiled"] += 1

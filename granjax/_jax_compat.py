@@ -10,8 +10,11 @@ granjax's program cache (:mod:`granjax._cache`) uses public JAX only: ``jax.jit(
   (``jnp.linalg.qr`` of a 2x2 matrix, public API) before such an executable is loaded.
 * **JAX's own persistent compilation cache.** An executable that JAX's persistent cache served
   serialises without its kernels (jaxlib 0.10.2, CPU); an entry written from it fails in the
-  next process. granjax never switches that cache on; where the user has, granjax writes no
-  entries of its own in that process (:func:`can_serialize`), it only loads them.
+  next process. granjax never switches that cache on. Where the user has, a compile that the
+  cache served is recognised by JAX's public monitoring event
+  ``/jax/compilation_cache/cache_hits`` (recorded in the compiling thread, :func:`served`), and
+  only that executable is not written; a fresh compile is. Without the monitoring API, no entry
+  is written while that cache is on (:func:`can_serialize`).
 
 Where the installed JAX is not one of :data:`TESTED` the program cache is off and every program
 is a plain ``jax.jit`` compile in memory (:func:`cache_applies`); ``tests/test_jax_compat.py``
@@ -22,7 +25,7 @@ from __future__ import annotations
 
 import threading
 
-__all__ = ["TESTED", "cache_applies", "can_serialize", "prepare_lapack"]
+__all__ = ["TESTED", "cache_applies", "can_serialize", "prepare_lapack", "served"]
 
 #: ``major.minor`` of the JAX releases whose serialised executables were tested to load and run
 #: in a later process (tests/test_cache.py)
@@ -44,13 +47,59 @@ def cache_applies() -> bool:
     return _minor(jax.__version__) in TESTED and _minor(jaxlib.__version__) in TESTED
 
 
-def can_serialize() -> bool:
-    """Whether an executable compiled now may be written to the program cache: not while JAX's
-    persistent compilation cache is on (it may have served the executable; see the module
-    docstring). Reads JAX's configuration, changes nothing."""
+def _persistent_cache_on() -> bool:
     import jax
 
-    return not (jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir)
+    return bool(jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir)
+
+
+_HIT = "/jax/compilation_cache/cache_hits"
+_hits = threading.local()
+_listening = False
+
+
+def _listen() -> bool:
+    """Register (once) a listener of JAX's persistent-cache hits, counted per thread."""
+    global _listening
+    if not _listening:
+        try:
+            from jax import monitoring
+
+            def on_event(event, **kwargs):
+                if event == _HIT:
+                    _hits.n = getattr(_hits, "n", 0) + 1
+
+            monitoring.register_event_listener(on_event)
+            _listening = True
+        except (ImportError, AttributeError):
+            return False
+    return True
+
+
+class served:
+    """``with served() as hit: exe = lowered.compile()``; then ``hit()`` says whether JAX's
+    persistent cache served that compile in this thread (True where it cannot be told and the
+    cache is on: then nothing is written)."""
+
+    def __enter__(self):
+        self._known = _listen()
+        self._before = getattr(_hits, "n", 0)
+        return self
+
+    def __exit__(self, *exc):
+        self._after = getattr(_hits, "n", 0)
+        return False
+
+    def __call__(self) -> bool:
+        if not self._known:
+            return _persistent_cache_on()
+        return self._after > self._before
+
+
+def can_serialize() -> bool:
+    """Whether an executable compiled now may be written without knowing how it was compiled:
+    not while JAX's persistent compilation cache is on. Reads JAX's configuration only."""
+    return not _persistent_cache_on()
 
 
 def prepare_lapack() -> None:

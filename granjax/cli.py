@@ -146,7 +146,7 @@ def _parser():
     f.add_argument("--fidelity", choices=["one_sided", "symmetric", "coupled", "auto"],
                    help="override the scene's fidelity (Couette)")
     f.add_argument("--no-plots", action="store_true", help="do not write figures")
-    f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    f.add_argument("--no-progress", action="store_true", help="no progress bars (on a terminal) or lines (every 5 s elsewhere)")
     f.add_argument("--posterior", action="store_true",
                    help="also sample the posterior (NUTS): posterior.csv (the draws), its summary in "
                    "result.json, a corner plot posterior.png")

@@ -256,21 +256,22 @@ _JAX_CACHE_PROBE = '''
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import granjax
-from granjax import _cache, _jax_compat
+from granjax import _cache
 x = np.linspace(0.0, 1.0, 8)
 if sys.argv[1] == "on":
     granjax.enable_compilation_cache()  # the user's choice: JAX's persistent cache on
 progs = [_cache.Program(f"test-jaxcache-{t}", lambda x, t=t: jnp.cumsum(jnp.sin(x)) + len(t), ("jc", t))
          for t in sys.argv[2:]]
 outs = [np.asarray(p(x)).tolist() for p in progs]
-print(json.dumps({"can": _jax_compat.can_serialize(), "outs": outs,
-                  **{k: v for k, v in _cache.compile_stats.items() if k != "programs"}}))
+print(json.dumps({"outs": outs, **{k: v for k, v in _cache.compile_stats.items() if k != "programs"}}))
 '''
 
 
-def test_while_jax_s_persistent_cache_is_on_no_entry_is_written(cache, tmp_path):
-    """An executable JAX's persistent cache served serialises without its kernels (jaxlib 0.10):
-    while the user has that cache on, granjax writes no entries (it still loads its own)."""
+def test_with_jax_s_persistent_cache_on_only_a_served_executable_is_not_kept(cache, tmp_path):
+    """An executable JAX's persistent cache served serialises without its kernels (jaxlib 0.10).
+    With that cache on (the user's choice), a fresh compile is kept and loads whole in a later
+    process; a compile the cache served (recognised by JAX's public monitoring event) is not
+    written, and compile_stats says why."""
     import json
     import subprocess
     import sys
@@ -283,12 +284,16 @@ def test_while_jax_s_persistent_cache_is_on_no_entry_is_written(cache, tmp_path)
                              text=True, check=True).stdout
         return json.loads(out.strip().splitlines()[-1])
 
-    first = run("off", "a")
-    assert first["can"] and first["compiled"] == 1
-    second = run("on", "a", "b")
-    assert not second["can"] and second["loaded"] == 1 and second["compiled"] == 1
-    assert [p.name.split("-")[2] for p in (cache / "programs").glob("test-jaxcache-*")] == ["a"]
-    assert second["outs"][0] == first["outs"][0]
+    first = run("on", "a")  # fresh: written to both caches
+    assert first["compiled"] == 1 and len(list((cache / "programs").glob("test-jaxcache-a-*"))) == 1
+    second = run("on", "a")  # loaded from granjax's entry, kernels and all
+    assert second["loaded"] == 1 and second["compiled"] == 0 and second["outs"] == first["outs"]
+    for p in (cache / "programs").glob("test-jaxcache-a-*"):
+        p.unlink()
+    third = run("on", "a")  # JAX's cache serves the compile: not written
+    assert third["compiled"] == 1 and "JAX's persistent compilation cache" in third["note"]
+    assert not list((cache / "programs").glob("test-jaxcache-a-*"))
+    assert third["outs"] == first["outs"]
 
 
 def test_where_the_cache_does_not_apply_programs_are_plain_jit(cache, monkeypatch):

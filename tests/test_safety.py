@@ -325,12 +325,16 @@ def test_row_and_size_limits(tmp_path, monkeypatch):
 
 
 def test_control_characters_and_long_tokens_are_made_safe(tmp_path, capsys):
-    token = "x" * 20_000
+    # a long name under the header's 1,000-character limit (longer ones are refused as such:
+    # tests/data/bad_inputs/huge_column_name), so that the message quotes both names
+    token = "x" * 900
     table = f"n,\x1b[2J\x1b]0;pwned\x07,{token}\n0,1,2\n1,0.5,3\n2,0.2,4\n"
     rc, err = _run(["validate", _case(tmp_path, table)], capsys)
     assert rc == 2
     assert "\x1b" not in err and "\x07" not in err and "\\x1b" in err
     assert token not in err and len(err) < 5_000
+    rc, err = _run(["validate", _case(tmp_path, table.replace(token, "x" * 20_000))], capsys)
+    assert rc == 2 and "20,000 characters" in err and "x" * 100 not in err
 
 
 # ------------------------------------------------------------------ typed errors from Python

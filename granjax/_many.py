@@ -291,11 +291,18 @@ def _progress(total, show):
     return tqdm(total=total, disable=not show, file=sys.stderr, unit="scene", desc="fit-many")
 
 
-def _run_in_process(jobs, plots, progress, done):
+def _run_in_process(jobs, plots, progress, done, guard=None):
+    """The scenes one after the other in this process. A stop signal raises where it lands; one
+    whose exception was swallowed (raised inside a callback that ignores exceptions, such as a
+    garbage-collector callback of JAX) stops the run at the next scene."""
     with _progress(len(jobs), progress) as bar:
         for i, (scene, folder) in enumerate(jobs):
+            if guard is not None and guard.signum is not None:
+                raise _Stop(guard.signum)
             done[i] = fit_one(scene, folder, plots)
             bar.update()
+    if guard is not None and guard.signum is not None:
+        raise _Stop(guard.signum)
 
 
 def _outcome(future) -> dict:
@@ -595,7 +602,7 @@ def fit_many(scenes, out, *, scheduler=None, workers=None, plots=True, progress=
                 distributed = None
             if distributed is None:
                 guard.started(raising=True)  # raised where it lands, as Ctrl-C's KeyboardInterrupt
-                _run_in_process(jobs, plots, progress, done)
+                _run_in_process(jobs, plots, progress, done, guard)
                 guard.raising = False
             else:
                 _run_on_dask(jobs, plots, progress, done, scheduler,

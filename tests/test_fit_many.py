@@ -315,7 +315,10 @@ def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
     assert stdout == ""
     finished = _interrupted_line(err, signame)
     folders = _complete(out)
-    assert 1 <= finished == len(folders) < len(scenes), (finished, folders)
+    # the signal came after the first folder appeared and before the last scene ended: the
+    # line counts exactly the complete folders on disk, at least one and not all
+    assert finished == len(folders), (finished, folders)
+    assert 1 <= finished < len(scenes), (finished, folders)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]  # nothing next to --out
     assert _session_ends(proc.pid) == []
 
@@ -335,7 +338,9 @@ def test_sighup_ignored_by_nohup_stays_ignored(tmp_path):
         proc.send_signal(signal.SIGTERM)
         code, _, err = _done(proc, timeout=120)
     assert code == 143, err
-    assert 1 <= _interrupted_line(err, "SIGTERM") == len(_complete(out)) < len(scenes)
+    finished = _interrupted_line(err, "SIGTERM")
+    assert finished == len(_complete(out)), err  # the line counts the complete folders
+    assert 1 <= finished < len(scenes), err  # stopped after the first scene, before the last
     assert _session_ends(proc.pid) == []
 
 

@@ -145,6 +145,10 @@ def _parser():
     common(f)
     f.add_argument("--fidelity", choices=["one_sided", "symmetric", "coupled", "auto"],
                    help="override the scene's fidelity (Couette)")
+    f.add_argument("--scale-errors", action="store_true",
+                   help="error columns only weight the points: estimate their common scale from the "
+                   "scatter (rescale the covariance by the reduced chi-square; the result says so). "
+                   "For a goodness-of-fit note that says the error bars are under- or overstated")
     f.add_argument("--no-plots", action="store_true", help="do not write figures")
     f.add_argument("--no-progress", action="store_true", help="no progress bars (on a terminal) or lines (every 5 s elsewhere)")
     f.add_argument("--posterior", action="store_true",
@@ -247,7 +251,8 @@ def _run(args) -> int:
             # profiles jointly: one fit, one posterior)
             raise DataError(f"--posterior samples one fit; the Couette scene {args.scene} holds several "
                             "profiles, each fitted on its own (give one profile per scene)")
-        res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post)
+        res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post,
+                             scale_errors=True if args.scale_errors else None)
         path = res.write(out, figures=_figures(args))
         _say(args, res.report())
         _say(args, f"wrote {safe(path, 400)}/result.json")

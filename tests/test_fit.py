@@ -5,6 +5,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.stats
 import pytest
 from scipy import optimize
 
@@ -92,8 +93,25 @@ def test_result_contents(fit):
     assert float(fit.chi2) == pytest.approx(chi2)
     assert fit.dof == X.size - 2 and float(fit.redchi) == pytest.approx(chi2 / (X.size - 2))
     n = X.size
-    assert float(fit.aic) == pytest.approx(n * np.log(chi2 / n) + 4)
-    assert float(fit.bic) == pytest.approx(n * np.log(chi2 / n) + np.log(n) * 2)
+    # one convention (granjax.fit._stats): -2 ln L without the normalisation constant, chi2
+    # with known error bars (the default absolute_sigma), n ln(chi2/n) with an estimated scale
+    assert fit.absolute_sigma
+    assert float(fit.aic) == pytest.approx(chi2 + 4)
+    assert float(fit.bic) == pytest.approx(chi2 + np.log(n) * 2)
+    scaled = least_squares(residuals, {"a": 1.0, "k": 1.0}, args=(X, Y), absolute_sigma=False)
+    assert float(scaled.aic) == pytest.approx(n * np.log(chi2 / n) + 4)
+    assert float(scaled.bic) == pytest.approx(n * np.log(chi2 / n) + np.log(n) * 2)
+    # goodness of fit against scipy's chi-square law; none where the scale is estimated
+    assert float(fit.gof_p_value) == pytest.approx(scipy.stats.chi2.sf(chi2, n - 2), rel=1e-10)
+    assert np.isnan(scaled.gof_p_value)
+    # intervals: normal quantiles with known errors, Student-t with the fit's dof otherwise
+    lo, hi = fit.interval(0.95)["a"]
+    a, s = float(fit.values["a"]), float(fit.stderr["a"])
+    assert (lo, hi) == pytest.approx((a - scipy.stats.norm.ppf(0.975) * s, a + scipy.stats.norm.ppf(0.975) * s))
+    lo, hi = scaled.interval(0.95)["a"]
+    a, s = float(scaled.values["a"]), float(scaled.stderr["a"])
+    t = scipy.stats.t.ppf(0.975, n - 2)
+    assert (lo, hi) == pytest.approx((a - t * s, a + t * s))
     np.testing.assert_allclose(np.diag(fit.correlation), 1.0)
     d = fit.to_dict()
     assert json.loads(json.dumps(d))["values"]["a"] == pytest.approx(float(fit.values["a"]))
@@ -251,3 +269,23 @@ def test_the_two_halves_of_a_fit_are_the_fit_bit_for_bit_also_vmapped(bounded):
                               (b.values, b.stderr, b.covariance, b.chi2, b.n_steps, b.status, b.reason_codes)):
             for p, q in zip(jax.tree.leaves(u), jax.tree.leaves(v)):
                 np.testing.assert_array_equal(np.asarray(p), np.asarray(q), err_msg=name)
+
+
+def test_profile_ci_uses_student_t_with_an_estimated_scale():
+    """A straight line: its profile is exactly quadratic, so the profile interval is
+    value +- q stderr with q the crossing level: sigma with known errors, Student's t quantile
+    of sigma's coverage (68.27 %, 95.45 %) with the fit's dof where the scale is estimated."""
+    x = np.linspace(0.0, 1.0, 8)
+    y = 0.5 + 2.0 * x + 0.1 * np.random.default_rng(3).normal(size=x.size)
+
+    def line(v, x, y):
+        return y - v["a"] - v["b"] * x
+
+    for absolute in (True, False):
+        fit = least_squares(line, {"a": 0.0, "b": 1.0}, args=(x, y), absolute_sigma=absolute)
+        ci = profile_ci(line, fit, ["b"], args=(x, y), sigmas=(1, 2), absolute_sigma=absolute)
+        b, s = float(fit.values["b"]), float(fit.stderr["b"])
+        for sigma in (1, 2):
+            q = sigma if absolute else scipy.stats.t.ppf(0.5 + scipy.stats.norm.cdf(sigma) - 0.5, 6)
+            np.testing.assert_allclose(ci.intervals["b"][sigma], (b - q * s, b + q * s), rtol=1e-6)
+        assert ("F(1, 6)" in ci.rule) is (not absolute)

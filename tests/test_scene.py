@@ -168,16 +168,18 @@ def test_observables_agree_between_fidelities():
 
 def test_observable_values_against_closed_form():
     """one_sided: ln v = ln v0 - n/lam_star - n(n+1)/(2 lam) is a quadratic in n; the depth where
-    v = v0/2 solves n^2/(2 lam) + n (1/lam_star + 1/(2 lam)) = ln 2 (between layers the model is
-    interpolated linearly in ln v, exact at the layers: compare at the layer where it crosses)."""
+    v = v0/2 solves n^2/(2 lam) + n (1/lam_star + 1/(2 lam)) = ln 2: the depths are that
+    quadratic's positive root, the exact crossing of the continuous model (issue 37; a linear
+    interpolation of ln v between whole layers read them up to 5 % low)."""
     df = _synthetic(lam=3.0, lam_star=1.5, n=12, rel=0.02)
     r = fit_scene({"scene": "couette", "fidelity": "one_sided", "data": {"velocity": {}}}, data={"velocity": df})
     lam, ls = r.values["lam"], r.values["lam_star"]
     for name, drop in (("depth_half", math.log(2)), ("depth_e", 1.0), ("depth_percent", math.log(100))):
-        f = lambda n: n / ls + n * (n + 1) / (2 * lam)  # noqa: E731
-        j = next(k for k in range(1, 40) if f(k) >= drop)
-        expect = (j - 1) + (drop - f(j - 1)) / (f(j) - f(j - 1))
+        b = 1 / ls + 1 / (2 * lam)
+        expect = lam * (-b + math.sqrt(b * b + 2 * drop / lam))  # the quadratic formula
         assert r.observables[name].value == pytest.approx(expect, rel=1e-9)
+        layers = next(k for k in range(1, 40) if k / ls + k * (k + 1) / (2 * lam) >= drop)
+        assert layers - 1 <= expect <= layers
 
 
 def test_crossing_depth_against_a_loop():

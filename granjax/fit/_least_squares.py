@@ -30,7 +30,6 @@ from ._params import (
     _real_scalar,
     as_dict,
     as_params,
-    distance_to_bounds,
     edges,
     scales,
     start_values,
@@ -417,23 +416,45 @@ def _scaled_cov_jvp(primals, tangents):
     return (cov, full_rank, cond), (dcov, np.zeros((), jax.dtypes.float0), dcond)
 
 
-def _held_at_bound(jac, dist, x_free, chi2, dof, opts):
-    """Which varying parameters are held at a bound: at (or within a hundredth of its error bar
-    of) it, and close to it in absolute terms too (a parameter running off towards an open side
-    has a huge error bar, but it is not at a bound). Also returns the factorisation with every
-    parameter (:func:`_scaled_cov`) and the covariance's scale (1, or the reduced chi2)."""
+def _held_at_bound(jac, e, x_free, layout, chi2, dof, opts):
+    """Which varying parameters are held by an active bound, with the factorisation with every
+    parameter (:func:`_scaled_cov`) and the covariance's scale (1, or the reduced chi2).
+
+    Active means the Karush-Kuhn-Tucker multiplier is positive: the parameter sits at its
+    nearest bound (within 1e-3 of its magnitude) and the unconstrained Gauss-Newton step
+    ``-(J^T J)^{-1} J^T e`` from there points outward by more than the distance to the bound
+    and the solver's own tolerance (``10 rtol |x|``): the minimum of the local quadratic model
+    lies beyond the bound. A parameter at an interior optimum has a step of the size of the
+    solver's tolerance, so however close to a bound it is (a hundredth of its error bar, say)
+    it keeps its error bar and its derivative. Where ``J^T J`` is singular the step is taken
+    per column (``-g_j / |J_j|^2``). ``jac``: the Jacobian of the effective residuals ``e`` in
+    user coordinates."""
     p = jac.shape[1]
+    dtype = jac.dtype
     scale = 1.0
     if not opts.absolute_sigma:
         scale = jnp.where(dof > 0, chi2 / jnp.maximum(dof, 1), jnp.nan)
     first = _scaled_cov(jac, jnp.ones(p, bool))
-    sigma_all = jnp.sqrt(jnp.abs(jnp.diag(first[0]) * scale))
-    near_abs = dist <= 1e-3 * jnp.maximum(jnp.abs(x_free), 1.0)
-    at_bound = (dist <= 1e-2 * jnp.nan_to_num(sigma_all, nan=0.0, posinf=0.0)) & near_abs
+    cov0, full_rank, _ = first
+    lo = jnp.asarray(np.asarray(layout.lower, dtype=float), dtype)
+    hi = jnp.asarray(np.asarray(layout.upper, dtype=float), dtype)
+    d_lo, d_hi = x_free - lo, hi - x_free
+    upper_side = d_hi < d_lo
+    dist = jnp.minimum(d_lo, d_hi)
+    g = jac.T @ e
+    col = jnp.sum(jnp.square(jac), axis=0)
+    per_column = -g / jnp.where(col > 0, col, 1.0)
+    step = -(cov0 @ g)
+    step = jnp.where(full_rank & jnp.all(jnp.isfinite(step)), step, per_column)
+    outward = jnp.where(upper_side, step, -step)
+    rtol = opts.tolerances(dtype)[0]
+    tol = 10 * rtol * jnp.abs(x_free)
+    near = dist <= 1e-3 * jnp.maximum(jnp.abs(x_free), 1.0)
+    at_bound = near & (outward > dist + tol) & (col > 0)
     return at_bound, first, scale
 
 
-def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
+def _covariance(jac, e, x_free, layout, converged, chi2, dof, opts):
     """Covariance of the varying parameters from the Jacobian in user coordinates.
 
     A parameter at a bound (:func:`_held_at_bound`) is held there: its row and column are NaN
@@ -442,7 +463,7 @@ def _covariance(jac, dist, x_free, converged, chi2, dof, opts):
     Differentiable in ``jac`` and ``chi2`` (:func:`_scaled_cov`).
     """
     eps = jnp.finfo(jac.dtype).eps
-    at_bound, first, scale = _held_at_bound(jac, dist, x_free, chi2, dof, opts)
+    at_bound, first, scale = _held_at_bound(jac, e, x_free, layout, chi2, dof, opts)
     # held parameters: factorise again without them (with none held that is the first result,
     # bit for bit; under vmap the cond is a select of both)
     cov, full_rank, cond = jax.lax.cond(jnp.any(at_bound), lambda: _scaled_cov(jac, ~at_bound),
@@ -621,8 +642,8 @@ def _finish(setup: _Setup, solved):
 
     def held(x, resid, jac, mask):
         dof = _counts(resid, mask, len(layout.free))[1]
-        return _held_at_bound(jac, distance_to_bounds(layout, x), x, jnp.sum(jnp.square(resid)),
-                              dof, opts)[0]
+        e = robust_residuals(resid, opts.loss, opts.f_scale)
+        return _held_at_bound(jac, e, x, layout, jnp.sum(jnp.square(resid)), dof, opts)[0]
 
     problem = Optimum(model, layout.free, opts.loss, opts.f_scale, held)
     x_free, resid, jac = at_optimum(problem, x_free, resid, jac, x0_all, dynamic, mask)
@@ -631,8 +652,8 @@ def _finish(setup: _Setup, solved):
                        STATUS_NONFINITE)
     converged = status == STATUS_CONVERGED
     n_data, dof = _counts(resid, mask, len(layout.free))
-    cov, flags, cond = _covariance(jac, distance_to_bounds(layout, x_free), x_free, converged, chi2,
-                                   dof, opts)
+    cov, flags, cond = _covariance(jac, robust_residuals(resid, opts.loss, opts.f_scale), x_free,
+                                   layout, converged, chi2, dof, opts)
     x_all = x0_all.at[free].set(x_free)
     stderr_free = jnp.sqrt(jnp.diag(cov))
     stderr_all = jnp.full(x_all.shape, jnp.nan, dtype).at[free].set(stderr_free)

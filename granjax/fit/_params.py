@@ -268,12 +268,5 @@ def edges(layout: Layout, u: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.stack(near), jnp.stack(target)
 
 
-def distance_to_bounds(layout: Layout, x_free: jax.Array) -> jax.Array:
-    """Distance of each varying parameter to its nearest bound (inf where unbounded)."""
-    lo = np.asarray(layout.lower, dtype=float)
-    hi = np.asarray(layout.upper, dtype=float)
-    return jnp.minimum(x_free - jnp.asarray(lo, x_free.dtype), jnp.asarray(hi, x_free.dtype) - x_free)
-
-
 def as_dict(names, x: jax.Array) -> dict[str, jax.Array]:
     return {n: x[..., i] for i, n in enumerate(names)}

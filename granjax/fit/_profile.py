@@ -12,6 +12,7 @@ from .._errors import FitError, ParameterError
 from ._least_squares import _core, fit_options, prepare
 from ._params import Param
 from ._result import FitResult
+from ._stats import quantile, sigma_level
 
 __all__ = ["MultistartResult", "ProfileCI", "multistart", "profile_ci"]
 
@@ -36,12 +37,15 @@ class ProfileCI:
     """Profile-likelihood intervals: ``intervals[name][sigma] = (lower, upper)`` (NaN where the
     profile does not reach ``sigma`` inside the scanned range); ``grid``/``delta_chi2`` hold
     the scanned held values and the profile's rise in chi2 (in units of the reduced chi2 where
-    the fit had ``absolute_sigma=False``)."""
+    the fit had ``absolute_sigma=False``); ``rule`` how the crossing levels were set: ``sigma**2``
+    with known error bars, the ``F(1, dof)`` quantile of the same coverage (``t**2``) where the
+    error scale was estimated."""
 
     best: dict
     intervals: dict
     grid: dict
     delta_chi2: dict
+    rule: str = "delta chi2 = sigma**2 (error bars given)"
 
     def report(self) -> str:
         lines = ["[[Profile-likelihood intervals]]"]
@@ -69,16 +73,26 @@ def profile_ci(residuals, result: FitResult, names, *, sigmas=(1, 2), args=(), n
 
     For each name the parameter is held on a grid of ``2 * n_points + 1`` values spanning
     ``span`` (default ``max(sigmas) + 1.5``) standard errors either side of the best fit
-    (clipped to its bounds), the others are refitted there in one vmapped batch, and the
+    (clipped to its bounds; the largest crossing level + 1.5 where they are t quantiles), the others are refitted there in one vmapped batch, and the
     crossing of ``delta chi2 = sigma**2`` is interpolated on the signed root of the profile.
+    Where the fit estimated its error scale (``absolute_sigma=False``) the profile is in units
+    of the reduced chi2 and the crossing is at the ``F(1, dof)`` quantile of the coverage of
+    ``sigma`` (68.27 % for 1, 95.45 % for 2): Student's ``t**2``, not ``sigma**2``.
     """
     names = [names] if isinstance(names, str) else list(names)
     params = _params_of(result)
     best = {n: float(result.values[n]) for n in result.names}
     chi2_min = float(result.chi2)
     unit = 1.0 if result.absolute_sigma else float(result.redchi)
-    span = max(sigmas) + 1.5 if span is None else float(span)
     options = {"absolute_sigma": result.absolute_sigma, **options}
+    if result.absolute_sigma:
+        level, rule = {s: float(s) for s in sigmas}, "delta chi2 = sigma**2 (error bars given)"
+    else:
+        dof = int(result.dof)
+        level = {s: quantile(sigma_level(float(s)), dof) for s in sigmas}
+        rule = (f"delta chi2 / (chi2/dof) = F(1, {dof}) quantile of the coverage of sigma "
+                "(error scale estimated)")
+    span = max(level.values()) + 1.5 if span is None else float(span)
     intervals, grids, deltas = {}, {}, {}
     for name in names:
         if name not in result.param_names:
@@ -92,10 +106,10 @@ def profile_ci(residuals, result: FitResult, names, *, sigmas=(1, 2), args=(), n
         chi2 = _profile_chi2(residuals, params, name, grid, args, options)
         delta = np.maximum((chi2 - chi2_min) / unit, 0.0)
         z = np.sign(grid - best[name]) * np.sqrt(delta)
-        intervals[name] = {s: (_crossing(grid, z, best[name], s, -1),
-                               _crossing(grid, z, best[name], s, +1)) for s in sigmas}
+        intervals[name] = {s: (_crossing(grid, z, best[name], level[s], -1),
+                               _crossing(grid, z, best[name], level[s], +1)) for s in sigmas}
         grids[name], deltas[name] = grid, delta
-    return ProfileCI({n: best[n] for n in names}, intervals, grids, deltas)
+    return ProfileCI({n: best[n] for n in names}, intervals, grids, deltas, rule)
 
 
 def _profile_chi2(residuals, params, name, grid, args, options):

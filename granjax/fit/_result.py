@@ -108,18 +108,50 @@ class FitResult:
         return jnp.where(self.dof > 0, self.chi2 / jnp.maximum(self.dof, 1), jnp.nan)
 
     @property
-    def _log_chi2_per_point(self):
+    def m2loglike(self):
+        """``-2 ln L`` of the Gaussian likelihood without its normalisation constant: ``chi2``
+        with known error bars (``absolute_sigma``), ``n ln(chi2/n)`` where their scale is
+        estimated (profiled out). granjax's one convention (:mod:`granjax.fit._stats`)."""
+        if self.absolute_sigma:
+            return self.chi2
         return self.ndata * jnp.log(self.chi2 / self.ndata)
 
     @property
     def aic(self):
-        """Akaike information criterion, lmfit's convention ``n ln(chi2/n) + 2 k``."""
-        return self._log_chi2_per_point + 2 * self.nfree
+        """Akaike information criterion ``-2 ln L + 2 k`` (:attr:`m2loglike`; the same as
+        ``fit_scene``'s; lmfit's ``n ln(chi2/n) + 2 k`` where the error scale is estimated)."""
+        return self.m2loglike + 2 * self.nfree
 
     @property
     def bic(self):
-        """Bayesian information criterion, ``n ln(chi2/n) + ln(n) k``."""
-        return self._log_chi2_per_point + jnp.log(self.ndata) * self.nfree
+        """Bayesian information criterion ``-2 ln L + k ln n`` (:attr:`m2loglike`)."""
+        return self.m2loglike + jnp.log(self.ndata) * self.nfree
+
+    @property
+    def gof_p_value(self):
+        """``P(chi2_dof >= chi2)``, the goodness of fit where the error bars are known; NaN where
+        their scale is estimated (chi2/dof is then 1 by construction)."""
+        from ._stats import tail_probabilities
+
+        if not self.absolute_sigma:
+            return np.full(np.shape(self.chi2), math.nan)[()]
+        chi2, dof = np.asarray(self.chi2, float), np.asarray(self.dof)
+        return np.vectorize(lambda c, d: tail_probabilities(float(c), int(d))[0], otypes=[float])(chi2, dof)[()]
+
+    def interval(self, level: float = 0.95) -> dict:
+        """Per parameter ``(lower, upper)`` of the ``level`` confidence interval
+        ``value +- q stderr``: ``q`` the normal quantile with known error bars, Student's t with
+        the fit's ``dof`` where the error scale is estimated (``absolute_sigma=False``). NaN
+        where there is no error bar."""
+        from ._stats import quantile
+
+        self._single("interval()")
+        q = quantile(level, None if self.absolute_sigma else int(self.dof))
+        out = {}
+        for n in self.names:
+            v, s = float(self.values[n]), float(self.stderr[n])
+            out[n] = (v - q * s, v + q * s)
+        return out
 
     @property
     def correlation(self):
@@ -183,6 +215,7 @@ class FitResult:
             "redchi": _plain(self.redchi),
             "aic": _plain(self.aic),
             "bic": _plain(self.bic),
+            "gof_p_value": _plain(self.gof_p_value),
             "converged": _plain(self.converged),
             "message": self.message,
             "n_steps": _plain(self.n_steps),
@@ -208,7 +241,19 @@ class FitResult:
             ("Akaike info crit", _fmt(float(self.aic))),
             ("Bayesian info crit", _fmt(float(self.bic))),
             ("error bars", "absolute sigma" if self.absolute_sigma else "scaled by reduced chi2"),
+            ("goodness of fit", self._gof_text()),
+            ("95% intervals", self._interval_text()),
         ]
+
+    def _gof_text(self) -> str:
+        from ._stats import goodness_of_fit
+
+        return goodness_of_fit(float(self.chi2), int(self.dof), absolute_sigma=self.absolute_sigma)[1]
+
+    def _interval_text(self) -> str:
+        from ._stats import interval_rule
+
+        return "value +- q stderr, " + interval_rule(self.absolute_sigma, int(self.dof))
 
     def _correlations(self, threshold=0.1):
         corr = np.asarray(self.correlation)

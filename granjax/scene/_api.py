@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from collections.abc import Mapping, Sequence
@@ -236,7 +237,8 @@ def validate_scene(scene, data=None, *, base_dir=None) -> Scene:
     return sc
 
 
-def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, posterior=None):
+def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, posterior=None,
+              scale_errors=None):
     """Fit a scene: a TOML path or a dict (tables may be given as pandas DataFrames in ``data``).
 
     Returns the :class:`~granjax.scene.SceneResult` that ``granjax fit`` writes as result.json;
@@ -249,13 +251,19 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
     samples the posterior of the fitted model (:mod:`granjax.scene._posterior`); counts are
     whole numbers from 1 to :data:`MAX_POSTERIOR_DRAWS` (:data:`MAX_POSTERIOR_CHAINS` chains,
     :data:`MAX_POSTERIOR_REPLICAS` replicas), ``cutoff_width`` in (0, :data:`MAX_CUTOFF_WIDTH`].
-    A wrong ``fidelity``, ``progress`` or ``posterior`` raises :class:`~granjax.ParameterError`
-    before anything is loaded or fitted.
+    ``scale_errors``: True or False overrides the scene's ``[options] scale_errors`` (error
+    columns only weight the points; their common scale is estimated from the scatter).
+    A wrong ``fidelity``, ``progress``, ``posterior`` or ``scale_errors`` raises
+    :class:`~granjax.ParameterError` before anything is loaded or fitted.
     """
     _check_fidelity("fit_scene", fidelity, FIDELITY_CHOICES)
+    if scale_errors is not None and not isinstance(scale_errors, bool):
+        raise ParameterError(f"fit_scene: scale_errors must be True, False or None, got {safe(repr(scale_errors), 80)}")
     _check_progress("fit_scene", progress)
     post = _posterior_options(posterior)
     sc = load_scene(scene, data, base_dir=base_dir)
+    if scale_errors is not None:
+        sc = dataclasses.replace(sc, options={**sc.options, "scale_errors": scale_errors}, plans={})
     opts = _options(sc)
     if sc.kind == "couette":
         from . import _couette

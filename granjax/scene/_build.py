@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 
+from ..fit._stats import goodness_of_fit, interval_rule, quantile, sigma_level
 from ._result import Estimate, Frame, Quantity, Statistics
 
-__all__ = ["estimates", "correlation", "statistics", "batch_statistics", "quantity", "table_info",
+__all__ = ["estimates", "correlation", "statistics", "gof_notes", "batch_statistics", "quantity", "table_info",
            "STATUS_RANK", "profile_rows"]
 
 STATUS_RANK = {"converged": 0, "simulated": 0, "at_bound": 1, "not_converged": 2, "no_solution": 3}
@@ -19,17 +20,42 @@ def _f(x):
     return x if math.isfinite(x) else None
 
 
+def _quantiles(outcome) -> tuple[float, float]:
+    """The 68.27 % and 95 % interval quantiles: normal with known error bars, Student-t with
+    the fit's degrees of freedom where an error scale is estimated (granjax.fit._stats)."""
+    dof = None if outcome.absolute_sigma else outcome.dof
+    return quantile(sigma_level(1.0), dof), quantile(0.95, dof)
+
+
 def estimates(outcome) -> dict:
     out = {}
+    q68, q95 = _quantiles(outcome)
     for name, spec in outcome.problem.specs.items():
         err = outcome.stderr.get(name, math.nan) if spec.vary else math.nan
         reason = outcome.reasons.get(name, "") if spec.vary else ""
         if spec.vary and not math.isfinite(err) and not reason:
             reason = "no error bar (singular covariance)"
-        out[name] = Estimate(name=name, value=float(outcome.values[name]), stderr=_f(err),
+        v = float(outcome.values[name])
+        ok = math.isfinite(err) and math.isfinite(q95)
+        out[name] = Estimate(name=name, value=v, stderr=_f(err),
                              min=spec.min, max=spec.max, vary=spec.vary, unit=spec.unit, doc=spec.doc,
-                             reason=reason)
+                             reason=reason, ci68=(v - q68 * err, v + q68 * err) if ok else None,
+                             ci95=(v - q95 * err, v + q95 * err) if ok else None)
     return out
+
+
+def _gof(chi2, dof, absolute_sigma, scaled):
+    if chi2 is None or dof is None:
+        return None, "not tested: no finite chi2", None
+    return goodness_of_fit(float(chi2), int(dof), absolute_sigma=absolute_sigma, scaled_by_option=scaled)
+
+
+def gof_notes(stats: Statistics | None) -> list:
+    """The note of an implausible goodness of fit (none where it is plausible)."""
+    if stats is None or stats.chi2 is None or stats.dof is None:
+        return []
+    note = goodness_of_fit(stats.chi2, stats.dof, absolute_sigma=bool(stats.absolute_sigma))[2]
+    return [note] if note else []
 
 
 def correlation(outcome) -> dict | None:
@@ -44,12 +70,20 @@ def correlation(outcome) -> dict | None:
             for i, a in enumerate(free)}
 
 
+def _scaled_by_option(outcomes) -> bool:
+    return any(b.rule.get("scale_errors") for o in outcomes for b in o.problem.blocks)
+
+
 def statistics(outcome) -> Statistics:
+    p, verdict, _ = _gof(_f(outcome.chi2), int(outcome.dof), outcome.absolute_sigma,
+                         _scaled_by_option([outcome]))
     return Statistics(chi2=_f(outcome.chi2), dof=int(outcome.dof), n_points=int(outcome.n_points),
                       n_free=int(outcome.n_free), redchi=_f(outcome.redchi), aic=_f(outcome.aic),
                       bic=_f(outcome.bic), converged=outcome.converged, status=outcome.status,
                       message=outcome.message, n_steps=int(outcome.n_steps),
-                      absolute_sigma=outcome.absolute_sigma)
+                      absolute_sigma=outcome.absolute_sigma, gof_p_value=p, gof=verdict,
+                      intervals="ci68/ci95 = value +- q stderr, " + interval_rule(outcome.absolute_sigma,
+                                                                                   outcome.dof))
 
 
 def batch_statistics(outcomes) -> Statistics:
@@ -57,13 +91,19 @@ def batch_statistics(outcomes) -> Statistics:
     n_ok = sum(o.converged for o in outcomes)
     chi2 = sum(o.chi2 for o in outcomes)
     dof = sum(o.dof for o in outcomes)
+    absolute = all(o.absolute_sigma for o in outcomes)
+    p, verdict, _ = _gof(_f(chi2), int(dof), absolute, _scaled_by_option(outcomes))
     return Statistics(chi2=_f(chi2), dof=int(dof), n_points=int(sum(o.n_points for o in outcomes)),
                       n_free=int(sum(o.n_free for o in outcomes)), redchi=_f(chi2 / dof) if dof > 0 else None,
                       aic=_f(sum(o.aic for o in outcomes)), bic=_f(sum(o.bic for o in outcomes)),
                       converged=n_ok == len(outcomes), status=worst,
                       message=f"{n_ok} of {len(outcomes)} profile fits converged",
                       n_steps=int(max(o.n_steps for o in outcomes)),
-                      absolute_sigma=all(o.absolute_sigma for o in outcomes))
+                      absolute_sigma=absolute, gof_p_value=p,
+                      gof=(verdict + " (all profiles together)") if p is not None else verdict,
+                      intervals="profiles.csv: value +- q *_err, " + (
+                          interval_rule(True, 0) if absolute else
+                          "Student-t quantiles with each profile's degrees of freedom (error scale estimated)"))
 
 
 def quantity(outcome, key, name, *, unit="", doc="", length=None) -> Quantity:
@@ -123,5 +163,8 @@ def profile_rows(ids, outcomes, extra=None) -> Frame:
             cols[name + "_err"] = np.asarray([float(np.asarray(o.quantities[key][1])) for o in outcomes], float)
     for stat in ("chi2", "dof", "redchi", "aic", "bic"):
         cols[stat] = np.asarray([getattr(o, stat) for o in outcomes], float)
+    # per profile: P(chi2_dof >= chi2) where its error bars are known (empty where estimated)
+    cols["gof_p_value"] = np.asarray([_gof(_f(o.chi2), int(o.dof), o.absolute_sigma, False)[0]
+                                      if o.absolute_sigma else math.nan for o in outcomes], float)
     cols["converged"] = np.asarray([o.converged for o in outcomes], bool)
     return Frame(cols)

@@ -167,7 +167,10 @@ class CouetteModel:
             out["curve/phi_model"] = jnp.split(phi_all, cuts)[1]
             for name, drop in (("depth_half", math.log(2.0)), ("depth_e", 1.0),
                                ("depth_percent", math.log(100.0))):
-                out["obs/" + name] = _crossing(log_layers, values["log_v0"] - drop, grid["layers"])
+                if self.closed_form:
+                    out["obs/" + name] = _closed_form_depth(self._lam_v(values), values["lam_star"], drop)
+                else:
+                    out["obs/" + name] = _crossing(log_layers, values["log_v0"] - drop, grid["layers"])
             out["derived/v0"] = jnp.exp(values["log_v0"])
             out["derived/s"] = jnp.exp(-1.0 / values["lam_star"])
             if self.has_rho:
@@ -184,9 +187,22 @@ class CouetteModel:
         return out
 
 
+def _closed_form_depth(lam, lam_star, drop):
+    r"""The exact depth where the one-sided model (velsol) ``ln v = ln v_0 - n/lam_* -
+    n (n + 1) / (2 lam)`` has fallen by ``drop``: the positive root of
+    :math:`n^2 / (2\lambda) + n (1/\lambda_* + 1/(2\lambda)) - \text{drop} = 0`, written as
+    ``2 drop / (b + sqrt(b^2 + 2 drop / lam))`` (no cancellation, finite as lam -> inf)."""
+    import jax.numpy as jnp
+
+    b = 1.0 / lam_star + 0.5 / lam
+    return 2.0 * drop / (b + jnp.sqrt(b * b + 2.0 * drop / lam))
+
+
 def _crossing(log_v, target, layers):
     """First depth where ``log_v`` (on integer ``layers``) falls to ``target``, by linear
-    interpolation of ``ln v`` between layers; NaN if it never does within the layers."""
+    interpolation of ``ln v`` between layers; NaN if it never does within the layers. For the
+    grid fidelities (symmetric, coupled) this is the exact crossing of the model as the fit
+    evaluates it: between layers the model is ``ln v`` interpolated linearly (``_sample``)."""
     import jax.numpy as jnp
 
     below = log_v <= target
@@ -231,8 +247,9 @@ class CouetteData:
     rho_min: float | None
 
 
-def profile_data(tables: dict) -> CouetteData:
-    """The blocks of one profile's tables (each already holding that profile's rows only)."""
+def profile_data(tables: dict, *, scale_errors: bool = False) -> CouetteData:
+    """The blocks of one profile's tables (each already holding that profile's rows only);
+    ``scale_errors``: the scene's option (:func:`~granjax.scene._spec.sigmas`)."""
     blocks = []
     hints = {}
     n_all = []
@@ -242,7 +259,7 @@ def profile_data(tables: dict) -> CouetteData:
         if t is None:
             continue
         rows = np.arange(t.n_rows)
-        sig, rule = sigmas(t, rows)
+        sig, rule = sigmas(t, rows, scale_errors=scale_errors)
         n = t.columns["n"][rows]
         y = t.columns["v" if name == "velocity" else "rho"][rows]
         blocks.append(Block(name, {"n": n}, y, sig, not rule["absolute_sigma"], rule, rows))
@@ -395,7 +412,8 @@ def _plan(scene, fidelity=None) -> CouettePlan:
         raise DataError(f"Invalid input in scene {scene.label}: key lam_link: 'separate' gives the "
                         "velocity and the density profiles their own lambda; it needs both tables.")
     ids, per = _profiles(scene)
-    datas = tuple(profile_data(t) for t in per)
+    scale_errors = bool(scene.options.get("scale_errors", False))
+    datas = tuple(profile_data(t, scale_errors=scale_errors) for t in per)
     have = " and ".join(tables)
     specs = tuple(merge_parameters(default_parameters(d, tables, lam_link), scene.parameters, scene.label,
                                    context=f"with {have} data" + (f" and lam_link = {lam_link!r}"
@@ -585,8 +603,36 @@ def _fidelity_rows(fits, i):
         o = outs[i]
         rows.append({"fidelity": f, "status": o.status, "chi2": o.chi2, "aic": o.aic, "bic": o.bic,
                      "n_steps": o.n_steps,
-                     "parameters": {k: {"value": o.values[k], "stderr": o.stderr.get(k)} for k in o.values}})
+                     "parameters": {k: {"value": o.values[k], "stderr": o.stderr.get(k)} for k in o.values},
+                     "observables": {k.split("/", 1)[1]: {"value": _finite(v), "stderr": _finite(e)}
+                                     for k, (v, e) in o.quantities.items() if k.startswith("obs/")}})
     return rows
+
+
+def _finite(x):
+    x = float(np.asarray(x))
+    return x if math.isfinite(x) else None
+
+
+def observable_spread(rows, chosen) -> dict:
+    """How far the observables move between the fidelities ``auto`` compared (the converged
+    ones): per observable the range of the values and that range in error bars of the chosen
+    fidelity's value. ``lam_star`` is not among them (it means something else at each
+    fidelity); the depths and ``lam`` are meant to agree where two fidelities fit the data."""
+    ok = [r for r in rows if r["status"] in ("converged", "at_bound")]
+    base = next((r for r in rows if r["fidelity"] == chosen), None)
+    if len(ok) < 2 or base is None:
+        return {}
+    out = {}
+    for name, ref in base["observables"].items():
+        vals = [r["observables"][name]["value"] for r in ok if r["observables"].get(name, {}).get("value") is not None]
+        if len(vals) < 2:
+            continue
+        span = max(vals) - min(vals)
+        err = ref["stderr"]
+        out[name] = {"range": span, "in_stderr": span / err if err else None,
+                     "fidelities": [r["fidelity"] for r in ok]}
+    return out
 
 
 def _notes(o):
@@ -625,12 +671,15 @@ def result(scene, p: CouettePlan, fits, choices, opts):
 
             tests["shared_lambda"], curves["shared_lambda_profile"] = shared_lambda_test(
                 scene, p, fits, fid, opts, n_bootstrap=bootstrap_draws(scene))
+        stats = B.statistics(o)
         return SceneResult(
             scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
             operation="fit", model=_model_text(p, fid), parameters=B.estimates(o), derived=_derived(scene, o),
-            observables=_observables(scene, o), correlation=B.correlation(o), statistics=B.statistics(o),
-            options={**common, "fidelity": fid, "fidelity_reason": reason},
-            tables=B.table_info(scene, o), notes=notes + _notes(o), curves=curves,
+            observables=_observables(scene, o), correlation=B.correlation(o), statistics=stats,
+            options={**common, "fidelity": fid, "fidelity_reason": reason,
+                     **({"observable_spread": observable_spread(_fidelity_rows(fits, 0), fid)}
+                        if len(fits) > 1 else {})},
+            tables=B.table_info(scene, o), notes=notes + _notes(o) + B.gof_notes(stats), curves=curves,
             fidelities=_fidelity_rows(fits, 0) if len(fits) > 1 else None, tests=tests, outcome=o)
     outs = [fits[f][i] for i, (f, _) in enumerate(choices)]
     chosen = np.asarray([f for f, _ in choices], dtype=object)
@@ -656,7 +705,7 @@ def result(scene, p: CouettePlan, fits, choices, opts):
                  "fidelity_reason": choices[0][1] if len(set(chosen)) == 1 and len(fits) == 1 else
                  "chosen per profile by AIC (see profiles.csv, column fidelity)",
                  "n_profiles": len(p.ids)},
-        tables=B.table_info(scene, outs), notes=notes, profiles=prof, curves=curves,
+        tables=B.table_info(scene, outs), notes=notes + B.gof_notes(stats), profiles=prof, curves=curves,
         fidelities=[{"fidelity": f, "profiles_chosen": counts[f],
                      "aic_total": float(sum(o.aic for o in fits[f])),
                      "n_converged": int(sum(o.converged for o in fits[f]))} for f in fits]

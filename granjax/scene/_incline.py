@@ -321,7 +321,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
         rows = np.flatnonzero(flowing)
         th = np.radians(ft.columns["theta_deg"][rows])
         h = ft.columns["h"][rows]
-        sig_u, rule = sigmas(ft, rows)
+        sig_u, rule = sigmas(ft, rows, scale_errors=bool(scene.options.get("scale_errors", False)))
         conv = froude_conversion(th, h, g, convention)
         fr = u[rows] * conv
         med = float(np.median(fr))
@@ -341,7 +341,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
     for name in ("h_stop", "h_start"):
         if name in t:
             tb = t[name]
-            sig, rule = sigmas(tb)
+            sig, rule = sigmas(tb, scale_errors=bool(scene.options.get("scale_errors", False)))
             th = np.radians(tb.columns["theta_deg"])
             y = tb.columns[name]
             blocks.append(Block(name, {"theta": th}, y, sig, not rule["absolute_sigma"], rule,
@@ -355,7 +355,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
         angles = tuple(sorted({angle_label(a) for a in pt.columns["theta_deg"]}, key=float))
         a_index = {a: i for i, a in enumerate(angles)}
         p_index = {p: i for i, p in enumerate(profiles)}
-        sig, rule = sigmas(pt)
+        sig, rule = sigmas(pt, scale_errors=bool(scene.options.get("scale_errors", False)))
         th = np.radians(pt.columns["theta_deg"])
         x = {"theta": th, "h": pt.columns["h"], "z": pt.columns["z"],
              "angle": np.array([a_index[angle_label(a)] for a in pt.columns["theta_deg"]], dtype=np.int32),
@@ -674,7 +674,7 @@ def result(scene, p: InclinePlan, o, operation):
                        title=scene.title, operation=operation, model="incline: " + " + ".join(parts),
                        parameters=B.estimates(o), derived=derived, observables={},
                        correlation=B.correlation(o) if operation == "fit" else None, statistics=stats,
-                       options=options, tables=tables, notes=notes, profiles=profiles,
+                       options=options, tables=tables, notes=notes + B.gof_notes(stats), profiles=profiles,
                        curves=curves, cutoff=cutoff, extra=extra, outcome=o if operation == "fit" else None)
 
 

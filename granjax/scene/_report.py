@@ -31,16 +31,25 @@ def report(r) -> str:
             red = f"{st.redchi:.4g}" if st.redchi is not None else "n/a"
             lines.append(f"  chi2 = {st.chi2:.6g}, dof = {st.dof}, chi2/dof = {red}, AIC = {st.aic:.6g}, "
                          f"BIC = {st.bic:.6g}" + ("" if st.absolute_sigma else "  (error scale estimated)"))
+        if st.gof:
+            lines.append(f"  goodness of fit: {st.gof}")
     opts = r.options
     if opts.get("fidelity"):
         lines.append(f"  fidelity: {opts['fidelity']} ({opts.get('fidelity_reason')})")
+    spread = opts.get("observable_spread")
+    if spread:
+        parts = [f"{k} {v['range']:.3g}" + (f" ({v['in_stderr']:.2g} sd)" if v.get("in_stderr") is not None else "")
+                 for k, v in spread.items()]
+        lines.append("  observables across the fidelities compared (range): " + ", ".join(parts))
     if r.parameters:
-        lines.append("  [[parameters]]")
+        rule = st.intervals.split(", ", 1)[-1] if st is not None and st.intervals else ""
+        lines.append("  [[parameters]]" + (f"  (95% intervals: {rule})" if rule else ""))
         w = max(len(k) for k in r.parameters)
         for k, p in r.parameters.items():
             tag = "" if p.vary else "  (fixed)"
             why = f"  [{p.reason}]" if p.reason and p.vary else ""
-            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{tag}{why}")
+            ci = f"  95%: [{p.ci95[0]:.6g}, {p.ci95[1]:.6g}]" if p.ci95 is not None else ""
+            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{ci}{tag}{why}")
     for title, group in (("derived", r.derived), ("observables", r.observables)):
         if group:
             lines.append(f"  [[{title}]]")

@@ -80,10 +80,18 @@ class Estimate:
     unit: str = ""
     doc: str = ""
     reason: str = ""
+    #: 68.27 % and 95 % confidence intervals ``value +- q stderr`` (``Statistics.intervals``
+    #: says which quantiles), None where there is no error bar
+    ci68: tuple | None = None
+    ci95: tuple | None = None
 
     def to_dict(self) -> dict:
         d = {"value": _num(self.value), "stderr": _num(self.stderr), "min": _num(self.min),
              "max": _num(self.max), "vary": self.vary}
+        if self.ci68 is not None:
+            d["ci68"] = [_num(x) for x in self.ci68]
+        if self.ci95 is not None:
+            d["ci95"] = [_num(x) for x in self.ci95]
         if self.unit:
             d["unit"] = self.unit
         if self.doc:
@@ -138,6 +146,12 @@ class Statistics:
     message: str
     n_steps: int | None
     absolute_sigma: bool | None
+    #: P(chi2_dof >= chi2) where the error bars are known (None where the scale is estimated)
+    gof_p_value: float | None = None
+    #: the goodness-of-fit verdict in words (granjax.fit._stats.goodness_of_fit)
+    gof: str = ""
+    #: how the parameters' ci68/ci95 are formed (normal or Student-t quantiles)
+    intervals: str = ""
 
     def to_dict(self) -> dict:
         return jsonable(dataclasses.asdict(self))

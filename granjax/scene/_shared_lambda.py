@@ -18,6 +18,17 @@ data's error model (the errors used, Gaussian), both models are refitted to each
 batch, and ``p = (1 + #{T* >= T}) / (n_bootstrap + 1)`` with its Monte-Carlo error
 ``sqrt(p (1 - p) / n_bootstrap)``.
 
+Where an error scale is estimated from the scatter (a table without an error column, as in
+the bundled DEM scenes, or ``scale_errors = true``), T is not chi-square(1) in samples of this
+size: the scales' own noise inflates it (an audit found a mean of 1.19 and a size of 8.2 % at a
+nominal 5 % with ~40 points). The bootstrap is then used too (its draws estimate their scales
+again, so its law includes that noise), and ``method`` says why. Every test also reports the
+F-type p-value ``p_value_f``: ``F = (exp(T/n) - 1) (n - k)`` against ``F(1, n - k)``, with ``n``
+the points and ``k`` the separate model's free parameters plus the estimated scales less one
+(``dof_f = n - k``; exact for one estimated scale and a model linear in its parameters; with
+``shared_lambda_bootstrap = 0`` it is the estimated-scale path's p-value), and the bootstrap's
+effective degrees of freedom ``effective_dof``, the mean of T* (1 where chi-square(1) holds).
+
 The test needs a density profile: where the separate fit's amplitude ``a`` is less than
 :data:`DETECTION` standard errors above 0 (or at its bound), the density table does not identify
 ``lam_rho``, and the result says ``testable: false`` with a verdict that says why (the p-value is
@@ -177,8 +188,11 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     """``(test, profile_frame)``: the likelihood-ratio test of one shared lambda (see the module
     docstring) for a single-profile joint Couette scene, and the profile likelihood of lam_rho.
 
-    ``method``: None (chi-square where the regularity conditions hold, else the bootstrap),
-    ``"chi2"`` or ``"bootstrap"`` (both reported: ``p_value_chi2`` is always there)."""
+    ``method``: None (chi-square where the error bars are known and the regularity conditions
+    hold; the bootstrap where a parameter is on or next to a bound or an error scale is
+    estimated; with ``n_bootstrap = 0`` there the F-type test for estimated scales, else
+    chi-square), ``"chi2"``, ``"f"`` or ``"bootstrap"`` (``p_value_chi2`` and ``p_value_f`` are
+    always reported)."""
     from . import _driver as D
     from ._couette import _problems, starts
 
@@ -196,14 +210,15 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     # there: start the density part also from the data's hints, over a range of lam_rho
     grid += [dict(sep_specs, a=hints["a"], rho_cp=hints["rho_cp"], lam_rho=sep_specs["lam_rho"].with_value(lr))
              for lr in (0.5, 1.0, 2.0, 5.0, 20.0)]
-    if method not in (None, "chi2", "bootstrap"):
-        raise ValueError(f"method must be None, 'chi2' or 'bootstrap', got {method!r}")
+    if method not in (None, "chi2", "f", "bootstrap"):
+        raise ValueError(f"method must be None, 'chi2', 'f' or 'bootstrap', got {method!r}")
+    estimated = sorted(b.table for b in shared.problem.blocks if b.estimated)
     # the programs this test calls load in the background while the separate fit runs; of the
     # bootstrap's two, the separate model's first: it is needed second, but takes the longer to
     # load (fits/dem_shear_U0.1: 1.1 s against 0.6 s; loaded after it, the bootstrap waited
     # 0.6 s for it after the shared model's draws)
     D.prefetch([prob], opts)
-    if n_bootstrap > 0 and (method == "bootstrap" or (method is None and _near_bound(shared))):
+    if n_bootstrap > 0 and (method == "bootstrap" or (method is None and (_near_bound(shared) or estimated))):
         D.prefetch([prob], _short(opts), members=2 * n_bootstrap)
         D.prefetch([shared.problem], _short(opts), members=n_bootstrap)
     D.prefetch([_profile_problem(scene, sep_plan, sep_specs, fid)], opts)
@@ -211,33 +226,47 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     stat = max(shared.m2loglike - sep.m2loglike, 0.0)
     p_chi2 = math.erfc(math.sqrt(stat / 2.0))
     boundary = sorted(set(_near_bound(shared)) | set(_near_bound(sep)))
-    test = {"statistic": stat, "p_value_chi2": p_chi2, "method": "chi2", "n_bootstrap": 0,
+    n_points = int(sep.n_points)
+    dof_f = n_points - int(sep.n_free) - max(len(estimated) - 1, 0)
+    p_f = _f_type_p_value(stat, n_points, dof_f)
+    test = {"statistic": stat, "p_value_chi2": p_chi2, "p_value_f": p_f, "dof_f": dof_f,
+            "scales_estimated": estimated, "method": "chi2", "n_bootstrap": 0,
             "fidelity": fid, "lam_shared": {"value": lam, "stderr": shared.stderr.get("lam")},
             "lam_v": {"value": sep.values["lam_v"], "stderr": sep.stderr.get("lam_v")},
             "lam_rho": {"value": sep.values["lam_rho"], "stderr": sep.stderr.get("lam_rho")},
             "separate": {"status": sep.status, "chi2": sep.chi2, "aic": sep.aic},
             "parameters_at_bounds": boundary}
-    if n_bootstrap > 0 and (method == "bootstrap" or (method is None and boundary)):
+    if n_bootstrap > 0 and (method == "bootstrap" or (method is None and (boundary or estimated))):
         t_star = bootstrap_statistics(shared, sep, prob, sep_specs, start, n_bootstrap, opts)
         ok = np.isfinite(t_star)
         b = int(ok.sum())
         p = (1.0 + float(np.sum(t_star[ok] >= stat))) / (b + 1.0)
         test.update({"method": "bootstrap", "n_bootstrap": b, "p_value": p,
                      "mc_error": math.sqrt(p * (1 - p) / max(b, 1)),
+                     "effective_dof": float(np.mean(t_star[ok])) if b else None,
                      "bootstrap_statistic_quantiles": {q: float(np.quantile(t_star[ok], q)) for q in (0.5, 0.9, 0.99)}
                      if b else {},
                      # the chi-square test's actual size on these data: the share of draws from the
                      # shared model that it would reject at each level (chi2(1) quantiles 3.841, 6.635)
                      "chi2_size": {level: float(np.mean(t_star[ok] > _CHI2_1[level])) if b else None
                                    for level in _CHI2_1}})
+    elif method == "f" or (method is None and estimated and not boundary):
+        test.update({"method": "f", "p_value": p_f})
     else:
         test["p_value"] = p_chi2
     p = test["p_value"]
-    how = (f"parametric bootstrap, {test['n_bootstrap']} draws, Monte-Carlo error {test['mc_error']:.2g}; "
-           f"{', '.join(boundary)} on or next to a bound" if test["method"] == "bootstrap"
-           else "chi-square, 1 degree of freedom" + (
-               f"; {', '.join(boundary)} on or next to a bound, where the chi-square law need not hold "
-               "(no bootstrap: shared_lambda_bootstrap = 0)" if boundary else ""))
+    why = "; ".join(([f"{', '.join(boundary)} on or next to a bound"] if boundary else [])
+                    + ([f"error scale of {', '.join(estimated)} estimated"] if estimated else []))
+    if test["method"] == "bootstrap":
+        how = (f"parametric bootstrap, {test['n_bootstrap']} draws, Monte-Carlo error {test['mc_error']:.2g}"
+               + (f"; {why}" if why else ""))
+    elif test["method"] == "f":
+        how = (f"F-type test, F(1, {dof_f}), for the estimated error scale of {', '.join(estimated)}"
+               + (" (no bootstrap: shared_lambda_bootstrap = 0)" if n_bootstrap == 0 else ""))
+    else:
+        how = "chi-square, 1 degree of freedom" + (
+            f"; {why}, where the chi-square law need not hold (no bootstrap: shared_lambda_bootstrap = 0)"
+            if why else "")
     lv, lr = test["lam_v"], test["lam_rho"]
     # a consistent with 0: the density table shows no free-volume profile, so it prefers no
     # lam_rho and the likelihood ratio is near 0 whatever the velocity says; a "do not reject"
@@ -265,6 +294,18 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
                            f"lambda; {numbers}")
     profile = _profile(scene, sep_plan, sep, fid, opts, profile_points)
     return test, profile
+
+
+def _f_type_p_value(stat: float, n: int, dof: int) -> float | None:
+    """``P(F(1, dof) >= (exp(T/n) - 1) dof)``: for one estimated scale ``T = n ln(RSS_0/RSS_1)``,
+    so this is the classical F test of the nested models. ``F(1, d)`` is ``t_d^2``:
+    ``P = I_{d/(d+F)}(d/2, 1/2)`` (the small tail directly, not as 1 - I)."""
+    from ..fit._stats import _betainc
+
+    if dof < 1 or not math.isfinite(stat):
+        return None
+    f = math.expm1(stat / n) * dof
+    return _betainc(dof / 2.0, 0.5, dof / (dof + f)) if f > 0 else 1.0
 
 
 def _profile(scene, sep_plan, sep, fid, opts, points):

@@ -114,7 +114,7 @@ DEFAULT_RULE = {"couette_velocity": (0.05, "auto"), "profile": (0.05, "auto"),
                 "couette_density": (0.0, "scatter")}
 
 
-def sigmas(table: Table, rows: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool = False) -> tuple[np.ndarray, dict]:
     """One-sigma errors of a table's values (canonical rows ``rows``) and the rule used.
 
     With an error column: those errors (their scale is known). Without one, the documented rule
@@ -131,11 +131,19 @@ def sigmas(table: Table, rows: np.ndarray | None = None) -> tuple[np.ndarray, di
     proper weight against a velocity table in the joint fit's multistart, whose choice and
     stopping point then ignore the density. The floors are computed on the canonical rows, so
     they do not depend on the order of the file.
+
+    ``scale_errors`` (the scene's ``[options] scale_errors``, ``granjax fit --scale-errors``):
+    an error column's errors too only weight the points, and their common scale is estimated
+    from the scatter (the covariance rescaled by the reduced chi-square), which the rule says.
     """
     rows = np.arange(table.n_rows) if rows is None else np.asarray(rows)
     col = ERROR_COLUMN[table.kind]
     vcol = VALUE_COLUMN[table.kind]
     if col in table.columns:
+        if scale_errors:
+            return table.columns[col][rows].astype(float), {
+                "rule": f"column {col}, its common scale estimated from the scatter (scale_errors = true)",
+                "absolute_sigma": False, "scale_errors": True}
         return table.columns[col][rows].astype(float), {"rule": f"column {col}", "absolute_sigma": True}
     em = dict(table.error_model or {})
     d_rel, d_floor = DEFAULT_RULE[table.kind]

@@ -1,0 +1,154 @@
+"""Statistics of a scene result (issue 37): goodness of fit and its note, ``scale_errors``,
+Student-t intervals where a scale is estimated, depth observables at the model's exact crossing,
+the shared-lambda test's path where error scales are estimated. References: scipy.stats' laws,
+scipy.optimize.brentq on the paper's closed form (velsol)."""
+
+from __future__ import annotations
+
+import json
+import math
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import optimize, stats
+
+import granjax
+from granjax import couette
+
+N = np.arange(20)
+LAM, LAM_STAR = 4.0, 1.2
+VELOCITY = {"scene": "couette", "fidelity": "one_sided", "data": {"velocity": {}}}
+
+
+def _velocity_table(err_factor=None, seed=5):
+    v = np.exp(np.asarray(couette.profile(N, lam=LAM, lam_star=LAM_STAR, fidelity="one_sided").log_v))
+    sigma = 0.05 * v + 1e-4
+    table = pd.DataFrame({"n": N, "v": v + sigma * np.random.default_rng(seed).normal(size=N.size)})
+    if err_factor is not None:
+        table["v_err"] = err_factor * sigma
+    return table
+
+
+def _fit(table, **kw):
+    return granjax.fit_scene(VELOCITY, data={"velocity": table}, progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def understated():
+    return _fit(_velocity_table(0.5))
+
+
+def test_understated_errors_get_a_goodness_of_fit_note(understated):
+    st = understated.statistics
+    assert st.absolute_sigma and st.redchi > 2.5
+    assert st.gof_p_value == pytest.approx(stats.chi2.sf(st.chi2, st.dof), rel=1e-9)
+    assert st.gof_p_value < 1e-3 and st.gof.startswith("implausibly large")
+    notes = [n for n in understated.notes if n.startswith("goodness of fit")]
+    assert len(notes) == 1 and "understated" in notes[0] and "--scale-errors" in notes[0]
+    # given errors: normal quantiles
+    p = understated.parameters["lam_star"]
+    z = stats.norm.ppf(0.975)
+    assert p.ci95 == pytest.approx((p.value - z * p.stderr, p.value + z * p.stderr))
+    assert "normal quantiles" in st.intervals
+
+
+def test_right_errors_get_no_note():
+    res = _fit(_velocity_table(1.0))
+    assert res.statistics.gof.startswith("plausible")
+    assert not [n for n in res.notes if n.startswith("goodness of fit")]
+
+
+def test_scale_errors_rescales_and_says_so(understated):
+    res = _fit(_velocity_table(0.5), scale_errors=True)
+    st = res.statistics
+    assert not st.absolute_sigma and st.gof_p_value is None and "scale_errors = true" in st.gof
+    assert "scale_errors = true" in res.tables["velocity"]["errors"]["rule"]
+    assert not [n for n in res.notes if n.startswith("goodness of fit")]
+    # the same optimum (the weights are the same up to a common factor); error bars rescaled
+    # by sqrt(chi2/dof) of the given-errors fit
+    a, b = understated.parameters["lam_star"], res.parameters["lam_star"]
+    assert b.value == pytest.approx(a.value, rel=1e-6)
+    assert b.stderr == pytest.approx(a.stderr * math.sqrt(understated.statistics.redchi), rel=1e-4)
+    # intervals with Student's t on the fit's dof
+    t = stats.t.ppf(0.975, st.dof)
+    assert b.ci95 == pytest.approx((b.value - t * b.stderr, b.value + t * b.stderr))
+    t68 = stats.t.ppf(stats.norm.cdf(1.0), st.dof)
+    assert b.ci68 == pytest.approx((b.value - t68 * b.stderr, b.value + t68 * b.stderr))
+    with pytest.raises(granjax.ParameterError, match="scale_errors"):
+        _fit(_velocity_table(0.5), scale_errors="yes")
+
+
+def test_cli_scale_errors_flag(tmp_path, capsys):
+    from granjax.cli import main
+
+    table = _velocity_table(0.5)
+    table.to_csv(tmp_path / "v.csv", index=False)
+    (tmp_path / "scene.toml").write_text('scene = "couette"\nfidelity = "one_sided"\n[data.velocity]\npath = "v.csv"\n')
+    out = tmp_path / "out"
+    code = main(["fit", str(tmp_path / "scene.toml"), "--out", str(out), "--no-plots", "--scale-errors"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    res = json.loads((out / "result.json").read_text())
+    assert res["statistics"]["absolute_sigma"] is False and "scale_errors" in res["statistics"]["gof"]
+    assert "Student-t" in res["statistics"]["intervals"]
+    assert len(res["parameters"]["lam_star"]["ci95"]) == 2
+    assert "goodness of fit: not tested" in printed.out and "95%: [" in printed.out
+
+
+def test_depths_are_the_exact_crossings_of_the_closed_form():
+    """One-sided model without a wall: ln v = ln v0 - n/lam_* - n(n+1)/(2 lam) at any n; the
+    depths are its exact roots (brentq), not a whole-layer interpolation."""
+    res = _fit(_velocity_table())
+    lam, lam_star = res.parameters["lam"].value, res.parameters["lam_star"].value
+
+    def fall(n):
+        return n / lam_star + n * (n + 1) / (2 * lam)
+
+    for name, drop in (("depth_half", math.log(2)), ("depth_e", 1.0), ("depth_percent", math.log(100))):
+        exact = optimize.brentq(lambda n: fall(n) - drop, 0.0, 1e3, xtol=1e-14)
+        assert res.observables[name].value == pytest.approx(exact, rel=1e-12)
+        assert res.observables[name].stderr > 0
+
+
+def test_depths_of_a_grid_fidelity_are_crossings_of_the_model_it_fits():
+    """Symmetric model: between layers the fit evaluates ln v interpolated linearly; the depth
+    is that function's crossing (checked on the model's own profile)."""
+    res = _fit(_velocity_table(), fidelity="symmetric")
+    lam, lam_star = res.parameters["lam"].value, res.parameters["lam_star"].value
+    log_v = np.asarray(couette.profile(np.arange(40), lam=lam, lam_star=lam_star, fidelity="symmetric",
+                                       log_v0=res.parameters["log_v0"].value).log_v)
+    target = res.parameters["log_v0"].value - 1.0
+    j = int(np.argmax(log_v <= target))
+    exact = optimize.brentq(lambda n: np.interp(n, np.arange(40), log_v) - target, j - 1, j, xtol=1e-14)
+    assert res.observables["depth_e"].value == pytest.approx(exact, rel=1e-9)
+
+
+def _joint(seed, errors):
+    rng = np.random.default_rng(seed)
+    v = np.exp(np.asarray(couette.profile(N, lam=LAM, lam_star=LAM_STAR, fidelity="one_sided").log_v))
+    ve = 0.05 * v + 1e-4
+    rho = 0.6 * (1 - 0.3 * np.exp(-N / LAM))
+    vel = pd.DataFrame({"n": N, "v": v + ve * rng.normal(size=N.size)})
+    den = pd.DataFrame({"n": N, "rho": rho + 0.004 * rng.normal(size=N.size)})
+    if errors:
+        vel["v_err"], den["rho_err"] = ve, 0.004
+    return {"velocity": vel, "density": den}
+
+
+def test_shared_lambda_with_estimated_scales_uses_a_calibrated_path():
+    """No error columns: the chi-square(1) law does not hold (docs/validation.md §1); with the
+    bootstrap switched off the F-type test is the p-value, and it is scipy's F(1, dof) tail."""
+    scene = {"scene": "couette", "fidelity": "one_sided", "data": {"velocity": {}, "density": {}},
+             "options": {"shared_lambda_bootstrap": 0}}
+    test = granjax.fit_scene(scene, data=_joint(3, errors=False), progress=False).tests["shared_lambda"]
+    assert test["scales_estimated"] == ["density", "velocity"] and test["parameters_at_bounds"] == []
+    assert test["method"] == "f" and test["p_value"] == test["p_value_f"]
+    n = 2 * N.size
+    assert test["dof_f"] == n - 6 - 1  # lam_v, lam_rho, lam_star, log_v0, a, rho_cp free; 2 scales
+    f = math.expm1(test["statistic"] / n) * test["dof_f"]
+    assert test["p_value_f"] == pytest.approx(stats.f.sf(f, 1, test["dof_f"]), rel=1e-9)
+    assert "F-type test" in test["verdict"]
+    # given errors: chi-square, as before
+    scene["options"] = {"shared_lambda_bootstrap": 0}
+    given = granjax.fit_scene(scene, data=_joint(3, errors=True), progress=False).tests["shared_lambda"]
+    assert given["method"] == "chi2" and given["scales_estimated"] == []

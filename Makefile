@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test test-fast bench bench-quick clean venv
+.PHONY: demo test test-fast validation bench bench-quick clean venv
 
 venv: $(STAMP)
 
@@ -23,8 +23,18 @@ demo: $(STAMP)
 	$(PY) -m granjax.demo
 	$(PY) -m granjax.plot --readme-figures docs/figures
 
+# every test, on two workers; tests sharing an expensive module fixture (notebook runs, bundled
+# fits) stay on one worker (xdist_group)
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --durations=25 tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25 tests
+
+# the fast tier: every test not marked slow (each module of granjax still exercised), minutes
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m "not slow" --durations=15 tests
+
+# the validation report docs/validation.md (Monte-Carlo tables behind the statistical claims)
+validation: $(STAMP)
+	$(PY) -m benchmarks.validation
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run

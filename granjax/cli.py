@@ -12,11 +12,19 @@ JAX nor matplotlib; the signal handling is installed before anything else is imp
 
 from __future__ import annotations
 
-import os
-import sys
+import signal
 
-from . import _signals  # stdlib only: installed by main() before anything heavy is imported
-from ._text import safe
+if __name__ == "__main__" and hasattr(signal, "pthread_sigmask"):
+    # python -m granjax.cli: Ctrl-C and SIGTERM are held from this module's first line, so one
+    # that arrives while the imports below run is received by main()'s handler (_signals.install)
+    # instead of raising KeyboardInterrupt in an import (seen under load at 0.15 s)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+
+import os  # noqa: E402
+import sys  # noqa: E402
+
+from . import _signals  # noqa: E402  (stdlib only: installed by main() before anything heavy is imported)
+from ._text import safe  # noqa: E402
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_BUG = 0, 1, 2, 3
 

@@ -69,6 +69,7 @@ def test_posterior_cutoff_width_default_is_the_library_s():
     assert _parser().parse_args(["fit", "s.toml", "--posterior-cutoff-width", "0.05"]).posterior_cutoff_width == 0.05
 
 
+@pytest.mark.slow
 def test_fit_writes_result_and_figures_with_their_data(couette_scene, tmp_path, capsys):
     import jsonschema
     import numpy as np
@@ -109,6 +110,7 @@ def test_validate_and_simulate(couette_scene, tmp_path, capsys):
     assert (out / "model.csv").exists()
 
 
+@pytest.mark.slow
 def test_compare_ranks(couette_scene, tmp_path, capsys):
     out = tmp_path / "cmp"
     assert main(["compare", str(couette_scene), "--out", str(out)]) == 0
@@ -147,6 +149,7 @@ def test_no_jax_for_what_needs_none(argv, couette_scene):
     assert "HEAVY=\n" in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_posterior_of_a_bundled_scene(tmp_path, capsys):
     """``granjax fit --posterior`` on a bundled scene: posterior.csv (long form) holds the draws
     that result.json summarises; the chains have mixed (r_hat < 1.01) without divergences; the
@@ -180,6 +183,7 @@ def test_posterior_of_a_bundled_scene(tmp_path, capsys):
     assert post["cutoff_width"] is None  # no cutoff constraints in a Couette scene
 
 
+@pytest.mark.slow
 def test_posterior_of_a_batch_is_refused_but_a_joint_incline_fit_is_sampled(tmp_path, capsys):
     """A Couette table of several profiles is a batch of separate fits: ``--posterior`` exits 2
     before fitting, nothing written. An incline scene fits its profiles jointly (one fit), so
@@ -210,6 +214,7 @@ def test_posterior_of_a_batch_is_refused_but_a_joint_incline_fit_is_sampled(tmp_
         assert {r["panel"] for r in csv.DictReader(f)} == free
 
 
+@pytest.mark.slow
 def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
     """fits/dem_shear_U0.5 under flat priors has two modes (lam at its bound 200 with lam_star
     ~0.7; lam ~1.6 with lam_star from 2 up to its bound): the NUTS chains disagree, ``auto``

@@ -193,6 +193,7 @@ HARD = [0.02, 0.3, 2.0, 30.0, 200.0]
 
 
 @pytest.mark.parametrize("fidelity", couette.FIDELITIES)
+@pytest.mark.slow
 def test_hard_case_grid_never_silent(fidelity):
     """lam, lam_star across [0.02, 200], N = 10,000: a finite profile or a typed error/flag."""
     import jax
@@ -223,6 +224,7 @@ def test_density():
 
 @pytest.mark.parametrize("lam", [0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 1000.0])
 @pytest.mark.parametrize("lam_star", [0.2, 0.5, 1.0, 1.4, 2.0, 5.0])
+@pytest.mark.slow
 def test_symmetric_adaptive_tail_equals_full_tail(lam, lam_star):
     """The symmetric model stops its tail early only where a bound (every c_n < 1/2) proves the
     deeper layers cannot matter: the ratios then equal those with the full 128-layer tail to
@@ -268,6 +270,7 @@ def test_symmetric_adaptive_tail_is_short_for_the_benchmark_profile():
 
 @pytest.mark.parametrize("m", [1, 7, 40, 256, 257, 300])  # up to 256 the product, then the scan
 @pytest.mark.parametrize("bad", [None, -np.inf, np.inf, np.nan, "both infinities"])
+@pytest.mark.slow
 def test_log_v_running_sum_is_numpys_cumsum(m, bad):
     """ln v_n = ln v_0 + sum_{k<=n} ln r_k, either way it is computed (one matrix product up to
     _SUM_AS_PRODUCT layers, an associative scan beyond), against NumPy's sequential cumsum: the

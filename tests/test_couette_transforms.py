@@ -16,6 +16,7 @@ def log_v(fidelity, lam, lam_star, log_v0, n=N):
 
 
 @pytest.mark.parametrize("fidelity", couette.FIDELITIES)
+@pytest.mark.slow
 def test_jit_equals_plain(fidelity):
     plain = log_v(fidelity, **PARAMS)
     jitted = jax.jit(lambda a, b, c: log_v(fidelity, a, b, c))(*PARAMS.values())
@@ -23,6 +24,7 @@ def test_jit_equals_plain(fidelity):
 
 
 @pytest.mark.parametrize("fidelity", couette.FIDELITIES)
+@pytest.mark.slow
 def test_vmap_over_parameters(fidelity):
     lams = jnp.array([1.0, 2.0, 5.0])
     stars = jnp.array([0.5, 1.2, 0.8])
@@ -32,6 +34,7 @@ def test_vmap_over_parameters(fidelity):
 
 
 @pytest.mark.parametrize("fidelity", couette.FIDELITIES)
+@pytest.mark.slow
 def test_vmap_over_profiles(fidelity):
     """Many profiles with traced layer indices: one compile with a static n_layers."""
     ns = jnp.stack([jnp.arange(10), jnp.arange(10) * 2, jnp.arange(10)[::-1]])
@@ -49,6 +52,7 @@ def central_difference(fn, x, h):
 
 @pytest.mark.parametrize("fidelity", couette.FIDELITIES)
 @pytest.mark.parametrize("argnum", [0, 1, 2])
+@pytest.mark.slow
 def test_grad_matches_finite_differences(fidelity, argnum):
     """d(sum of ln v weighted)/d(lam, lam_star, log_v0): exact (implicit for coupled) vs FD."""
     w = jnp.linspace(0.1, 1.0, N.size)
@@ -97,6 +101,7 @@ def test_density_gradients():
 
 
 @pytest.mark.parametrize("fidelity", couette.FIDELITIES)
+@pytest.mark.slow
 def test_float32(fidelity):
     f32 = couette.profile(N, lam=jnp.float32(2.0), lam_star=jnp.float32(1.2), fidelity=fidelity)
     f64 = couette.profile(N, lam=2.0, lam_star=1.2, fidelity=fidelity)

@@ -92,6 +92,7 @@ _BATCH = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_a_coupled_batch_runs_to_its_end_on_two_threads(tmp_path):
     """A coupled batch in chunks that run two at a time (the CPU's two cores) must finish: the
     guard is a hang detector (the hang was forever), not a speed requirement."""

@@ -58,6 +58,7 @@ def test_robust_losses_match_scipy(loss):
     np.testing.assert_allclose([result.values["a"], result.values["k"]], ref.x, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_parameter_at_bound_has_no_error_bar():
     params = {"a": Param(1.0, max=1.5), "k": Param(1.0, min=0.0)}
     result = least_squares(residuals, params, args=(X, Y))
@@ -87,6 +88,7 @@ def test_fixed_parameter_drops_out(fit):
     assert result.dof == X.size - 1
 
 
+@pytest.mark.slow
 def test_result_contents(fit):
     assert isinstance(fit, FitResult) and fit.converged and fit.message == "converged"
     chi2 = float(np.sum(np.asarray(fit.residual) ** 2))
@@ -123,6 +125,7 @@ def test_result_contents(fit):
     assert len(jax.tree_util.tree_leaves(fit)) > 0  # a pytree
 
 
+@pytest.mark.slow
 def test_jit_vmap_float32(fit):
     jitted = jax.jit(lambda y: least_squares(residuals, PARAMS, args=(X, y)).values["k"])
     assert float(jitted(jnp.asarray(Y))) == pytest.approx(float(fit.values["k"]), rel=1e-10)
@@ -136,6 +139,7 @@ def test_jit_vmap_float32(fit):
     np.testing.assert_allclose(res32.stderr["k"], fit.stderr["k"], rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_fit_batch_and_ragged(fit):
     ys = np.stack([Y, 1.05 * Y, 0.95 * Y])
     batch = fit_batch(residuals, PARAMS, (np.stack([X] * 3), ys))
@@ -151,6 +155,7 @@ def test_fit_batch_and_ragged(fit):
         np.testing.assert_allclose(ragged.stderr["k"][i], one.stderr["k"], rtol=1e-7)
 
 
+@pytest.mark.slow
 def test_fit_batch_in_chunks_matches_one_vmap():
     """Chunks of 2 over a batch of 5 (3 chunks, one padded member dropped again): every member
     has the same fit as in one vmap over all 5 and as a single fit, with a mask and an unbatched
@@ -192,6 +197,7 @@ def test_fit_batch_chunk_size_rules():
         fit_batch(residuals, PARAMS, (np.stack([X] * 2), 1.0))
 
 
+@pytest.mark.slow
 def test_gradient_methods_agree(fit):
     for method in ("lbfgs", "adam"):
         result = least_squares(residuals, PARAMS, args=(X, Y), method=method)
@@ -199,6 +205,7 @@ def test_gradient_methods_agree(fit):
         np.testing.assert_allclose(result.values["k"], fit.values["k"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_profile_ci_and_multistart(fit):
     ci = profile_ci(residuals, fit, ["k"], args=(X, Y))
     lo, hi = ci.intervals["k"][1]
@@ -236,6 +243,7 @@ def test_not_converged_is_reported():
 
 
 @pytest.mark.parametrize("bounded", [False, True])
+@pytest.mark.slow
 def test_the_two_halves_of_a_fit_are_the_fit_bit_for_bit_also_vmapped(bounded):
     """``finish_stage(solve_stage(...))`` (the two programs a scene's batch runs, see
     ``scene/_driver.py``) gives what ``least_squares`` gives, every output bit for bit, for one
@@ -271,6 +279,7 @@ def test_the_two_halves_of_a_fit_are_the_fit_bit_for_bit_also_vmapped(bounded):
                 np.testing.assert_array_equal(np.asarray(p), np.asarray(q), err_msg=name)
 
 
+@pytest.mark.slow
 def test_profile_ci_uses_student_t_with_an_estimated_scale():
     """A straight line: its profile is exactly quadratic, so the profile interval is
     value +- q stderr with q the crossing level: sigma with known errors, Student's t quantile

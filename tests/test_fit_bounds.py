@@ -46,6 +46,7 @@ L_HAT, L_ERR = float(FREE.values["L"]), float(FREE.stderr["L"])
 
 
 @pytest.mark.parametrize("side", ["max", "min"])
+@pytest.mark.slow
 def test_interior_optimum_next_to_a_bound_keeps_its_error_bar_and_gradient(side):
     """The bound a hundredth of an error bar beyond the optimum (the old distance rule held the
     parameter there: within 1 % of its error bar)."""
@@ -66,6 +67,7 @@ def test_interior_optimum_next_to_a_bound_keeps_its_error_bar_and_gradient(side)
     np.testing.assert_allclose(np.asarray(exact), np.asarray(_refit_differences(fit_of)), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_active_bound_holds_the_parameter_and_its_gradient_is_zero():
     """The bound two error bars inside the unconstrained optimum: L is held (no error bar, the
     flag says why), its derivative is 0 and A's is that of the fit with L fixed at the bound."""

@@ -53,6 +53,7 @@ def test_matches_curve_fit():
     np.testing.assert_allclose([fit.stderr[n] for n in names], np.sqrt(np.diag(pcov)), rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_coverage_and_cramer_rao():
     count = 2000
     truth = np.asarray(velocity(N, **TRUTH))

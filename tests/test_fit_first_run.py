@@ -57,6 +57,7 @@ def _fit(residuals, params, args, first_run, **options):
 
 
 @pytest.mark.parametrize("lam0", [2.0, 0.5, 10.0])
+@pytest.mark.slow
 def test_crawl_to_a_bound_is_cut_short_with_the_same_answer(lam0):
     data = _joint_data()
     params = _joint_params(lam0, data[1])
@@ -100,6 +101,7 @@ def _bounded_nist(name, start):
     return p, params, residuals, (jnp.asarray(p.x), jnp.asarray(p.y))
 
 
+@pytest.mark.slow
 def test_a_resumed_first_run_is_the_unpaused_fit():
     # MGH09 from start 1 with sign constraints: the first run needs about 100 steps and is
     # paused; the retry does not converge below it, and the first run resumes where it stopped
@@ -117,6 +119,7 @@ def test_a_resumed_first_run_is_the_unpaused_fit():
     assert lre.min() >= 6
 
 
+@pytest.mark.slow
 def test_unbounded_fits_never_pause():
     # MGH10 from start 1: its first run takes its whole budget; without bounds nothing is paused
     p = load_nist(NIST / "MGH10.dat")
@@ -133,6 +136,7 @@ def test_unbounded_fits_never_pause():
     assert float(early.chi2) == float(full.chi2)
 
 
+@pytest.mark.slow
 def test_vmap_over_starts_gives_each_members_fit():
     data = _joint_data()
     starts = [2.0, 0.5, 10.0, 50.0]  # the last converges before the pause

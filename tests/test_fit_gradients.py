@@ -48,6 +48,7 @@ def _check_against_refits(fit_of, a, direction):
     _assert_matches_differences(jax.jacrev(fit_of)(a) @ direction, fit_of, a, direction)
 
 
+@pytest.mark.slow
 def test_couette_matches_refits():
     """Symmetric Couette model (its closure has a while_loop in the parameters, which reverse
     mode must not differentiate): values and error bars of log_v0 and lam with respect to the
@@ -68,6 +69,7 @@ def test_couette_matches_refits():
     _check_against_refits(fit_of, a, direction)
 
 
+@pytest.mark.slow
 def test_incline_matches_refits_and_the_exact_scaling():
     """Rational h_stop collapse: data and the fixed L. beta and L enter only as beta / L, so
     d beta / d L = beta / L and mu_1, mu_2 do not depend on L (exactly)."""
@@ -117,6 +119,7 @@ def _polished_nist(prob, params, y):
 
 
 @pytest.mark.parametrize("name", ["Misra1a", "BoxBOD", "Thurber"])
+@pytest.mark.slow
 def test_nist_values_and_stderr_match_refits(name):
     """NIST problems (absolute_sigma=False: the error bars scale with the reduced chi2, which
     depends on the data too), from the certified values, derivative with respect to y."""
@@ -151,6 +154,7 @@ def _poly(values, t, y, sigma):
 POLY = {"a": 0.0, "b": 0.0, "c": 0.0}
 
 
+@pytest.mark.slow
 def test_linear_closed_form_and_forward_equals_reverse():
     """x = C A^T W y, C = (A^T W A)^-1 with W = diag(1/sigma^2): dx/dy = C A^T W,
     dC/dsigma_i = 2 C a_i a_i^T C / sigma_i^3, d chi2/dy = -2 r / sigma (envelope theorem);
@@ -177,6 +181,7 @@ def test_linear_closed_form_and_forward_equals_reverse():
     np.testing.assert_allclose(np.asarray(dchi2_dy), -2 * r / SIGMA, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_parameter_at_bound_has_zero_derivative():
     """A slope held at its bound 0 (the data fall): d b / d y = 0, and the intercept is the
     weighted mean with b fixed, d a / d y_i = w_i / sum(w)."""
@@ -197,6 +202,7 @@ def test_parameter_at_bound_has_zero_derivative():
     np.testing.assert_allclose(np.asarray(grad[0]), w / w.sum(), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_grad_under_jit_equals_eager():
     t, y, sigma = (jnp.asarray(a) for a in (T, Y, SIGMA))
 
@@ -210,6 +216,7 @@ def test_grad_under_jit_equals_eager():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_grad_under_vmap_fit_batch():
     """``fit_batch`` in chunks of 2 (a vmap inside lax.map): each member's gradient is that of
     its own fit."""
@@ -232,6 +239,7 @@ def test_grad_under_vmap_fit_batch():
                                    rtol=1e-10, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_grad_float32():
     """float32 data: the gradient is float32 and agrees with the float64 one to float32
     accuracy (the fit itself stops at float32 tolerances)."""

@@ -112,6 +112,7 @@ def _spy_cluster(monkeypatch, probe) -> list:
     return seen
 
 
+@pytest.mark.slow
 def test_fit_many_is_granjax_fit_per_scene(runs):
     code, out, err = runs["many"]
     assert code == 2, err  # one scene had bad input, none failed otherwise
@@ -146,6 +147,7 @@ def test_fit_many_is_granjax_fit_per_scene(runs):
         assert body[runs["scenes"][0]][name] == "" == body[runs["scenes"][0]][f"{name}_err"]
 
 
+@pytest.mark.slow
 def test_bad_scene_is_recorded_as_granjax_fit_reports_it(runs):
     bad = runs["scenes"][2]
     ref_code, ref_out, ref_err = runs["refs"][bad]
@@ -163,6 +165,7 @@ def test_bad_scene_is_recorded_as_granjax_fit_reports_it(runs):
     assert not [p for p in many.iterdir() if ".tmp-" in p.name]
 
 
+@pytest.mark.slow
 def test_without_dask_one_process(runs, bad_scene, tmp_path):
     """dask hidden from the import system: the scenes are fitted in this one process, said on
     stderr, with the same results."""
@@ -296,6 +299,7 @@ def _interrupted_line(err, signame):
 
 @pytest.mark.parametrize("signame, to_group", [("SIGTERM", False), ("SIGTERM", True),
                                                ("SIGHUP", True), ("SIGINT", True)])
+@pytest.mark.slow
 def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
     """SIGTERM (to the process, or to its process group as `kill -TERM -PGID`), SIGHUP (a
     terminal's hang-up: the group) and SIGINT, once the first scene's folder is in: exit 128 +
@@ -323,6 +327,7 @@ def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
     assert _session_ends(proc.pid) == []
 
 
+@pytest.mark.slow
 def test_sighup_ignored_by_nohup_stays_ignored(tmp_path):
     """Started with SIGHUP ignored (as by nohup), a hang-up of the group stops neither the run
     nor its workers; a SIGTERM then does (and is what the line and the exit code name)."""
@@ -359,6 +364,7 @@ def test_stop_signal_while_the_cluster_starts_is_not_lost(tmp_path):
     assert _session_ends(proc.pid) == []
 
 
+@pytest.mark.slow
 def test_sigterm_without_dask(tmp_path):
     """Without dask (one process) SIGTERM stops as Ctrl-C does: exit 143, the finished folder
     kept and counted, no summary, no temporary folder."""
@@ -455,6 +461,7 @@ def test_statuses_and_exit_codes(monkeypatch, tmp_path):
     assert _many.exit_code([{"status": "internal_error"}, bad]) == 1
 
 
+@pytest.mark.slow
 def test_fit_that_did_not_converge_is_fit_failed(tmp_path):
     """A scene whose fit stops unconverged is written (as granjax fit writes it) and recorded as
     fit_failed with granjax fit's sentence; the exit code over it is 1."""

@@ -16,6 +16,11 @@ SCENES = sorted(p.parent.name for p in FITS.glob("*/scene.toml"))
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
 
+# the fits are shared by the tests of this module: on one pytest-xdist worker (--dist loadgroup)
+# each bundled scene is fitted once
+pytestmark = pytest.mark.xdist_group("fits")
+
+
 @pytest.fixture(scope="module")
 def results():
     return {}
@@ -28,6 +33,7 @@ def _fit(name, results):
 
 
 @pytest.mark.parametrize("name", SCENES)
+@pytest.mark.slow
 def test_readme_numbers_are_the_fit(name, results):
     r = _fit(name, results)
     assert not r.failed, r.failure()
@@ -49,6 +55,7 @@ def _series(fd, name):
 
 
 @pytest.mark.parametrize("name", SCENES)
+@pytest.mark.slow
 def test_figures_show_the_tables(name, results):
     r = _fit(name, results)
     figs = {fd.stem: fd for fd in scene_figures(r)}
@@ -85,6 +92,7 @@ def test_figures_show_the_tables(name, results):
         assert f"({unit})" in figs["incline_h_stop"].panels[0].ylabel
 
 
+@pytest.mark.slow
 def test_forterre_pouliquen_point_on_the_master_curve(results):
     """The published steady flow: Fr = 1.020 at h/h_stop = 7.50 (docs/physics.md §3), drawn there."""
     r = _fit("forterre_pouliquen_2003", results)

@@ -229,6 +229,7 @@ RATIONAL_START = {"mu_1": Param(0.3, min=0.05, max=0.6), "mu_2": Param(0.75, min
                   "L": Param(2.0, min=1e-3, max=100.0)}
 
 
+@pytest.mark.slow
 def test_weinhart_offset_rule_recovered():
     law = published("weinhart2012_offset")["weinhart_2012_dem"]
     args = weinhart_args()
@@ -338,6 +339,7 @@ _tied_residuals = functools.partial(_hysteresis_residuals, law="tied")
 _free_residuals = functools.partial(_hysteresis_residuals, law="free")
 
 
+@pytest.mark.slow
 def test_pouliquen_forterre_2002_tied_onset_recovered():
     law = published(PF)["pouliquen_forterre_2002_glass"]
     args = hysteresis_args()
@@ -465,6 +467,7 @@ def test_i0_from_flow_rule_numbers_and_rejections():
         inc.inertial_number(0.5, mu_s=0.64, mu_2=0.38, I_0=0.3)
 
 
+@pytest.mark.slow
 def test_jop_mu_of_I_recovered_through_the_rational_rule():
     spec = published("jop2005_mu_of_I")
     mui, gen = spec["jop_2005_mu_of_I_glass"], spec["generated"]
@@ -605,6 +608,7 @@ def joint_fits(scale=None):
     return angles, tied, per_angle
 
 
+@pytest.mark.slow
 def test_collapse_joint_fit_recovers_forterre_pouliquen_and_xi_is_h_stop():
     law = published(JOINT)["forterre_pouliquen_2003_glass"]
     angles, tied, per_angle = joint_fits()
@@ -624,6 +628,7 @@ def test_collapse_joint_fit_recovers_forterre_pouliquen_and_xi_is_h_stop():
     assert float(tied.aic) < float(per_angle.aic)
 
 
+@pytest.mark.slow
 def test_collapse_comparison_rejects_profiles_that_do_not_follow_h_stop():
     # the same profiles, each angle's amplitudes rescaled: xi is no longer 0.4 F h_stop/(beta c)
     _, tied, per_angle = joint_fits(scale=[1.25, 0.8, 1.2, 0.85])

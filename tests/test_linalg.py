@@ -106,6 +106,7 @@ def test_svd_small_matches_lapack(name, path):
 
 
 @pytest.mark.parametrize("path", PATHS)
+@pytest.mark.slow
 def test_float32(path):
     a = np.stack([_cases()["random"] for _ in range(5)]).astype(np.float32)
     b = _rng("float32").normal(size=(5, 43)).astype(np.float32)

@@ -52,6 +52,7 @@ def table(request):
 
 
 @pytest.mark.parametrize("path", FILES, ids=[f.stem for f in FILES])
+@pytest.mark.slow
 def test_nist_problem(path, table):
     problem = load_nist(path)
     k = len(problem.certified_values)

@@ -45,6 +45,9 @@ def execute(path, cwd):
 
 
 _RUNS: dict = {}
+# the runs are shared by the tests of this module: on one pytest-xdist worker (--dist loadgroup,
+# as make test runs it) each notebook is executed once, not once per worker
+pytestmark = pytest.mark.xdist_group("notebooks")
 
 
 def summary(stem):
@@ -70,12 +73,6 @@ def test_notebooks_exist_and_are_clean():
             assert "/work/" not in cell.source and "../" not in cell.source, p.name  # no path outside the repository
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs(path):
-    s, elapsed = summary(path.stem)  # a cell error fails here; the time is printed by execute
-    assert isinstance(s, dict) and s
-
-
 @pytest.fixture(scope="module")
 def shear_fit():
     import granjax
@@ -83,6 +80,7 @@ def shear_fit():
     return granjax.fit_scene(ROOT / "fits" / "dem_shear_U0.1" / "scene.toml")
 
 
+@pytest.mark.slow
 def test_01_couette_matches_fit_scene(shear_fit):
     s, _ = summary("01_couette_fit")
     t = shear_fit.tests["shared_lambda"]
@@ -99,6 +97,7 @@ def test_01_couette_matches_fit_scene(shear_fit):
     assert 0.0 <= s["p_value"] <= 1.0 and s["statistic"] >= 0.0
 
 
+@pytest.mark.slow
 def test_02_incline_matches_fit_scene_and_published():
     import granjax
 
@@ -129,6 +128,7 @@ def test_02_incline_matches_fit_scene_and_published():
     assert {"incline_collapse", "incline_h_stop"} <= set(s["figures"])
 
 
+@pytest.mark.slow
 def test_03_speed_vs_error_orders():
     s, _ = summary("03_speed_vs_error")
     e = s["fidelity_error"]
@@ -142,6 +142,7 @@ def test_03_speed_vs_error_orders():
     assert all(t > 0 for t in s["times_s"].values())
 
 
+@pytest.mark.slow
 def test_04_posterior_and_gradients():
     s, _ = summary("04_posterior_and_gradients")
     # jax.grad through least_squares agrees with the central finite difference
@@ -162,6 +163,7 @@ def test_04_posterior_and_gradients():
     assert close(s["stderr_lam"], s["ls"]["lam"][1])
 
 
+@pytest.mark.slow
 def test_notebook_runs_copied_out_of_the_repository(tmp_path):
     """A notebook copied into a folder outside the repository finds the data and gives the same
     numbers as in the repository."""

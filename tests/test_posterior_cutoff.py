@@ -83,6 +83,7 @@ def fitted():
     return res
 
 
+@pytest.mark.slow
 def test_quadrature_barely_moves_below_the_default_width(fitted):
     """The default width is in the hard-wall limit: s = 0.001 and s = 0.01 give posterior means
     within 0.15 sd of each other (while the fit's own error bars, conditional on the binding
@@ -96,6 +97,7 @@ def test_quadrature_barely_moves_below_the_default_width(fitted):
     assert soft["mu_0"][1] > 100 * fitted.outcome.stderr["mu_0"]
 
 
+@pytest.mark.slow
 def test_posterior_on_binding_cutoff_matches_quadrature(fitted):
     """``--posterior`` on fits/dem_chute_flows (the CLI's defaults): no divergent transition,
     r_hat < 1.02 (and a note for any r_hat >= 1.01), and mean and sd of every parameter within
@@ -132,6 +134,7 @@ def test_posterior_on_binding_cutoff_matches_quadrature(fitted):
         assert abs(d.std() - sd) < 3 * float(se_sd[name]), (name, d.std(), sd)
 
 
+@pytest.mark.slow
 def test_report_prints_the_scale_bracket_resolved(fitted):
     """The bracket the runs allow for xi_0 is 1e-5 wide here: the report prints both ends with
     digits enough to tell them apart and from 1 (it printed "[1, 1)")."""

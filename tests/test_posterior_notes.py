@@ -93,6 +93,7 @@ def test_auto_temperatures_resample_with_replica_exchange_only_when_nuts_disagre
         assert max(s["r_hat"] for s in post["summary"].values()) < 1.01
 
 
+@pytest.mark.slow
 def test_divergences_at_an_active_cutoff_wall_are_explained(monkeypatch):
     """Divergent transitions on a scene whose cutoff constraints bind get the note that names
     the wall (its width) and the constraints in result.json; the sampler is handed the rows

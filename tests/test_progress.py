@@ -23,6 +23,7 @@ def campaign(tmp_path, monkeypatch):
     return tmp_path / "scene.toml"
 
 
+@pytest.mark.slow
 def test_lines_where_stderr_is_not_a_terminal(campaign, capsys):
     fit_scene(campaign)
     err = capsys.readouterr().err
@@ -31,6 +32,7 @@ def test_lines_where_stderr_is_not_a_terminal(campaign, capsys):
     assert any("fitted 6 profiles (one_sided): 6 of 6 fits" in ln for ln in lines)
 
 
+@pytest.mark.slow
 def test_progress_false_and_quiet_print_nothing(campaign, capsys, tmp_path):
     fit_scene(campaign, progress=False)
     assert capsys.readouterr().err == ""

@@ -8,6 +8,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -16,6 +18,7 @@ def _blocks():
     return re.findall(r"```python\n(.*?)```", text, flags=re.S)
 
 
+@pytest.mark.slow
 def test_readme_python_examples_run(capsys, monkeypatch, tmp_path):
     """Run where the README's relative paths resolve (fits/ beside the working folder) and what
     they write (out/) lands in a temporary folder, not in the repository."""

@@ -199,6 +199,7 @@ def test_an_empty_out_name_is_bad_input(lab, tmp_path, capsys, monkeypatch):
     assert rc == 2 and "empty name" in err and _tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_concurrent_writers_end_with_one_complete_result(lab, tmp_path):
     from granjax.scene import fit_scene
 

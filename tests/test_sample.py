@@ -44,6 +44,7 @@ def linear():
                   num_samples=500, key=1)
 
 
+@pytest.mark.slow
 def test_linear_gaussian_matches_the_analytic_posterior(linear):
     """Flat prior, linear model: the posterior is N((A^T W A)^-1 A^T W y, (A^T W A)^-1)."""
     w = 1 / SIGMA**2
@@ -71,6 +72,7 @@ def test_linear_gaussian_matches_the_analytic_posterior(linear):
     assert linear.draws["a"].shape == (4, 500) and linear.divergences.shape == (4,)
 
 
+@pytest.mark.slow
 def test_same_key_same_draws_other_key_other_draws(linear):
     again = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, args=ARGS, num_warmup=300,
                    num_samples=500, key=1)
@@ -99,6 +101,7 @@ def test_summary_matches_arviz(linear):
     assert list(ours.columns) == ["mean", "sd", "q3%", "q97%", "r_hat", "ess_bulk", "ess_tail"]
 
 
+@pytest.mark.slow
 def test_couette_posterior_sd_matches_the_covariance_error_bars():
     """A well-determined Couette fit (40 layers, 3 % errors): the posterior is close to the
     Gaussian of the least-squares covariance, so the sds agree within 5 %."""
@@ -112,6 +115,7 @@ def test_couette_posterior_sd_matches_the_covariance_error_bars():
     assert bool(post.fit.converged)
 
 
+@pytest.mark.slow
 def test_bounds_priors_and_fixed_parameters_give_truncated_gaussians():
     """A line with orthogonal columns (sum t = 0, equal errors), so the flat-prior posterior is
     a product of Gaussians: ``a`` bounded on both sides, ``b`` >= 0 where the data fall (the
@@ -165,6 +169,7 @@ def test_typed_errors():
         sample(_poly, params, args=ARGS, key="seed")
 
 
+@pytest.mark.slow
 def test_without_arviz(linear, monkeypatch):
     """No ArviZ: summary() falls back to granjax's estimators, to_arviz() names what is
     missing."""
@@ -186,6 +191,7 @@ def test_average_ranks_are_scipy_s_with_ties():
         np.testing.assert_array_equal(_average_ranks(x), stats.rankdata(x, method="average").reshape(x.shape))
 
 
+@pytest.mark.slow
 def test_a_scene_posterior_imports_neither_arviz_nor_scipy_stats():
     """The scene layer's posterior summary uses granjax's estimators (the same numbers as
     ArviZ's, above): its result does not depend on whether arviz is installed, and the process
@@ -214,6 +220,7 @@ class _NamedPoly:
         return _poly(values, t, y, sigma)
 
 
+@pytest.mark.slow
 def test_the_cached_sampler_is_a_program_a_later_process_loads(tmp_path, monkeypatch):
     """``sample(..., _cached=True)`` (the scene layer's posteriors) runs the sampler as a
     ``granjax._cache.Program``: its executable is written to the cache, a later process loads
@@ -240,6 +247,7 @@ def test_the_cached_sampler_is_a_program_a_later_process_loads(tmp_path, monkeyp
     np.testing.assert_array_equal(again.divergent, plain.divergent)
 
 
+@pytest.mark.slow
 def test_chains_in_threads_are_the_chains_one_at_a_time(monkeypatch):
     """Each chain is one call of the compiled sampler, the calls in threads (one per core):
     the draws (and the tuned step sizes, the swap rates) are bit for bit those of the calls
@@ -268,6 +276,7 @@ def test_import_loads_no_sampler():
 # Replica exchange: two separated modes of unequal weight (benchmarks._fit_problems.two_wells),
 # against quadrature.
 
+@pytest.mark.slow
 def test_replica_exchange_weighs_two_modes_where_nuts_sees_one():
     right, mean = P.two_wells_exact()  # 0.727, 0.451
     params = {"x": Param(0.9, min=-3, max=3)}
@@ -299,6 +308,7 @@ def test_replica_exchange_weighs_two_modes_where_nuts_sees_one():
     np.testing.assert_array_equal(again.draws["x"], d)
 
 
+@pytest.mark.slow
 def test_replica_exchange_ladders_and_proper_priors():
     params = {"x": Param(0.9, min=-3, max=3)}
     post = sample(P.two_wells, params, key=0, temperatures=(1.0, 0.3, 0.05), num_warmup=40,

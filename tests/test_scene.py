@@ -114,6 +114,7 @@ def test_synthetic_recovery_with_errors():
 
 
 @pytest.mark.parametrize("order", ["shuffled", "reversed"])
+@pytest.mark.slow
 def test_row_order_never_changes_the_answer(order):
     """Issue: the data were sorted by n but the error column stayed in file order."""
     df, dens = _synthetic(lam=4.0, lam_star=1.0, n=18, density=True)
@@ -134,6 +135,7 @@ def test_row_order_never_changes_the_answer(order):
     assert a.values == b.values and a.tables["velocity"]["errors"] == b.tables["velocity"]["errors"]
 
 
+@pytest.mark.slow
 def test_auto_chooses_by_evidence_at_each_optimum():
     """Strong coupling (lam_star ~ lam): the symmetric recursion is what the data were drawn from;
     "auto" must fit every fidelity at its own optimum and keep the cheaper one only within
@@ -154,6 +156,7 @@ def test_auto_chooses_by_evidence_at_each_optimum():
     assert chosen == "symmetric" or fids["symmetric"]["aic"] - fids[chosen]["aic"] > -2.0
 
 
+@pytest.mark.slow
 def test_observables_agree_between_fidelities():
     """Weak coupling: one_sided and symmetric both describe the data; the depths they report agree
     within their errors (lam_star means something different at each fidelity, the depths do not)."""
@@ -219,6 +222,7 @@ def test_observables_in_length_units(tmp_path):
     assert r.observables["lam"].value_length == pytest.approx(0.5 * r.values["lam"])
 
 
+@pytest.mark.slow
 def test_no_solution_is_not_success():
     """Data no symmetric solution can describe: a status that says so, never converged."""
     n = np.arange(8)
@@ -233,6 +237,7 @@ def test_no_solution_is_not_success():
     assert r.failure()
 
 
+@pytest.mark.slow
 def test_not_converged_is_reported():
     df = _synthetic(lam=3.0, lam_star=1.5, n=12)
     r = fit_scene({"scene": "couette", "fidelity": "symmetric", "options": {"max_steps": 1},
@@ -260,6 +265,7 @@ def _fp_scene():
     return tomllib.loads((ROOT / "fits" / "forterre_pouliquen_2003" / "scene.toml").read_text())
 
 
+@pytest.mark.slow
 def test_incline_published_law_recovered():
     r = fit_scene(ROOT / "fits" / "forterre_pouliquen_2003" / "scene.toml")
     assert r.values["L"] == pytest.approx(0.825, rel=1e-3)
@@ -271,6 +277,7 @@ def test_incline_published_law_recovered():
     assert flow["h_over_h_stop"][0] == pytest.approx(7.50, abs=0.01)
 
 
+@pytest.mark.slow
 def test_incline_compare_families():
     t = compare_scene(ROOT / "fits" / "forterre_pouliquen_2003" / "scene.toml")
     fam = [m for d, m in zip(t["data"], t["model"]) if m in ("rational", "exponential", "power")]

@@ -33,6 +33,7 @@ def batch_result():
     return granjax.fit_scene(SCENE, data={"velocity": _table()})
 
 
+@pytest.mark.slow
 def test_batch_table_one_row_per_profile(batch_result):
     b = batch_result.batch
     assert list(b["profile_id"]) == list(TRUTH)
@@ -46,6 +47,7 @@ def test_batch_table_one_row_per_profile(batch_result):
         assert abs(row["lam_star"] - ls) < 4 * row["lam_star_err"]
 
 
+@pytest.mark.slow
 def test_batch_equals_single_profile_fits(batch_result):
     df = _table()
     for pid in TRUTH:
@@ -56,6 +58,7 @@ def test_batch_equals_single_profile_fits(batch_result):
             assert row[k + "_err"] == pytest.approx(single.stderr[k], rel=1e-4)
 
 
+@pytest.mark.slow
 def test_shuffled_batch_gives_identical_results(batch_result):
     df = _table().sample(frac=1.0, random_state=11)
     other = granjax.fit_scene(SCENE, data={"velocity": df})
@@ -88,6 +91,7 @@ def test_batch_result_json_cli_and_summary_figure(tmp_path):
     np.testing.assert_array_equal(lam["y_err"], prof["lam_err"])
 
 
+@pytest.mark.slow
 def test_fidelity_is_chosen_per_profile():
     """One profile without a symmetric solution must not force one_sided on the others."""
     truth = {"strong": (3.0, 3.0), "weak": (5.0, 0.3)}
@@ -110,6 +114,7 @@ def test_batch_missing_profile_in_second_table():
         granjax.fit_scene(scene, data={"velocity": df, "density": dens})
 
 
+@pytest.mark.slow
 def test_chunks_in_threads_are_bit_for_bit_one_at_a_time(monkeypatch):
     """On a CPU the chunks of a batch run in as many threads as there are cores
     (``granjax._threads.workers``); 70 profiles are five chunks of 16. The table is bit for bit

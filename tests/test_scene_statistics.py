@@ -110,6 +110,7 @@ def test_depths_are_the_exact_crossings_of_the_closed_form():
         assert res.observables[name].stderr > 0
 
 
+@pytest.mark.slow
 def test_depths_of_a_grid_fidelity_are_crossings_of_the_model_it_fits():
     """Symmetric model: between layers the fit evaluates ln v interpolated linearly; the depth
     is that function's crossing (checked on the model's own profile)."""
@@ -135,6 +136,7 @@ def _joint(seed, errors):
     return {"velocity": vel, "density": den}
 
 
+@pytest.mark.slow
 def test_shared_lambda_with_estimated_scales_uses_a_calibrated_path():
     """No error columns: the chi-square(1) law does not hold (docs/validation.md §1); with the
     bootstrap switched off the F-type test is the p-value, and it is scipy's F(1, dof) tail."""

@@ -37,6 +37,9 @@ EXACT = (".values", ".chi2", ".n_steps", ".residual", ".status", ".dof", ".ndata
          ".reason_codes")
 ROUNDED = (".stderr", ".covariance", ".cond")
 
+# every test here starts processes with several (virtual) devices: minutes of compiles
+pytestmark = pytest.mark.slow
+
 
 def _env(**extra):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
@@ -100,12 +103,14 @@ def _assert_same_fits(got, ref, members=slice(None)):
             np.testing.assert_allclose(have, want, rtol=1e-12, atol=0, equal_nan=True, err_msg=key)
 
 
+@pytest.mark.slow
 def test_runs_had_the_devices(runs):
     assert list(runs["one"]["devices"]) == [0]
     assert list(runs["sharded"]["devices"]) == [0, 1, 2, 3]
     assert len(runs["process0"]["devices"]) == 4 == len(runs["process1"]["devices"])
 
 
+@pytest.mark.slow
 def test_sharded_batch_is_the_one_device_fit(runs):
     """64 symmetric Couette fits on 4 devices, pieces of 16 (one per device), against one device
     fitting the same pieces one after the other: same fits, result sharded over all 4."""
@@ -120,6 +125,7 @@ def test_sharded_batch_is_the_one_device_fit(runs):
     assert _layout(one, "sym64")["type"] == "SingleDeviceSharding"
 
 
+@pytest.mark.slow
 def test_device_subset(runs):
     """devices=[d2, d3] of 4: two pieces of 16 per device, the result on those two only."""
     _assert_same_fits(_leaves(runs["sharded"], "sym64_sub"), _leaves(runs["one"], "sym64"))
@@ -138,6 +144,7 @@ def test_batch_not_divisible_by_devices(runs):
     assert all(s[1:] == [0, 61] for s in layout["shards"])
 
 
+@pytest.mark.slow
 def test_auto_pieces_under_jit(runs):
     """The 61 members with chunk_size "auto" on all 4 devices, fit_batch traced inside jax.jit:
     pieces of ceil(61/4) = 16 again, so the same fits."""
@@ -161,6 +168,7 @@ def test_two_processes(runs):
                                                            [members.start + 16, members.stop]]
 
 
+@pytest.mark.slow
 def test_devices_argument():
     """On the one default CPU device: devices=None, 1 and [that device] all take the unsharded
     path (the same fits, one device); impossible selections are ParameterErrors."""
@@ -176,6 +184,7 @@ def test_devices_argument():
             fit_batch(R.ONE_SIDED, R.params(), args, devices=bad)
 
 
+@pytest.mark.slow
 def test_scene_batches_use_every_device(tmp_path):
     """A profile table fitted by fit_scene on 4 forced devices: its chunks run on 3 devices at
     once (sharded); the fitted values are bit for bit the one-device fit (each device fits the

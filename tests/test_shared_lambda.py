@@ -34,6 +34,7 @@ def _fit(data, **scene):
     return granjax.fit_scene({**SCENE, **scene}, data=data, progress=False)
 
 
+@pytest.mark.slow
 def test_different_lambdas_are_rejected_and_recovered():
     """lam_v = 3, lam_rho = 8: rejected with p < 1e-3; the separate link recovers both."""
     data = joint(3.0, 8.0, seed=1)
@@ -59,6 +60,7 @@ def test_different_lambdas_are_rejected_and_recovered():
     assert np.all(np.abs(pulls) < 4) and np.sqrt(np.mean(pulls ** 2)) < 2.0, pulls
 
 
+@pytest.mark.slow
 def test_shared_data_bootstrap_matches_chi2_and_the_size_is_nominal():
     """Data from the shared model (lam = 4 for both): not rejected at 1 %; the parametric
     bootstrap's p-value agrees with the chi-square one (both apply here: no parameter near a
@@ -90,6 +92,7 @@ def test_shared_data_bootstrap_matches_chi2_and_the_size_is_nominal():
         assert abs(got - x) < 4 * se, (level, got, x, se)
 
 
+@pytest.mark.slow
 def test_flat_density_is_not_testable():
     """A density table without a free-volume profile (a = 0) cannot test the link: the verdict
     says so instead of "do not reject"."""
@@ -98,6 +101,7 @@ def test_flat_density_is_not_testable():
     assert not test["testable"] and test["verdict"].startswith("not testable")
 
 
+@pytest.mark.slow
 def test_bootstrap_draws_option():
     """``[options] shared_lambda_bootstrap``: 0 gives the chi-square p-value even where a parameter
     is on a bound (and the verdict says the chi-square law need not hold there); a negative count

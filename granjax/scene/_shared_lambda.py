@@ -101,27 +101,42 @@ def _with_values(specs, values):
     return {k: s.with_value(values[k]) for k, s in specs.items()}
 
 
-def _resampled(problem, outcome, rng):
-    """The problem with every block's values drawn from the fit: model + sigma_used * N(0, 1)."""
+def _resampled(problem, outcome, rng, tables=None):
+    """The problem with every block's values drawn from the fit: model + sigma_used * N(0, 1).
+
+    A block whose errors came from the error rule (no error column; ``tables``: the scene's
+    tables by name) gets the rule applied to the drawn values again, as the fit applied it to
+    the data: its weights are then as noisy in the draws as in the data. (With the weights of
+    the data held fixed the bootstrap's statistic was narrower than the test's: 10.7 +/- 1.8 %
+    rejections at a nominal 5 %, docs/validation.md.)"""
+    from ._spec import ERROR_COLUMN, rule_sigmas
+
     blocks = []
     for b in problem.blocks:
         y = outcome.pred(b.table) + outcome.sigma[b.table] * rng.standard_normal(b.n)
-        blocks.append(dataclasses.replace(b, y=y))
+        t = (tables or {}).get(b.table)
+        if b.estimated and t is not None and ERROR_COLUMN[t.kind] not in t.columns:
+            sig, _ = rule_sigmas(t.kind, y, {k: v for k, v in b.x.items() if k in ("n", "z")},
+                                 np.zeros(b.n, dtype=int), t.error_model)
+            blocks.append(dataclasses.replace(b, y=y, sigma=sig))
+        else:
+            blocks.append(dataclasses.replace(b, y=y))
     return dataclasses.replace(problem, blocks=tuple(blocks))
 
 
-def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap, opts=None, seed=_SEED):
+def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap, opts=None, seed=_SEED,
+                         tables=None):
     """T* of ``n_bootstrap`` data sets drawn from the shared fit ``shared`` (model + sigma_used
     times N(0, 1), every table): both models refitted to each draw in one batch each, the shared
     one from its fit, the separate one from its fit ``sep`` and from ``start``. NaN where a draw
-    gave no finite likelihood."""
+    gave no finite likelihood. ``tables``: the scene's tables (:func:`_resampled`)."""
     from . import _driver as D
 
     rng = np.random.default_rng(seed)
     sh_prob = shared.problem
     draws_sh, draws_sep = [], []
     for _ in range(n_bootstrap):
-        sh_b = _resampled(sh_prob, shared, rng)
+        sh_b = _resampled(sh_prob, shared, rng, tables)
         draws_sh.append(dataclasses.replace(sh_b, starts=(_with_values(sh_prob.specs, shared.values),)))
         draws_sep.append(dataclasses.replace(sep_problem, blocks=sh_b.blocks,
                                              starts=(_with_values(sep_specs, sep.values),
@@ -237,7 +252,7 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
             "separate": {"status": sep.status, "chi2": sep.chi2, "aic": sep.aic},
             "parameters_at_bounds": boundary}
     if n_bootstrap > 0 and (method == "bootstrap" or (method is None and (boundary or estimated))):
-        t_star = bootstrap_statistics(shared, sep, prob, sep_specs, start, n_bootstrap, opts)
+        t_star = bootstrap_statistics(shared, sep, prob, sep_specs, start, n_bootstrap, opts, tables=scene.tables)
         ok = np.isfinite(t_star)
         b = int(ok.sum())
         p = (1.0 + float(np.sum(t_star[ok] >= stat))) / (b + 1.0)

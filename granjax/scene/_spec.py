@@ -145,18 +145,28 @@ def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool =
                 "rule": f"column {col}, its common scale estimated from the scatter (scale_errors = true)",
                 "absolute_sigma": False, "scale_errors": True}
         return table.columns[col][rows].astype(float), {"rule": f"column {col}", "absolute_sigma": True}
-    em = dict(table.error_model or {})
-    d_rel, d_floor = DEFAULT_RULE[table.kind]
+    positions = {k: table.columns[k][rows] for k in ("n", "z") if k in table.columns}
+    return rule_sigmas(table.kind, table.columns[vcol][rows].astype(float), positions, table.profile_id[rows],
+                       table.error_model)
+
+
+def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, error_model) -> tuple[np.ndarray, dict]:
+    """The error rule of :func:`sigmas` (a table without an error column) on arrays: the values
+    ``signed`` of a table of ``kind``, its position columns (``n`` and/or ``z``, canonical rows),
+    profile ids and ``error_model``. The parametric bootstrap applies it to each draw again, so
+    that its statistics include the weights' own noise (:mod:`granjax.scene._shared_lambda`)."""
+    em = dict(error_model or {})
+    d_rel, d_floor = DEFAULT_RULE[kind]
+    col, vcol = ERROR_COLUMN[kind], VALUE_COLUMN[kind]
     rel = float(em.get("relative", d_rel))
     floor = em.get("floor", d_floor)
     if floor not in ("auto", "scatter") and rel == 0 and float(floor) == 0:
         floor = 1.0
-    signed = table.columns[vcol][rows].astype(float)
     vals = np.abs(signed)
+    pid = np.asarray(profile_id)
     if floor == "scatter":
         floors = np.zeros_like(vals)
-        pid = table.profile_id[rows]
-        depth = table.columns["n"][rows] if "n" in table.columns else np.arange(len(rows), dtype=float)
+        depth = positions["n"] if "n" in positions else np.arange(len(vals), dtype=float)
         for p in sorted(set(pid.tolist())):
             idx = np.flatnonzero(pid == p)
             idx = idx[np.argsort(depth[idx], kind="stable")]
@@ -172,9 +182,8 @@ def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool =
                 f"{floor_desc if len(uniq) < 6 else f'{len(uniq)} values'}")
     elif floor == "auto":
         floors = np.zeros_like(vals)
-        pid = table.profile_id[rows]
-        depth = (table.columns["n"][rows] if "n" in table.columns else
-                 -table.columns["z"][rows] if "z" in table.columns else np.zeros(len(rows)))
+        depth = (positions["n"] if "n" in positions else -positions["z"] if "z" in positions else
+                 np.zeros(len(vals)))
         for p in sorted(set(pid.tolist())):
             idx = np.flatnonzero(pid == p)
             idx = idx[np.argsort(depth[idx], kind="stable")]

@@ -88,10 +88,10 @@ def _shared_lambda_runs(count, seed, *, lam_v, lam_rho, errors, n_bootstrap, pro
     return rows
 
 
-def study_shared_lambda(quick: bool, progress=True) -> dict:
+def study_shared_lambda(quick: bool, progress=True, cases=None) -> dict:
     k = 100 if quick else 2000
     kb = 20 if quick else 300
-    cases = {
+    table = {
         "estimated scales, shared (size)": dict(lam_v=4.0, lam_rho=4.0, errors=False, n_bootstrap=0, count=k),
         "estimated scales, shared, bootstrap (size)": dict(lam_v=4.0, lam_rho=4.0, errors=False,
                                                            n_bootstrap=99, count=kb),
@@ -102,7 +102,9 @@ def study_shared_lambda(quick: bool, progress=True) -> dict:
                                                                             n_bootstrap=99, count=kb // 3),
     }
     out = {}
-    for j, (name, c) in enumerate(cases.items()):
+    for j, (name, c) in enumerate(table.items()):
+        if cases and not any(w in name for w in cases):
+            continue
         count = c.pop("count")
         t0 = time.perf_counter()
         rows = [r for r in _shared_lambda_runs(count, 100 + j, progress=progress, **c) if r is not None]
@@ -324,7 +326,7 @@ def _depth_of(log_v, n, drop):
 
 def study_fidelity(quick: bool, progress=True) -> dict:
     count = 40 if quick else 300
-    lam, lam_star = 8.0, 2.5  # depths of 1.5 to 8 layers: several layers apart
+    lam, lam_star = 8.0, 1.5  # depths of 0.8 to 5 layers (at lam_star = 2 the coupled model has no solution)
     grid = np.arange(200)
     true_log = np.asarray(couette.profile(grid, lam=lam, lam_star=lam_star, fidelity="coupled").log_v)
     truth = {"lam": lam, **{name: _depth_of(true_log, grid, drop) for name, drop in
@@ -346,7 +348,7 @@ def study_fidelity(quick: bool, progress=True) -> dict:
 def section_fidelity(data: dict) -> list[str]:
     truth = data["truth"]
     lines = ["## 5. Which observables do not depend on the fidelity", "",
-             f"{data['simulated']} velocity profiles drawn from the **coupled** model (lam = 8, lam_star = 2.5, 20 "
+             f"{data['simulated']} velocity profiles drawn from the **coupled** model (lam = 8, lam_star = 1.5, 20 "
              "layers, noise 5 % + 1e-4 with a `v_err` column) and fitted at each fidelity. The truth of a "
              "depth is the crossing of the generating profile; mean pull z = (estimate - truth) / stderr "
              "(0 where unbiased) and the coverage of value +- 1.96 stderr (95 % where the error bars are "
@@ -380,6 +382,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (minutes)")
     ap.add_argument("--only", nargs="*", choices=list(STUDIES), help="rerun only these studies")
     ap.add_argument("--out", type=Path, default=DOCS, help="folder for validation.md and validation.json")
+    ap.add_argument("--cases", nargs="*", help="shared_lambda: rerun only the cases whose name contains one "
+                    "of these words (the others are kept from validation.json)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     store = args.out / "validation.json"
@@ -389,7 +393,11 @@ def main(argv=None) -> int:
             continue
         t0 = time.perf_counter()
         print(f"{name} ...", flush=True)
-        kept[name] = {"data": study(args.quick), "quick": args.quick, "seconds": time.perf_counter() - t0,
+        if args.cases and name == "shared_lambda" and name in kept:
+            data = {**kept[name]["data"], **study(args.quick, cases=args.cases)}
+        else:
+            data = study(args.quick)
+        kept[name] = {"data": data, "quick": args.quick, "seconds": time.perf_counter() - t0,
                       "granjax": granjax.__version__}
         store.write_text(json.dumps(kept))
     lines = ["# Validation report", "",

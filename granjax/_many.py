@@ -388,6 +388,16 @@ def _stop_signals():
     guard = _Guard(active=True)
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     previous = {}
+    hook = sys.unraisablehook
+
+    def quiet_stop(unraisable):
+        # a _Stop raised where Python cannot propagate it (JAX's garbage-collector callback:
+        # "Exception ignored in _xla_gc_callback" with a traceback on stderr): the guard has
+        # recorded it already, and the run stops at its next check; nothing to print
+        if not isinstance(unraisable.exc_value, _Stop):
+            hook(unraisable)
+
+    sys.unraisablehook = quiet_stop
     try:
         for s in STOP_SIGNALS:
             if s != getattr(signal, "SIGHUP", None) or signal.getsignal(s) != signal.SIG_IGN:
@@ -403,6 +413,7 @@ def _stop_signals():
         for s, handler in previous.items():
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        sys.unraisablehook = hook
 
 
 def _resource_tracker_now():

@@ -80,7 +80,9 @@ Table options: path (file, list or glob), format (csv|parquet), columns (aliases
 keep (row filter), y (Couette: y = scale*|wall_at - column|), error_model (relative, floor).
 The tables present decide the parameters; a parameter no table constrains is an error.
 Without an error column the errors follow a documented rule (see result.json: tables.*.errors).
-Limits: 10^7 rows per table, 1 GiB per file, layer indices up to 10^6; only regular files are read.
+Limits: 2,000,000 rows and 256 MiB per table file, layer indices up to 10^6; only regular files are read.
+Every scene key with its meaning: `granjax keys` (the same text as docs/keys.md). A commented
+scene for your own table, from its header line: `granjax init couette|incline TABLE`.
 
 Results: result.json (schema granjax/schemas/result.json), the data with model values, bands and
 residuals as CSV, model curves as CSV, one row per profile in profiles.csv, and PNG figures, each
@@ -193,6 +195,20 @@ def _parser():
                        "AIC; --out DIR also writes DIR/compare.csv.")
     common(c)
     c.add_argument("--no-progress", action="store_true", help="no progress bars")
+    sub.add_parser("keys", help="print every scene key with its type and meaning",
+                   description="Print the reference of every scene-file key (markdown: one section per "
+                   "scene section, one line per key with its values, range, default and meaning), "
+                   "generated from granjax/schemas/scene.json; docs/keys.md holds the same text.")
+    i = sub.add_parser("init", help="write a commented scene template for a table, from its header",
+                       description="Read the header line of TABLE (CSV or TSV: ',', ';' or tab between "
+                       "fields), map its columns to the scene kind's tables (aliases where the names "
+                       "differ) and print a scene file that loads it, every optional key commented out "
+                       "with its meaning. Check it with `granjax validate`. Exit 2 on bad input.")
+    i.add_argument("kind", metavar="KIND", help="the scene kind: couette or incline")
+    i.add_argument("table", metavar="TABLE", help="the table whose header line is read")
+    i.add_argument("--out", metavar="FILE", default=None,
+                   help="write the scene to FILE (a new file: never over an existing one) instead of "
+                   "printing it; the table's path is then relative to FILE's folder")
     from ._many import add_parser as add_fit_many
 
     add_fit_many(sub)
@@ -223,6 +239,8 @@ def _figures(args):
 
 
 def _run(args) -> int:
+    if args.command in ("keys", "init"):
+        return _keys_command(args)
     from .scene import _api
     from .scene._output import check_output_dir
 
@@ -282,6 +300,21 @@ def _run(args) -> int:
         _say(args, _compare_text(table))
         return EXIT_OK
     raise AssertionError(args.command)
+
+
+def _keys_command(args) -> int:
+    """``granjax keys`` (the key reference) and ``granjax init KIND TABLE [--out FILE]``."""
+    from .scene import _keys
+
+    if args.command == "keys":
+        sys.stdout.write(_keys.reference())
+        return EXIT_OK
+    text = _keys.init_scene(args.kind, args.table, out=args.out)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        print(f"wrote {safe(args.out, 400)}; check it with: granjax validate {safe(args.out, 400)}")
+    return EXIT_OK
 
 
 def _compare_text(table) -> str:

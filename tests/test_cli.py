@@ -161,10 +161,16 @@ def test_posterior_of_a_bundled_scene(tmp_path, capsys):
     scene = Path(__file__).resolve().parents[1] / "fits" / "guillard2016_shear" / "scene.toml"
     out = tmp_path / "post"
     rc = main(["fit", str(scene), "--out", str(out), "--fidelity", "one_sided", "--posterior",
-               "--posterior-samples", "500", "-q"])
-    assert rc == 0, capsys.readouterr().err
+               "--posterior-samples", "500", "--no-progress"])
+    printed = capsys.readouterr()
+    assert rc == 0, printed.err
     res = json.loads((out / "result.json").read_text())
     post = res["posterior"]
+    # the printed report has the posterior block: every parameter with its r_hat and ESS
+    block = printed.out[printed.out.index("[[posterior]]"):]
+    for name in ("log_v0", "lam", "lam_star"):
+        line = next(x for x in block.splitlines() if x.strip().startswith(name + " ="))
+        assert f"r_hat {post['summary'][name]['r_hat']:.3f}" in line and "ess_bulk" in line
     assert (out / "posterior.png").is_file() and (out / "posterior.csv").is_file()
     with open(out / "posterior.csv", newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))

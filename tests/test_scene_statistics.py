@@ -154,3 +154,44 @@ def test_shared_lambda_with_estimated_scales_uses_a_calibrated_path():
     scene["options"] = {"shared_lambda_bootstrap": 0}
     given = granjax.fit_scene(scene, data=_joint(3, errors=True), progress=False).tests["shared_lambda"]
     assert given["method"] == "chi2" and given["scales_estimated"] == []
+
+
+def _chute(surface: bool, seed=11):
+    """Flow runs and h_stop of a rational law (mu_1 = tan 21, mu_2 = tan 33, L = 4 d) obeying
+    Pouliquen's rule Fr = beta h / h_stop with beta = 0.136 for the depth-averaged u; the flow
+    table holds the surface velocity 5/3 u where ``surface`` (Bagnold profile, no slip)."""
+    rng = np.random.default_rng(seed)
+    mu1, mu2, L, beta = math.tan(math.radians(21)), math.tan(math.radians(33)), 4.0, 0.136
+    theta = np.repeat(np.arange(23.0, 31.0), 4)
+    t = np.tan(np.radians(theta))
+    hs = L * (mu2 - t) / (t - mu1)
+    h = hs * rng.uniform(2.0, 6.0, theta.size)
+    u = beta * h / hs * np.sqrt(h)
+    if surface:
+        u = u * 5.0 / 3.0
+    u = u * (1 + 0.03 * rng.normal(size=u.size))
+    th_s = np.arange(22.0, 32.0)
+    ts = np.tan(np.radians(th_s))
+    h_stop = L * (mu2 - ts) / (ts - mu1) * (1 + 0.03 * rng.normal(size=ts.size))
+    return {"flow": pd.DataFrame({"theta_deg": theta, "h": h, "u": u}),
+            "h_stop": pd.DataFrame({"theta_deg": th_s, "h_stop": h_stop})}, beta
+
+
+def test_surface_velocities_give_the_depth_averaged_flow_rule():
+    data, beta = _chute(surface=True)
+    scene = {"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"},
+             "data": {"flow": {"velocity": "surface"}, "h_stop": {}}}
+    res = granjax.fit_scene(scene, data=data, progress=False)
+    b = res.parameters["beta"]
+    assert abs(b.value - beta) < 3 * b.stderr, (b.value, b.stderr)
+    assert res.options["flow_velocity"].startswith("surface")
+    flow = res.curves["flow"]
+    np.testing.assert_allclose(flow["u_mean"], 0.6 * flow["u"])
+    # read as depth averages, the same table gives a beta 5/3 too high
+    scene["data"]["flow"] = {}
+    wrong = granjax.fit_scene(scene, data=data, progress=False).parameters["beta"]
+    assert wrong.value == pytest.approx(b.value * 5 / 3, rel=1e-3)
+    # the key belongs to flow tables only
+    scene["data"] = {"flow": {}, "h_stop": {"velocity": "surface"}}
+    with pytest.raises(granjax.DataError, match="velocity"):
+        granjax.fit_scene(scene, data=data, progress=False)

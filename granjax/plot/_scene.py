@@ -462,6 +462,9 @@ def _posterior(result):
         fd.add(n, "draws", d["x"][sel], d["y"][sel], style="line")
     fd.names = names
     fd.best = {n: result.parameters[n].value for n in names if n in result.parameters}
+    # axis labels with the parameters' units (lam in mm, say, where the scene has a length unit)
+    fd.labels = {n: (f"{n} [{result.parameters[n].unit}]" if n in result.parameters and result.parameters[n].unit
+                     else n) for n in names}
     fd.source = "posterior.csv"  # the draws file written with the result is this figure's data
     return fd
 
@@ -491,9 +494,9 @@ def _render_corner(fd):
                 if a in fd.best and b in fd.best:
                     ax.plot([fd.best[b]], [fd.best[a]], "+", color="C3", ms=10, mew=1.5)
             if i == k - 1:
-                ax.set_xlabel(b)
+                ax.set_xlabel(fd.labels.get(b, b))
             if j == 0 and i > 0:
-                ax.set_ylabel(a)
+                ax.set_ylabel(fd.labels.get(a, a))
     if k:
         axes[0, 0].legend(fontsize="x-small")
     fig.suptitle(fd.title, fontsize="small")

@@ -285,6 +285,10 @@ class InclineModel:
 # data: blocks, constraints, defaults
 
 
+#: depth average over surface velocity of the Bagnold profile v ~ 1 - (1 - z/h)^(3/2) (no slip)
+SURFACE_TO_MEAN = {"mean": 1.0, "surface": 0.6}
+
+
 def froude_conversion(theta, h, g, convention) -> np.ndarray:
     """1/sqrt(g h c(theta)): multiplies a velocity into a Froude number."""
     c = np.cos(theta) if convention == "gh_cos" else np.ones_like(theta)
@@ -322,7 +326,9 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
         th = np.radians(ft.columns["theta_deg"][rows])
         h = ft.columns["h"][rows]
         sig_u, rule = sigmas(ft, rows, scale_errors=bool(scene.options.get("scale_errors", False)))
-        conv = froude_conversion(th, h, g, convention)
+        # surface velocities: the depth average of the Bagnold profile without slip is 3/5 of the
+        # surface value (physics.md §2), so the flow rule is fitted to 3/5 u_surface
+        conv = froude_conversion(th, h, g, convention) * SURFACE_TO_MEAN.get(ft.velocity, 1.0)
         fr = u[rows] * conv
         med = float(np.median(fr))
         if med > 100 or med < 1e-4:
@@ -600,10 +606,12 @@ def result(scene, p: InclinePlan, o, operation):
         if b.table == "flow":
             ft = scene.tables["flow"]
             rows = b.index
-            conv = froude_conversion(b.x["theta"], b.x["h"], m.g, m.convention)
+            to_mean = SURFACE_TO_MEAN.get(ft.velocity, 1.0)
+            conv = froude_conversion(b.x["theta"], b.x["h"], m.g, m.convention) * to_mean
             hs = np.asarray(_h_stop_np(m, o.values, b.x["theta"]))
+            mean = {"u_mean": ft.columns["u"][rows] * to_mean} if ft.velocity == "surface" else {}
             curves["flow"] = Frame({C.THETA_DEG: rad(b.x["theta"]), C.H: b.x["h"], C.U: ft.columns["u"][rows],
-                                    C.U_ERR_USED: sig / conv, C.FR: b.y, C.FR_ERR_USED: sig,
+                                    **mean, C.U_ERR_USED: sig / conv, C.FR: b.y, C.FR_ERR_USED: sig,
                                     C.H_STOP_AT_RUN: hs, C.H_OVER_H_STOP: b.x["h"] / hs, C.FR_MODEL: v,
                                     C.FR_MODEL + "_err": s, C.RESIDUAL: (b.y - v) / sig})
         elif b.table in ("h_stop", "h_start"):
@@ -660,6 +668,9 @@ def result(scene, p: InclinePlan, o, operation):
                "flow_rule": m.flow_rule, "h_start_law": m.h_start_law, "profile_xi": m.profile_xi,
                "g_data_units": m.g, "units": {k: v for k, v in scene.units.items() if k != "g_eff"},
                "base_slip": m.base_slip, "solid_fraction": m.solid_fraction, "loss": scene.options.get("loss", "linear"),
+               **({"flow_velocity": ("surface: the flow rule is fitted to the depth average u_mean = 3/5 u "
+                                     "(Bagnold profile without slip)") if scene.tables["flow"].velocity == "surface"
+                   else "mean (depth-averaged u)"} if "flow" in scene.tables else {}),
                "fidelity_requested": None, "fidelity": None, "fidelity_reason": None}
     stats = B.statistics(o) if operation == "fit" else None
     tables = B.table_info(scene, o)

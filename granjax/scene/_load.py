@@ -122,6 +122,8 @@ class Table:
     has_ids: bool = False
     #: comment lines (starting with '#', before the header) in the table's files
     comment_lines: int = 0
+    #: incline flow tables: what ``u`` measures, ``"mean"`` (depth average) or ``"surface"``
+    velocity: str = "mean"
 
     @property
     def n_rows(self) -> int:
@@ -311,6 +313,16 @@ def _schema_problems(raw: dict, label: str) -> Problems:
         elif err.validator == "additionalProperties":
             known = list(err.schema.get("properties", {}))
             extra = [k for k in err.instance if k not in known]
+            # a key of another section (bead_diameter at the top level): name that section
+            from ._keys import misplaced  # here: _keys may run as __main__ (python -m, --write)
+
+            moved = {k: misplaced(k, err.instance[k], err.absolute_path) for k in extra}
+            for k in extra:
+                if moved[k]:
+                    probs.add(moved[k])
+            extra = [k for k in extra if not moved[k]]
+            if not extra:
+                continue
             hints = [f"{safe(k)!r}{did_you_mean(k, known)}" for k in extra]
             msg = f"unknown key(s) {', '.join(hints)}; known keys: {', '.join(known)}"
         elif err.validator == "oneOf" and key.startswith("parameters."):
@@ -747,7 +759,10 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   file_index=np.concatenate([p[2] for p in parts]).astype(int),
                   row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
                   error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts),
-                  comment_lines=sum(r.comment_lines for r in raws))
+                  comment_lines=sum(r.comment_lines for r in raws), velocity=spec.get("velocity", "mean"))
+    if "velocity" in spec and kind != "incline_flow":
+        probs.add(f"[data.{name}] velocity = {safe(repr(spec['velocity']), 40)}: says what an incline flow "
+                  "table's u column measures (mean or surface); this table has no u column")
     table = _finish(table, units, scene_kind, probs)
     if table is None or len(probs.items) > n_before:
         return None

@@ -89,6 +89,17 @@ def report(r) -> str:
             lines.append("    " + "  ".join(_cell(fr[c][i]).rjust(widths[c]) for c in cols))
         if len(fr) > shown:
             lines.append(f"    ... and {len(fr) - shown} more")
+    post = r.extra.get("posterior")
+    if post and post.get("summary"):
+        n_div = sum(post.get("divergences") or [])
+        lines.append(f"  [[posterior]] {post['num_chains']} chains x {post['num_samples']} draws, "
+                     f"{n_div} divergent transition(s) ({post['file']})")
+        w = max(len(k) for k in post["summary"])
+        for k, row in post["summary"].items():
+            unit = r.parameters[k].unit if k in r.parameters and r.parameters[k].unit else ""
+            lines.append(f"    {k:>{w}} = {_pm(row['mean'], row['sd'], unit)}  94%: [{row['q3%']:.6g}, "
+                         f"{row['q97%']:.6g}]  r_hat {row['r_hat']:.3f}  ess_bulk {row['ess_bulk']:.0f}  "
+                         f"ess_tail {row['ess_tail']:.0f}")
     for n in r.notes:
         lines.append(f"  note: {n}")
     return "\n".join(lines)

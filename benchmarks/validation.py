@@ -214,6 +214,15 @@ def section_gof(data: dict) -> list[str]:
     return lines
 
 
+DROPS = {"depth_half": math.log(2.0), "depth_e": 1.0, "depth_percent": math.log(100.0)}
+
+
+def _exact_depth(lam, lam_star, drop):
+    """The one-sided profile's exact depth of a fall by ``drop`` in ln v (quadratic formula)."""
+    b = 1.0 / lam_star + 0.5 / lam
+    return lam * (-b + math.sqrt(b * b + 2.0 * drop / lam))
+
+
 def study_coverage(quick: bool, progress=True) -> dict:
     count = 300 if quick else 3000
     out = {}
@@ -222,7 +231,7 @@ def study_coverage(quick: bool, progress=True) -> dict:
         pr = res.profiles
         ok = np.asarray(pr["converged"], bool)
         out[name] = {"simulated": count, "dof": np.asarray(pr["dof"], int)[ok].tolist(),
-                     **_estimates(pr, ("log_v0", "lam_star"))}
+                     **_estimates(pr, ("log_v0", "lam_star", "depth_half", "depth_e", "depth_percent"))}
         if progress:
             print(f"  coverage: {name} done", flush=True)
     return out
@@ -232,21 +241,29 @@ def section_coverage(data: dict) -> list[str]:
     from granjax.fit._stats import quantile, sigma_level
 
     lines = ["## 3. Coverage of the 68 % and 95 % intervals", "",
-             "Single velocity profiles (20 layers, one-sided velocity model: log_v0, lam_star; noise "
+             "Single velocity profiles (20 layers, one-sided velocity model: log_v0, lam, lam_star; noise "
              "5 % + 1e-4) fitted as one multi-profile table. *Given errors*: a `v_err` column with the "
              "true sigmas (normal quantiles apply); *estimated scale*: no error column, the error rule's "
              "weights and their common scale estimated from each profile's own scatter. Coverage of "
              "value +- q stderr with q the normal quantile and with granjax's quantile (Student-t with the "
              "fit's dof where the scale is estimated, `ci68`/`ci95` in result.json).", "",
-             "| errors | parameter | profiles | normal 68 % | normal 95 % | granjax 68 % | granjax 95 % |",
-             "|---|---|---|---|---|---|---|"]
-    truth = {"log_v0": TRUTH["log_v0"], "lam_star": TRUTH["lam_star"]}
+             "The depths' truth is the exact crossing of the generating one-sided profile (the positive root "
+             "of n/lam_* + n(n+1)/(2 lam) = ln 2, 1, ln 100); mean pull = mean (estimate - truth) / stderr "
+             "(0 where unbiased; its error is the standard error of the mean).", "",
+             "| errors | quantity | profiles | mean pull | normal 68 % | normal 95 % | granjax 68 % | granjax 95 % |",
+             "|---|---|---|---|---|---|---|---|"]
+    truth = {"log_v0": TRUTH["log_v0"], "lam_star": TRUTH["lam_star"],
+             **{k: _exact_depth(TRUTH["lam"], TRUTH["lam_star"], drop) for k, drop in DROPS.items()}}
     for name, d in data.items():
         dof = np.asarray(d["dof"])
         for k, t in truth.items():
+            if k not in d:
+                continue
             v, s = np.asarray(d[k]["value"]), np.asarray(d[k]["stderr"])
             z = np.abs(v - t) / s
-            cells = [name, k, f"{v.size} of {d['simulated']}", _pct(z <= 1.0), _pct(z <= 1.959963984540054)]
+            pull = (v - t) / s
+            cells = [name, k, f"{v.size} of {d['simulated']}", f"{np.mean(pull):+.3f} ± {np.std(pull, ddof=1) / math.sqrt(v.size):.3f}",
+                     _pct(z <= 1.0), _pct(z <= 1.959963984540054)]
             for level in (sigma_level(1.0), 0.95):
                 q = np.array([quantile(level, None if name == "given errors" else int(n)) for n in dof])
                 cells.append(_pct(z <= q))
@@ -382,6 +399,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (minutes)")
     ap.add_argument("--only", nargs="*", choices=list(STUDIES), help="rerun only these studies")
     ap.add_argument("--out", type=Path, default=DOCS, help="folder for validation.md and validation.json")
+    ap.add_argument("--report", action="store_true", help="only rebuild validation.md from validation.json")
     ap.add_argument("--cases", nargs="*", help="shared_lambda: rerun only the cases whose name contains one "
                     "of these words (the others are kept from validation.json)")
     args = ap.parse_args(argv)
@@ -389,7 +407,7 @@ def main(argv=None) -> int:
     store = args.out / "validation.json"
     kept = json.loads(store.read_text()) if store.exists() else {}
     for name, (study, _) in STUDIES.items():
-        if args.only and name not in args.only:
+        if args.report or (args.only and name not in args.only):
             continue
         t0 = time.perf_counter()
         print(f"{name} ...", flush=True)

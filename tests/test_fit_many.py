@@ -309,8 +309,15 @@ def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
     out = tmp_path / "o"
     scenes = [INCLINE, COUETTE, DEM_SHEAR]
     names = _many.folder_names(scenes)
-    proc = _granjax("fit-many", *scenes, "--out", str(out), "--workers", "2", "--no-plots",
-                    "--no-progress", start_new_session=True)
+    # the run is started with SIGHUP at its default even where this test session ignores it
+    # (run under nohup: an ignored SIGHUP is inherited, and granjax keeps it ignored, as
+    # test_sighup_ignored_by_nohup_stays_ignored checks)
+    before = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        proc = _granjax("fit-many", *scenes, "--out", str(out), "--workers", "2", "--no-plots",
+                        "--no-progress", start_new_session=True)
+    finally:
+        signal.signal(signal.SIGHUP, before)
     with _killed_at_exit(proc):
         _wait_for(lambda: any((out / n / "result.json").is_file() for n in names), proc)
         (os.killpg if to_group else os.kill)(proc.pid, sig)

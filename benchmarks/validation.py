@@ -353,7 +353,7 @@ def study_fidelity(quick: bool, progress=True) -> dict:
     rng = np.random.default_rng(500)
     table = pd.concat([pd.DataFrame({"profile_id": f"p{i:04d}", "n": N, "v": v + ve * rng.normal(size=N.size),
                                      "v_err": ve}) for i in range(count)], ignore_index=True)
-    out = {"truth": truth, "simulated": count}
+    out = {"truth": truth, "simulated": count, "params": {"lam": lam, "lam_star": lam_star}}
     for fid in ("one_sided", "symmetric", "coupled"):
         scene = {"scene": "couette", "fidelity": fid, "data": {"velocity": {}}}
         out[fid] = _estimates(granjax.fit_scene(scene, data={"velocity": table}, progress=False).profiles, truth)
@@ -363,10 +363,10 @@ def study_fidelity(quick: bool, progress=True) -> dict:
 
 
 def section_fidelity(data: dict) -> list[str]:
-    truth = data["truth"]
+    truth, par = data["truth"], data["params"]
     lines = ["## 5. Which observables do not depend on the fidelity", "",
-             f"{data['simulated']} velocity profiles drawn from the **coupled** model (lam = 8, lam_star = 1.5, 20 "
-             "layers, noise 5 % + 1e-4 with a `v_err` column) and fitted at each fidelity. The truth of a "
+             f"{data['simulated']} velocity profiles drawn from the **coupled** model (lam = {par['lam']:g}, "
+             f"lam_star = {par['lam_star']:g}, 20 layers, noise 5 % + 1e-4 with a `v_err` column) and fitted at each fidelity. The truth of a "
              "depth is the crossing of the generating profile; mean pull z = (estimate - truth) / stderr "
              "(0 where unbiased) and the coverage of value +- 1.96 stderr (95 % where the error bars are "
              "right). `lam_star` is left out: it means something else at each fidelity.", "",

@@ -672,15 +672,15 @@ def result(scene, p: CouettePlan, fits, choices, opts):
             tests["shared_lambda"], curves["shared_lambda_profile"] = shared_lambda_test(
                 scene, p, fits, fid, opts, n_bootstrap=bootstrap_draws(scene))
         stats = B.statistics(o)
+        rows = _fidelity_rows(fits, 0) if len(fits) > 1 else None
         return SceneResult(
             scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
             operation="fit", model=_model_text(p, fid), parameters=B.estimates(o), derived=_derived(scene, o),
             observables=_observables(scene, o), correlation=B.correlation(o), statistics=stats,
             options={**common, "fidelity": fid, "fidelity_reason": reason,
-                     **({"observable_spread": observable_spread(_fidelity_rows(fits, 0), fid)}
-                        if len(fits) > 1 else {})},
+                     **({"observable_spread": observable_spread(rows, fid)} if rows else {})},
             tables=B.table_info(scene, o), notes=notes + _notes(o) + B.gof_notes(stats), curves=curves,
-            fidelities=_fidelity_rows(fits, 0) if len(fits) > 1 else None, tests=tests, outcome=o)
+            fidelities=rows, tests=tests, outcome=o)
     outs = [fits[f][i] for i, (f, _) in enumerate(choices)]
     chosen = np.asarray([f for f, _ in choices], dtype=object)
     prof = B.profile_rows(p.ids, outs, {"fidelity": chosen})

@@ -24,7 +24,7 @@ HERE = Path(__file__).resolve().parent
 
 
 def sections():
-    from . import bench_fit, bench_posterior, bench_scale
+    from . import bench_fit, bench_lab, bench_posterior, bench_scale
 
     return [
         ("fidelity", bench_couette.fidelity),
@@ -35,6 +35,7 @@ def sections():
         ("statistics", bench_fit.statistics),
         ("posterior", bench_posterior.posterior),
         ("scale-out", bench_scale.scale),
+        ("lab", bench_lab.lab),
     ]
 
 
@@ -69,17 +70,44 @@ def main(argv=None) -> int:
         "Machine: " + ", ".join(f"{k} {v}" for k, v in m.items()),
         "",
     ]
+    blocks, heads = _kept(out, args.only)  # --only: the other sections stay as the last run wrote them
+    if blocks:  # and so does the header of the run that wrote them (each rerun section is dated)
+        lines = (out / "RESULTS.md").read_text().split("\n## ")[0].rstrip("\n").split("\n") + [""]
     for name, sec in done:
-        lines.append(f"## {sec.title}")
-        lines.append("")
-        lines.extend(sec.lines)
+        text = [f"## {sec.title}", ""] + sec.lines
         for f in sec.figures:
-            lines.append(f"![{f}](figures/{f})")
-            lines.append("")
+            text += [f"![{f}](figures/{f})", ""]
+        if args.only:
+            text[2:2] = [f"_From `python -m benchmarks.run --only {name}` on "
+                         f"{_dt.datetime.now().strftime('%Y-%m-%d %H:%M')}._", ""]
+        blocks[name] = "\n".join(text)
+        heads[name] = sec.headline
+    order = [n for n, _ in sections()]
+    lines += [blocks[n] for n in order if n in blocks]
     (out / "RESULTS.md").write_text("\n".join(lines))
-    (out / "results.json").write_text(json.dumps({"machine": m, **{n: s.headline for n, s in done}}, indent=1, default=str))
+    (out / "results.json").write_text(json.dumps({"machine": m, **{n: heads[n] for n in order if n in heads}},
+                                                 indent=1, default=str))
     print(f"[bench] wrote {out / 'RESULTS.md'}")
     return 0
+
+
+def _kept(out: Path, only) -> tuple[dict, dict]:
+    """With ``--only``, the sections of the existing RESULTS.md/results.json that are not rerun
+    (each ``## N.`` block is section N of :func:`sections`), so that rerunning one section keeps
+    the others as the last run wrote them."""
+    report, heads = out / "RESULTS.md", out / "results.json"
+    if not only or not report.exists():
+        return {}, {}
+    names = [n for n, _ in sections()]
+    text = report.read_text()
+    parts = text.split("\n## ")[1:]
+    blocks = {}
+    for part in parts:
+        number = part.split(".", 1)[0].strip()
+        if number.isdigit() and 1 <= int(number) <= len(names) and names[int(number) - 1] not in only:
+            blocks[names[int(number) - 1]] = "## " + part.rstrip("\n") + "\n"
+    old = json.loads(heads.read_text()) if heads.exists() else {}
+    return blocks, {k: v for k, v in old.items() if k in blocks}
 
 
 if __name__ == "__main__":

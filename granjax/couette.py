@@ -92,7 +92,16 @@ STATUS = {
 }
 
 _DEFAULT_TAIL = 128
-_NEWTON_MAX_STEPS = 60
+# Newton steps of the coupled closure's inner solve. From the symmetric ratios it converges in
+# at most 8 (3,600 (lam, lam_star) points, log-uniform on [0.02, 200]^2: 2,610 converged, in
+# 0-8 steps, mode 1-2); where it does not converge it stalls or wanders, and under ``vmap``
+# every member of a batch then waits for those steps at every step of the outer fit.
+_NEWTON_MAX_STEPS = 16
+# Step halvings of its backtracking line search: an accepted step needed at most 2 on those
+# points (2,609 of 2,610 none); a failed search marks the solve as stalled, and under ``vmap``
+# its 30 residual evaluations per Newton step were most of a coupled batch's time (200 runs,
+# warm: 10.4 s with 30, 1.96 s with 10, the same fits bit for bit).
+_NEWTON_HALVINGS = 10
 _PAD_LOG = -1.0e4  # ln r of the layers behind a wall: exp(-1e4) == 0 in every float type
 
 
@@ -514,7 +523,7 @@ def _newton(residual_fn, x0):
 
         def ls_cond(c):
             alpha, fnew, j = c
-            return (~(fnew < fn) | ~jnp.isfinite(fnew)) & (j < 30)
+            return (~(fnew < fn) | ~jnp.isfinite(fnew)) & (j < _NEWTON_HALVINGS)
 
         def ls_body(c):
             alpha, _, j = c

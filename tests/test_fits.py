@@ -66,7 +66,12 @@ def test_figures_show_the_tables(name, results):
             assert len(s.x) == len(s.y)
     if "couette_velocity" in figs:
         d = _series(figs["couette_velocity"], "data")
-        np.testing.assert_array_equal(d.x, c["velocity"]["n"])
+        units = r.options["units"]  # x in the scene's length unit where it has one (issue 40)
+        bead = float(units["bead_diameter"]) if units.get("length", "d") != "d" and "bead_diameter" in units else 1.0
+        np.testing.assert_allclose(d.x, c["velocity"]["n"] * bead, rtol=1e-15, atol=0)
+        if bead != 1.0:
+            assert f"({units['length']})" in figs["couette_velocity"].panels[1].xlabel
+            assert figs["couette_velocity"].panels[0].layer_axis == (bead, units["length"])
         np.testing.assert_array_equal(d.y, c["velocity"]["v"])
         np.testing.assert_array_equal(d.y_err, c["velocity"]["v_err_used"])
         band = [s for s in figs["couette_velocity"].series if s.style == "band"][0]

@@ -153,3 +153,35 @@ def test_single_fits_compile_quick_and_batches_do_not(monkeypatch):
     quick = str(_cache.QUICK_COMPILE_CPU)
     assert seen == {("solve-batch", False, "None"), ("finish-batch", False, "None"), ("post-batch", False, "None"),
                     ("solve", True, quick), ("post", True, quick)}, seen
+
+
+@pytest.mark.slow
+def test_coupled_batch_starts_where_the_coupled_closure_has_a_solution(monkeypatch):
+    """A batch asking for ``coupled`` starts each profile from its symmetric optimum; where the
+    coupled closure has no solution there (p_hard: data of the coupled model with lam_star near
+    2, whose symmetric optimum has a larger lam_star), the fit continues from that optimum with a
+    smaller lam_star (``_couette._continuation``) and converges to the generating values, without
+    the multistart grid."""
+    from granjax.scene import _couette
+
+    truth = {"p_easy": (4.0, 0.8), "p_hard": (3.2, 1.95)}
+    table = _table(seed=5, truth=truth, fidelity="coupled", n=23, rel=0.03)
+    seen = []
+    real_cont = _couette._continuation
+
+    def spy(probs, previous, outs, *args):
+        seen.extend(p.pid for p, o in zip(probs, outs) if not (o.converged and o.exists))
+        return real_cont(probs, previous, outs, *args)
+
+    monkeypatch.setattr(_couette, "_continuation", spy)
+    res = granjax.fit_scene(dict(SCENE, fidelity="coupled"), data={"velocity": table})
+    b = res.batch.set_index("profile_id")
+    assert seen == ["p_hard"]
+    sym = granjax.fit_scene(dict(SCENE, fidelity="symmetric"),
+                            data={"velocity": table[table["profile_id"] == "p_hard"].drop(columns="profile_id")})
+    with pytest.raises(granjax.NoSolutionError):  # the premise: no coupled solution at the symmetric optimum
+        couette.profile(np.arange(23), lam=sym.values["lam"], lam_star=sym.values["lam_star"], fidelity="coupled")
+    for pid, (lam, ls) in truth.items():
+        row = b.loc[pid]
+        assert row["fidelity"] == "coupled" and row["status"] == "converged", row["status"]
+        assert abs(row["lam"] - lam) < 4 * row["lam_err"] and abs(row["lam_star"] - ls) < 4 * row["lam_star_err"]

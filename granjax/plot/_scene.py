@@ -53,6 +53,8 @@ class Panel:
     yscale: str = "linear"
     xscale: str = "linear"
     tan_axis: bool = False
+    #: x in a physical length, ``(bead diameter, unit)``: layers n = x / bead diameter on a top axis
+    layer_axis: tuple | None = None
     ylim_data: bool = True  # limits follow the data points, not a model that plunges below them
     ymin_zero: bool = False
     fit_lines: bool = True  # the y range takes in the curves too (not for a diverging h_stop)
@@ -164,6 +166,10 @@ def render(fd: FigureData):
             sec = ax.secondary_xaxis("top", functions=(lambda d: np.tan(np.radians(d)),
                                                        lambda t: np.degrees(np.arctan(t))))
             sec.set_xlabel("tan θ", fontsize="small")
+        if p.layer_axis is not None:
+            bd = p.layer_axis[0]
+            sec = ax.secondary_xaxis("top", functions=(lambda y, bd=bd: y / bd, lambda n, bd=bd: n * bd))
+            sec.set_xlabel("layer n", fontsize="small")
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="x-small", loc="best")
@@ -214,24 +220,42 @@ def _with_unit(name, unit):
     return f"{name} ({unit})" if unit else f"{name} (arbitrary units)"
 
 
+def _length(result):
+    """``(bead diameter, unit)`` where the scene has a physical length unit, else None."""
+    u = result.options.get("units", {})
+    if u.get("length", "d") not in ("d", None) and u.get("bead_diameter"):
+        return float(u["bead_diameter"]), u["length"]
+    return None
+
+
+def _position(result):
+    """``(x of layers n, label, layer_axis)``: distances in the scene's length unit with the
+    layers on a top axis where it has one, else the layers themselves."""
+    length = _length(result)
+    if length is None:
+        return (lambda n: np.asarray(n, float)), "layer n (from the moving wall)", None
+    bd, unit = length
+    return (lambda n: np.asarray(n, float) * bd), f"distance from the moving wall ({unit})", length
+
+
 def _couette_figures(result, frames, suffix="", label=""):
     out = []
     vel, den, mod = frames.get("velocity"), frames.get("density"), frames.get("model")
     vunit = _vunit(result)
     fid = result.options.get("fidelity")
     title = f"{result.title or 'Couette'}{label}"
-    layer = "layer n (from the moving wall)"
+    at, layer, layers = _position(result)
     if vel is not None:
         fd = FigureData("couette_velocity" + suffix, title,
-                        [Panel("velocity", "", _with_unit("velocity v", vunit), yscale="log"),
+                        [Panel("velocity", "", _with_unit("velocity v", vunit), yscale="log", layer_axis=layers),
                          Panel("residual", layer, "(v − model)/σ", ylim_data=False)],
                         grid=(2, 1), heights=(3, 1.2), size=(5.8, 5.0))
-        fd.add("velocity", "data", vel[C.N], vel[C.V], vel[C.V_ERR_USED])
+        fd.add("velocity", "data", at(vel[C.N]), vel[C.V], vel[C.V_ERR_USED])
         if mod is not None and C.V_MODEL in mod:
-            fd.add("velocity", f"model ({fid})", mod[C.N], mod[C.V_MODEL], mod[C.V_MODEL_ERR], "band", "C1")
-        fd.add("residual", "residual", vel[C.N], vel[C.RESIDUAL])
-        fd.add("residual", "zero", [float(np.min(vel[C.N])), float(np.max(vel[C.N]))], [0.0, 0.0], style="dashed",
-               color="0.4")
+            fd.add("velocity", f"model ({fid})", at(mod[C.N]), mod[C.V_MODEL], mod[C.V_MODEL_ERR], "band", "C1")
+        fd.add("residual", "residual", at(vel[C.N]), vel[C.RESIDUAL])
+        fd.add("residual", "zero", at([float(np.min(vel[C.N])), float(np.max(vel[C.N]))]), [0.0, 0.0],
+               style="dashed", color="0.4")
         out.append(fd)
         pos = vel[C.V] > 0
         fd = FigureData("couette_regime" + suffix, title + ": exponential or Gaussian?",
@@ -278,10 +302,10 @@ def _couette_figures(result, frames, suffix="", label=""):
         out.append(fd)
     if den is not None:
         fd = FigureData("couette_density" + suffix, title,
-                        [Panel("density", layer, "density ρ (solid fraction or data units)")])
-        fd.add("density", "data", den[C.N], den[C.RHO], den[C.RHO_ERR_USED])
+                        [Panel("density", layer, "density ρ (solid fraction or data units)", layer_axis=layers)])
+        fd.add("density", "data", at(den[C.N]), den[C.RHO], den[C.RHO_ERR_USED])
         if mod is not None and C.RHO_MODEL in mod:
-            fd.add("density", "model ρ_cp (1 − a e^(−n/λ))", mod[C.N], mod[C.RHO_MODEL], mod[C.RHO_MODEL_ERR],
+            fd.add("density", "model ρ_cp (1 − a e^(−n/λ))", at(mod[C.N]), mod[C.RHO_MODEL], mod[C.RHO_MODEL_ERR],
                    "band", "C1")
         out.append(fd)
     return out
@@ -299,17 +323,17 @@ def _couette_examples(result, frames):
     n_all = len(result.profiles)
     title = (f"{result.title or 'Couette'}: the first {len(ids)} of {n_all} profiles"
              if n_all > len(ids) else f"{result.title or 'Couette'}: {n_all} profiles")
+    at, layer, _ = _position(result)
     fd = FigureData("couette_profiles", title,
-                    [Panel(f"profile {pid}", "layer n (from the moving wall)",
-                           _with_unit("velocity v", vunit), yscale="log") for pid in ids],
+                    [Panel(f"profile {pid}", layer, _with_unit("velocity v", vunit), yscale="log") for pid in ids],
                     grid=(rows, cols), size=(3.4 * cols + 0.4, 2.9 * rows + 0.6))
     for pid in ids:
         part = _split(frames, pid)
         vel, mod = part.get("velocity"), part.get("model")
         panel = f"profile {pid}"
-        fd.add(panel, "data", vel[C.N], vel[C.V], vel[C.V_ERR_USED])
+        fd.add(panel, "data", at(vel[C.N]), vel[C.V], vel[C.V_ERR_USED])
         if mod is not None and C.V_MODEL in mod:
-            fd.add(panel, f"model ({fids.get(pid, result.options.get('fidelity'))})", mod[C.N],
+            fd.add(panel, f"model ({fids.get(pid, result.options.get('fidelity'))})", at(mod[C.N]),
                    mod[C.V_MODEL], mod[C.V_MODEL_ERR], "band", "C1")
     return fd
 
@@ -325,17 +349,44 @@ def _select(frame, mask):
 
 
 def _summary(result):
+    """Each profile's parameters with their error bars against the scene's ``plot.x`` (a per-run
+    column of the data, passed through to profiles.csv), else against the profiles in
+    profile_id order (the first ids in the x label)."""
     prof = result.profiles
     names = [c for c in prof.names if c + "_err" in prof.names and c not in ("v0", "s")]
     names = names[:6]
     rows = len(names)
+    x_name = result.options.get("plot_x")
+    x = _numbers(prof[x_name]) if x_name is not None and x_name in prof.names else None
+    if x is not None:
+        xlabel = x_name
+    else:
+        x = np.arange(len(prof), dtype=float)
+        ids = [str(i) for i in prof["profile_id"]]
+        xlabel = "profile, in profile_id order (" + ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "") + ")"
+        if x_name is not None:
+            xlabel += f"; plot.x = {x_name!r} is not one number per profile"
     fd = FigureData("profiles_summary", f"{result.title or result.scene}: {len(prof)} profiles",
-                    [Panel(n, "profile (row of profiles.csv)", n, ylim_data=False) for n in names],
+                    [Panel(n, xlabel, _unit_of(result, n), ylim_data=False) for n in names],
                     grid=(rows, 1), size=(6.0, 1.9 * rows + 0.6))
-    idx = np.arange(len(prof), dtype=float)
     for n in names:
-        fd.add(n, n, idx, prof[n], prof[n + "_err"])
+        fd.add(n, n, x, prof[n], prof[n + "_err"])
     return fd
+
+
+def _numbers(values):
+    """``values`` as floats, or None where any is not a finite number."""
+    try:
+        out = np.asarray([float(v) for v in values], float)
+    except (TypeError, ValueError):
+        return None
+    return out if np.isfinite(out).all() else None
+
+
+def _unit_of(result, name) -> str:
+    """A profiles.csv column's label: its name, with "(layers)" for a Couette length."""
+    couette_length = name in ("lam", "lam_star", "lam_v", "lam_rho") or name.startswith("depth_")
+    return f"{name} (layers)" if result.scene == "couette" and couette_length else name
 
 
 # --------------------------------------------------------------------------------------------

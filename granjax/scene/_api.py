@@ -280,6 +280,8 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
 
         p = _incline.plan(sc)
         res = _incline.fit(sc, p, opts, _progress(progress))
+    if sc.raw.get("plot", {}).get("x") is not None:  # checked against the tables by load_scene
+        res.options["plot_x"] = sc.raw["plot"]["x"]
     if post is not None:
         from ._posterior import attach_posterior
 

@@ -10,7 +10,7 @@ from ..fit._stats import goodness_of_fit, interval_rule, quantile, sigma_level
 from ._result import Estimate, Frame, Quantity, Statistics
 
 __all__ = ["estimates", "correlation", "statistics", "gof_notes", "batch_statistics", "quantity", "table_info",
-           "STATUS_RANK", "profile_rows"]
+           "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns"]
 
 STATUS_RANK = {"converged": 0, "simulated": 0, "at_bound": 1, "not_converged": 2, "no_solution": 3}
 
@@ -27,7 +27,9 @@ def _quantiles(outcome) -> tuple[float, float]:
     return quantile(sigma_level(1.0), dof), quantile(0.95, dof)
 
 
-def estimates(outcome) -> dict:
+def estimates(outcome, length=None) -> dict:
+    """Every parameter as an :class:`Estimate`; ``length = (bead diameter, unit)``: a parameter
+    in layers gets its value and error in that unit too."""
     out = {}
     q68, q95 = _quantiles(outcome)
     for name, spec in outcome.problem.specs.items():
@@ -40,8 +42,17 @@ def estimates(outcome) -> dict:
         out[name] = Estimate(name=name, value=v, stderr=_f(err),
                              min=spec.min, max=spec.max, vary=spec.vary, unit=spec.unit, doc=spec.doc,
                              reason=reason, ci68=(v - q68 * err, v + q68 * err) if ok else None,
-                             ci95=(v - q95 * err, v + q95 * err) if ok else None)
+                             ci95=(v - q95 * err, v + q95 * err) if ok else None,
+                             **_in_length(v, err, spec.unit, length))
     return out
+
+
+def _in_length(value, err, unit, length) -> dict:
+    if length is None or unit != "layers":
+        return {}
+    factor, lunit = length
+    return {"value_length": value * factor, "stderr_length": _f(err * factor) if math.isfinite(err) else None,
+            "length_unit": lunit}
 
 
 def _gof(chi2, dof, absolute_sigma, scaled):
@@ -168,3 +179,70 @@ def profile_rows(ids, outcomes, extra=None) -> Frame:
                                       if o.absolute_sigma else math.nan for o in outcomes], float)
     cols["converged"] = np.asarray([o.converged for o in outcomes], bool)
     return Frame(cols)
+
+
+#: suffix of a user column whose name granjax also writes, with other values
+USER_SUFFIX = "_data"
+
+
+def _same(a, b) -> bool:
+    try:
+        return bool(np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True))
+    except (TypeError, ValueError):
+        return bool(np.array_equal(np.asarray(a).astype(str), np.asarray(b).astype(str)))
+
+
+def with_user_columns(frame: Frame, table, rows=None, *, check=None) -> Frame:
+    """``frame`` (rows: the canonical rows ``rows`` of ``table``, all of them by default) with the
+    user's own columns of those rows appended, under the file's names and as read: positions in
+    the user's unit (``y_mm``), run ids as written, any other column passed through untouched.
+    A user column granjax writes under the same name with the same values is not repeated (an
+    ``n`` or ``v`` column read as is); one with other values gets the suffix ``_data``.
+    ``check``: a canonical column that ``frame`` holds too, compared row by row first (the frame
+    is returned unchanged unless its rows are those rows)."""
+    rows = np.arange(table.n_rows) if rows is None else np.asarray(rows)
+    if not table.user or len(frame) != len(rows):
+        return frame
+    if check is not None and not np.array_equal(np.asarray(frame[check], float), table.columns[check][rows]):
+        return frame
+    cols = dict(frame.columns)
+    for name, values in table.user.items():
+        values = np.asarray(values)[rows]
+        if name in cols:
+            if _same(cols[name], values):
+                continue
+            name = name + USER_SUFFIX
+            if name in cols:
+                continue
+        cols[name] = values
+    return Frame(cols)
+
+
+def per_run_columns(ids, tables, taken) -> dict:
+    """The user's columns that hold one value per profile (a wall speed, a run label, a date), in
+    every table with a profile_id: ``{name: values in the order of ids}``, for profiles.csv; a
+    name in ``taken`` (granjax's own columns) gets the suffix ``_data``."""
+    out: dict = {}
+    for t in tables:
+        if not t.has_ids or not t.user:
+            continue
+        groups = t.groups
+        for name, values in t.user.items():
+            values = np.asarray(values)
+            col = name + USER_SUFFIX if name in taken else name
+            if col in out:
+                continue
+            per = []
+            for pid in ids:
+                idx = groups.get(pid)
+                if idx is None or len(idx) == 0:
+                    per = None
+                    break
+                first = values[idx[0]]
+                if not bool(np.all(values[idx] == first)):
+                    per = None
+                    break
+                per.append(first)
+            if per is not None:
+                out[col] = np.asarray(per, dtype=object if values.dtype == object else values.dtype)
+    return out

@@ -495,9 +495,10 @@ def fit(scene, p: CouettePlan, opts, progress=None):
     if not p.multi:  # (a batch's fit_many prefetches its own program)
         for fid in p.candidates:  # each fidelity's program loads while the one before it fits
             D.prefetch(problems[fid][:1], opts)
+    scout = _scout(scene, p, opts, progress)
     for fid in p.candidates:
         probs = problems[fid]
-        previous = [fits[f] for f in fits]
+        previous = [fits[f] for f in fits] or scout
         if not p.multi:
             st = None if not previous else _warm_starts(probs[0].specs, [o[0] for o in previous])
             fits[fid] = [D.fit_one(probs[0], opts, starts=st)]
@@ -507,29 +508,66 @@ def fit(scene, p: CouettePlan, opts, progress=None):
     return fits, choices
 
 
+def _scout(scene, p: CouettePlan, opts, progress) -> list:
+    """A batch asking for ``coupled`` alone (velocity or density, not both) starts each profile
+    from its symmetric optimum, as ``auto``'s coupled stage does, not from the data's hint: the
+    symmetric batch is cheap (a closed recursion, no inner Newton solve), and the coupled fit
+    from it converges in fewer steps and almost never needs the multistart grid, whose hopeless
+    starts run a vmapped chunk to its step budget. 200 profiles of 25 points (lam 3-15,
+    lam_star 0.4-1.2, 3 % noise), warm: coupled from the hint 2.7 s plus 30 s for the grid of
+    the one profile that failed there; symmetric 0.6 s, then coupled 1.0 s with none failed,
+    the same total chi2 to 1e-3. Returns ``[symmetric outcomes]``, or ``[]`` where no scout
+    is run (a single profile fits its whole grid anyway; a joint table gets the grid at once)."""
+    if not p.multi or p.candidates != ("coupled",) or len(p.tables) == 2:
+        return []
+    return [_fit_batch(_problems(scene, p, "symmetric"), [], p, "symmetric, to start coupled from",
+                       opts, progress)]
+
+
 def _fit_batch(probs, previous, p, fid, opts, progress):
-    """Every profile from one start first (its data's hint, or the cheaper fidelities' optima),
-    then the whole multistart grid only for the profiles that did not converge there. A joint
-    velocity + density table, whose chi2 is multimodal, gets the whole grid at once."""
+    """Every profile from one start first (its data's hint, or the richest cheaper fidelity's
+    optimum: in ``auto``, coupled starts from symmetric as a batch asking for coupled alone
+    does, and one_sided's optimum as a second start changed none of the 200 fits below),
+    then, for a profile that failed there, the cheaper fit's optimum with a smaller lam_star
+    (:func:`_continuation`), then the whole multistart grid only for the profiles that failed
+    both. A joint velocity + density table, whose chi2 is multimodal, gets the whole grid at
+    once.
+
+    With the cheaper fidelities' fits at hand, the profiles run in the order of their cost
+    there (those that ended at a bound, or took the most steps, last): a vmapped chunk runs
+    until its slowest member ends, and the slow ones then share chunks. 200 coupled-model
+    profiles of 20-30 points (lam 2-25, lam_star 0.3-2.5, 1-8 % noise; 17 run to lam's bound
+    200 in about 117 steps where the median takes 8): the coupled pass 36 s in the table's
+    order, 12 s sorted, the same fits (members of a vmapped call do not interact)."""
     from . import _driver as D
 
     joint = len(p.tables) == 2
-    if previous:
+    if previous:  # the richest cheaper fit's optimum (a joint table: every cheaper optimum)
         def first(i):
-            return _warm_starts(probs[i].specs, [o[i] for o in previous])[:len(previous)]
+            return _warm_starts(probs[i].specs, [o[i] for o in reversed(previous)])[:len(previous) if joint else 1]
     elif joint:
         def first(i):
             return probs[i].starts
     else:
         def first(i):
             return probs[i].starts[:1]
+    order = list(range(len(probs)))
+    if previous:
+        order.sort(key=lambda i: _cost_hint(previous[-1][i]))
     total = sum(len(first(i)) for i in range(len(probs)))
     bar = progress(f"{len(probs)} profiles ({fid})", total) if progress else None
-    outs = D.fit_many(probs, opts, starts_of=first, progress=bar)
+    ran = D.fit_many([probs[i] for i in order], opts, starts_of=lambda j: first(order[j]), progress=bar)
+    outs = [None] * len(probs)
+    for i, o in zip(order, ran):
+        outs[i] = o
     if bar is not None:
         bar(None)
-    again = [i for i, o in enumerate(outs) if not (o.converged and o.exists)]
-    if again and not joint:
+    if joint:
+        return outs
+    if previous:
+        _continuation(probs, previous, outs, opts, progress, fid)
+    again = [i for i, o in enumerate(outs) if not _ok(o)]
+    if again:
         sub = [probs[i] for i in again]
         bar = progress(f"{len(sub)} profiles again, from {len(sub[0].starts)} starts ({fid})",
                        len(sub) * len(sub[0].starts)) if progress else None
@@ -537,9 +575,57 @@ def _fit_batch(probs, previous, p, fid, opts, progress):
         if bar is not None:
             bar(None)
         for i, o in zip(again, retry):
-            if (o.converged and o.exists) or not (outs[i].converged and outs[i].exists):
-                outs[i] = o if (o.converged and o.exists) or o.chi2 < outs[i].chi2 else outs[i]
+            if _ok(o) or not _ok(outs[i]):
+                outs[i] = o if _ok(o) or o.chi2 < outs[i].chi2 else outs[i]
     return outs
+
+
+def _ok(o) -> bool:
+    return o.converged and o.exists
+
+
+def _cost_hint(o) -> tuple:
+    """Sort key of a profile by its cheaper fit: those that ended at a bound or failed last,
+    then by steps taken."""
+    return (o.status == "at_bound" or not _ok(o), o.n_steps)
+
+
+#: lam_star factors tried, one after the other, from the cheaper fit's optimum (see _continuation).
+CONTINUATION = (0.7, 0.5, 0.35, 0.25)
+
+
+def _continuation(probs, previous, outs, opts, progress, fid) -> None:
+    """Refit, in place, the profiles whose fit failed from the cheaper fidelity's optimum, from
+    that optimum with lam_star times each factor of :data:`CONTINUATION` in turn (only the
+    profiles still failing go on to the next factor).
+
+    Why: the richer closure has no localized solution at part of the cheaper one's optima (the
+    coupled free-volume closure needs a more strongly decaying coupling than the symmetric
+    bracket, physics.md §1.3), and a fit cannot start where the model has no solution. A
+    smaller lam_star (a coupling s = exp(-1/lam_star) further below 1) brings the start back
+    where one exists. On the campaign of :func:`_fit_batch`, 23 of 200 coupled fits had no
+    solution at the symmetric optimum; all 23 converged from these starts, where the
+    multistart grid, whose hopeless starts run vmapped chunks to their step budget, had not
+    finished after 5 minutes."""
+    from . import _driver as D
+
+    base = [next((o[i] for o in reversed(previous) if all(np.isfinite(o[i].values[k]) for k in probs[i].specs)),
+                 None) for i in range(len(probs))]
+    for factor in CONTINUATION:
+        todo = [i for i, o in enumerate(outs) if not _ok(o) and base[i] is not None
+                and probs[i].specs.get("lam_star") is not None and probs[i].specs["lam_star"].vary]
+        if not todo:
+            return
+        def start(j, factor=factor):
+            i = todo[j]
+            sp = probs[i].specs
+            return [{k: s.with_value(base[i].values[k] * (factor if k == "lam_star" else 1.0)) for k, s in sp.items()}]
+        bar = progress(f"{len(todo)} profiles again, lam_star x {factor:g} ({fid})", len(todo)) if progress else None
+        for i, o in zip(todo, D.fit_many([probs[i] for i in todo], opts, starts_of=start, progress=bar)):
+            if _ok(o):
+                outs[i] = o
+        if bar is not None:
+            bar(None)
 
 
 def _observables(scene, o):
@@ -595,6 +681,15 @@ def _curves(o, pid=None) -> dict:
         cols = {C.PROFILE_ID: np.full(int(keep.sum()), str(pid), dtype=object), **cols}
     out["model"] = Frame(cols)
     return out
+
+
+def _user_curves(scene, curves: dict) -> dict:
+    """velocity.csv and density.csv with the user's own columns of each row beside granjax's
+    (their position column in their unit, run ids, per-run columns; checked row by row on n)."""
+    from ._build import with_user_columns
+
+    return {k: with_user_columns(f, scene.tables[k], check="n") if k in ("velocity", "density") else f
+            for k, f in curves.items()}
 
 
 def _fidelity_rows(fits, i):
@@ -665,7 +760,7 @@ def result(scene, p: CouettePlan, fits, choices, opts):
     if not p.multi:
         fid, reason = choices[0]
         o = fits[fid][0]
-        curves, tests = _curves(o), {}
+        curves, tests = _user_curves(scene, _curves(o)), {}
         if p.tables == ("velocity", "density") and p.lam_link == "shared" and o.converged:
             from ._shared_lambda import bootstrap_draws, shared_lambda_test
 
@@ -675,7 +770,7 @@ def result(scene, p: CouettePlan, fits, choices, opts):
         rows = _fidelity_rows(fits, 0) if len(fits) > 1 else None
         return SceneResult(
             scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
-            operation="fit", model=_model_text(p, fid), parameters=B.estimates(o), derived=_derived(scene, o),
+            operation="fit", model=_model_text(p, fid), parameters=B.estimates(o, _length(scene)), derived=_derived(scene, o),
             observables=_observables(scene, o), correlation=B.correlation(o), statistics=stats,
             options={**common, "fidelity": fid, "fidelity_reason": reason,
                      **({"observable_spread": observable_spread(rows, fid)} if rows else {})},
@@ -689,6 +784,8 @@ def result(scene, p: CouettePlan, fits, choices, opts):
         for name, frame in _curves(o, pid).items():
             curves.setdefault(name, []).append(frame)
     curves = {k: Frame({c: np.concatenate([f[c] for f in v]) for c in v[0].names}) for k, v in curves.items()}
+    curves = _user_curves(scene, curves)
+    prof = Frame({**prof.columns, **B.per_run_columns(p.ids, [scene.tables[t] for t in p.tables], prof.columns)})
     counts = {f: int(np.sum(chosen == f)) for f in fits}
     stats = B.batch_statistics(outs)
     n_bad = sum(not o.converged for o in outs)
@@ -724,7 +821,7 @@ def simulate(scene, p: CouettePlan, fidelity=None):
     notes = [] if o.exists else [f"the {fid} model has no solution at these parameter values"]
     return SceneResult(
         scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
-        operation="simulate", model=_model_text(p, fid), parameters=B.estimates(o), derived=_derived(scene, o),
+        operation="simulate", model=_model_text(p, fid), parameters=B.estimates(o, _length(scene)), derived=_derived(scene, o),
         observables=_observables(scene, o), correlation=None, statistics=None,
         options={"fidelity_requested": fid, "fidelity": fid, "fidelity_reason": "simulate",
                  "units": {k: v for k, v in scene.units.items() if k != "g_eff"}},

@@ -624,6 +624,10 @@ def result(scene, p: InclinePlan, o, operation):
             curves["profile"] = Frame({C.PROFILE_ID: pt.profile_id, C.THETA_DEG: pt.columns["theta_deg"],
                                        C.H: pt.columns["h"], C.Z: b.x["z"], C.V: b.y, C.V_ERR_USED: sig,
                                        C.V_MODEL: v, C.V_MODEL_ERR: s, C.RESIDUAL: (b.y - v) / sig})
+    from ._build import with_user_columns
+
+    for b in o.problem.blocks:  # the user's own columns of each row beside granjax's
+        curves[b.table] = with_user_columns(curves[b.table], scene.tables[b.table], b.index)
     grid = o.problem.grid
     if m.has_family:
         cols = {C.THETA_DEG: rad(grid["theta"])}
@@ -778,6 +782,9 @@ def _profile_tables(scene, p, o):
             extra[C.H_OVER_H_STOP].append(float(o.quantities["profile/h_over_h_stop"][0][i]))
     cols = {k: np.asarray(v, dtype=object if k == C.PROFILE_ID else float) for k, v in rows.items()}
     cols.update({k: np.asarray(v, float) for k, v in extra.items() if v})
+    from ._build import per_run_columns
+
+    cols.update(per_run_columns(m.profiles, [pt], cols))
     profiles = Frame(cols)
     # one row per angle
     xs = {k: [] for k in (C.THETA_DEG, C.TAN_THETA, C.XI, C.XI_ERR, C.N_PROFILES)}

@@ -124,6 +124,9 @@ class Table:
     comment_lines: int = 0
     #: incline flow tables: what ``u`` measures, ``"mean"`` (depth average) or ``"surface"``
     velocity: str = "mean"
+    #: the file's own columns, under the user's names and as read (strings or numbers), for the
+    #: canonical rows: passed through to the output tables (:func:`granjax.scene._build.with_user_columns`)
+    user: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_rows(self) -> int:
@@ -155,7 +158,7 @@ class Table:
         mask = np.asarray(mask)
         return dataclasses.replace(self, columns={k: v[mask] for k, v in self.columns.items()},
                                    profile_id=self.profile_id[mask], file_index=self.file_index[mask],
-                                   row=self.row[mask])
+                                   row=self.row[mask], user={k: v[mask] for k, v in self.user.items()})
 
     @functools.cached_property
     def groups(self) -> dict:
@@ -404,6 +407,15 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
         if t is not None:
             tables[name] = t
     probs.raise_if_any()
+    x = raw.get("plot", {}).get("x")
+    if x is not None:
+        users = list(dict.fromkeys(c for t in tables.values() if t.has_ids for c in t.user))
+        if x not in users:
+            probs.add(f"key plot.x: {safe(x)!r} is not a column of a table with a profile_id"
+                      f"{did_you_mean(x, users)} (" + (f"columns: {', '.join(safe(c) for c in users[:20])}"
+                                                      if users else "no table of this scene has several profiles")
+                      + "); plot.x names the per-run column to plot the profiles' parameters against")
+        probs.raise_if_any()
     return Scene(kind=kind, path=path, base_dir=base, raw=raw, tables=tables, units=units,
                  options=options, parameters=dict(raw.get("parameters", {})),
                  title=raw.get("title"))
@@ -742,7 +754,8 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             has_ids = multi_file
         files.append(label)
         parts.append(({c: v[keep_mask] for c, v in values.items()}, ids[keep_mask],
-                      np.full(int(keep_mask.sum()), len(files) - 1), rows[keep_mask], has_ids))
+                      np.full(int(keep_mask.sum()), len(files) - 1), rows[keep_mask], has_ids,
+                      {c: np.asarray(raw.columns[c])[keep_mask] for c in raw.names}))
     if len(probs.items) > n_before or not parts:
         if not parts and len(probs.items) == n_before:
             probs.add(f"table {name!r} has no usable rows")
@@ -754,7 +767,10 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
     if len(probs.items) > n_before:
         return None
     columns = {c: np.concatenate([p[0][c] for p in parts]) for c in names}
-    table = Table(name=name, kind=kind, columns=columns,
+    user_names = list(dict.fromkeys(c for p in parts for c in p[5]))
+    user = {c: np.concatenate([p[5][c].astype(object) if c in p[5] else np.full(len(p[1]), "", dtype=object)
+                               for p in parts]) if len(parts) > 1 else parts[0][5][c] for c in user_names}
+    table = Table(name=name, kind=kind, columns=columns, user=user,
                   profile_id=np.concatenate([p[1] for p in parts]), files=files,
                   file_index=np.concatenate([p[2] for p in parts]).astype(int),
                   row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
@@ -870,7 +886,62 @@ def _finish(table: Table, units, scene_kind, probs) -> Table | None:
                               f"(found {len(np.unique(table.columns[c][idx]))} values); give each "
                               "profile its own profile_id", file=label, column=c)
     _data_the_model_cannot_describe(table, probs)
+    if scene_kind == "incline":
+        _incline_geometry(table, units, probs)
     return table
+
+
+#: steady dense flows down a rough incline: angles between these (degrees) are plausible; the
+#: Pouliquen flow rule and h_stop law are measured between about 18 and 35 degrees (glass beads,
+#: sand), steady flow needs tan(theta) between mu_1 and mu_2, and beyond ~60 degrees no granular
+#: material flows steadily (it accelerates)
+ANGLE_PLAUSIBLE = (5.0, 60.0)
+#: every angle below this (in a theta_deg column) reads as radians (pi/2 = 1.571)
+ANGLE_RADIANS = 1.6
+#: thickness in grain diameters: a flowing layer h below the first is thinner than half a grain
+#: (surely a unit mistake, exit 2; h_stop and h_start are not checked there, as h_stop -> 0 where
+#: tan(theta) -> mu_2); any thickness above the second gets a note (dense flows run 2-100 d)
+THICKNESS_GRAINS = (0.5, 1000.0)
+
+
+def _incline_geometry(table: Table, units, probs) -> None:
+    """Plausibility of an incline table's angles and thicknesses in the scene's units: exit 2
+    where the numbers are surely in another unit (angles that are all radians, layers thinner
+    than half a grain), a note where they are only unusual (see the constants above)."""
+    label = ", ".join(safe(f, 160) for f in table.files)
+    th = table.columns.get("theta_deg")
+    if th is not None and len(th):
+        if np.max(th) < ANGLE_RADIANS:
+            probs.add(f"table {table.name!r}: every angle in theta_deg is below {ANGLE_RADIANS:g} "
+                      f"(largest {np.max(th):g}): these read as radians; give degrees (theta_deg = "
+                      "degrees(theta))", file=label, column="theta_deg")
+            return
+        lo, hi = ANGLE_PLAUSIBLE
+        odd = (th < lo) | (th > hi)
+        if odd.any():
+            table.notes.append(f"{table.name}: {int(odd.sum())} row(s) with an angle outside {lo:g}-{hi:g} "
+                               f"degrees (from {np.min(th):g} to {np.max(th):g}), where steady dense flow is "
+                               "unusual: check theta_deg")
+    bd = 1.0 if units.get("length", "d") == "d" else units.get("bead_diameter")
+    if bd is None:
+        return
+    unit = units.get("length", "d")
+    for col in ("h", "h_stop", "h_start"):
+        h = table.columns.get(col)
+        if h is None or not len(h):
+            continue
+        grains = h / float(bd)
+        thin, thick = THICKNESS_GRAINS
+        if col == "h" and np.min(grains) < thin:  # (h_stop -> 0 at mu_2: thin deposits are physical)
+            i = int(np.argmin(grains))
+            f, r = table.where(i)
+            probs.add(f"thickness {h[i]:g} {unit} is {grains[i]:.3g} grain diameters (bead_diameter = {bd:g} "
+                      f"{unit}), thinner than half a grain: check units.length and units.bead_diameter",
+                      file=f, row=r, column=col)
+        elif np.max(grains) > thick:
+            table.notes.append(f"{table.name}: column {col} reaches {np.max(grains):,.0f} grain diameters "
+                               f"(bead_diameter = {bd:g} {unit}); dense-flow layers are rarely more than "
+                               f"{thick:,.0f}: check units.length and units.bead_diameter")
 
 
 def _profiles(table: Table):

@@ -49,7 +49,9 @@ def report(r) -> str:
             tag = "" if p.vary else "  (fixed)"
             why = f"  [{p.reason}]" if p.reason and p.vary else ""
             ci = f"  95%: [{p.ci95[0]:.6g}, {p.ci95[1]:.6g}]" if p.ci95 is not None else ""
-            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{ci}{tag}{why}")
+            mm = (f"  = {_pm(p.value_length, p.stderr_length, p.length_unit)}"
+                  if p.length_unit is not None and p.value_length is not None else "")
+            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{mm}{ci}{tag}{why}")
     for title, group in (("derived", r.derived), ("observables", r.observables)):
         if group:
             lines.append(f"  [[{title}]]")

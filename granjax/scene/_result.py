@@ -84,10 +84,17 @@ class Estimate:
     #: says which quantiles), None where there is no error bar
     ci68: tuple | None = None
     ci95: tuple | None = None
+    #: a parameter in layers, in the scene's physical length unit (``length_unit``) as well
+    value_length: float | None = None
+    stderr_length: float | None = None
+    length_unit: str | None = None
 
     def to_dict(self) -> dict:
         d = {"value": _num(self.value), "stderr": _num(self.stderr), "min": _num(self.min),
              "max": _num(self.max), "vary": self.vary}
+        if self.length_unit is not None:
+            d.update({"value_length": _num(self.value_length), "stderr_length": _num(self.stderr_length),
+                      "length_unit": self.length_unit})
         if self.ci68 is not None:
             d["ci68"] = [_num(x) for x in self.ci68]
         if self.ci95 is not None:

@@ -329,9 +329,9 @@ def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
     # the signal came after the first folder appeared and before the last scene ended: the
     # line counts exactly the complete folders on disk, at least one and not all
     assert finished == len(folders), (finished, folders)
-    assert 1 <= finished < len(scenes), (
-        f"the stop came after the first folder appeared and before the last scene ended, so "
-        f"between 1 and {len(scenes) - 1} of {len(scenes)} scenes are finished; got {finished} ({folders})")
+    why = (f"the stop came after the first folder appeared and before the last scene ended, so "
+           f"between 1 and {len(scenes) - 1} of {len(scenes)} scenes are finished; got {finished} ({folders})")
+    assert 1 <= finished < len(scenes), why
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]  # nothing next to --out
     assert _session_ends(proc.pid) == []
 
@@ -354,9 +354,9 @@ def test_sighup_ignored_by_nohup_stays_ignored(tmp_path):
     assert code == 143, err
     finished = _interrupted_line(err, "SIGTERM")
     assert finished == len(_complete(out)), err  # the line counts the complete folders
-    assert 1 <= finished < len(scenes), (
-        f"the SIGTERM came after the first folder appeared and before the last scene ended, so "
-        f"between 1 and {len(scenes) - 1} of {len(scenes)} scenes are finished; got {finished}: {err}")
+    why = (f"the SIGTERM came after the first folder appeared and before the last scene ended, so "
+           f"between 1 and {len(scenes) - 1} of {len(scenes)} scenes are finished; got {finished}: {err}")
+    assert 1 <= finished < len(scenes), why
     assert _session_ends(proc.pid) == []
 
 

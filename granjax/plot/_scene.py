@@ -220,18 +220,12 @@ def _with_unit(name, unit):
     return f"{name} ({unit})" if unit else f"{name} (arbitrary units)"
 
 
-def _length(result):
-    """``(bead diameter, unit)`` where the scene has a physical length unit, else None."""
-    u = result.options.get("units", {})
-    if u.get("length", "d") not in ("d", None) and u.get("bead_diameter"):
-        return float(u["bead_diameter"]), u["length"]
-    return None
-
-
 def _position(result):
     """``(x of layers n, label, layer_axis)``: distances in the scene's length unit with the
     layers on a top axis where it has one, else the layers themselves."""
-    length = _length(result)
+    from ..scene._build import length_of
+
+    length = length_of(result.options.get("units", {}))
     if length is None:
         return (lambda n: np.asarray(n, float)), "layer n (from the moving wall)", None
     bd, unit = length

@@ -10,7 +10,7 @@ from ..fit._stats import goodness_of_fit, interval_rule, quantile, sigma_level
 from ._result import Estimate, Frame, Quantity, Statistics
 
 __all__ = ["estimates", "correlation", "statistics", "gof_notes", "batch_statistics", "quantity", "table_info",
-           "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns"]
+           "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns", "length_of"]
 
 STATUS_RANK = {"converged": 0, "simulated": 0, "at_bound": 1, "not_converged": 2, "no_solution": 3}
 
@@ -45,6 +45,14 @@ def estimates(outcome, length=None) -> dict:
                              ci95=(v - q95 * err, v + q95 * err) if ok else None,
                              **_in_length(v, err, spec.unit, length))
     return out
+
+
+def length_of(units: dict):
+    """``(bead diameter, unit)`` where ``units`` (a scene's, or a result's ``options.units``) name
+    a physical length unit and the bead diameter, else None (lengths in layers only)."""
+    if units.get("length", "d") not in ("d", None) and units.get("bead_diameter"):
+        return float(units["bead_diameter"]), units["length"]
+    return None
 
 
 def _in_length(value, err, unit, length) -> dict:

@@ -480,10 +480,9 @@ def choose(outcomes: dict) -> tuple:
 
 def _length(scene):
     """``(bead diameter, unit)`` where the scene has a physical length unit, else None."""
-    units = scene.units
-    if units.get("length", "d") != "d" and "bead_diameter" in units:
-        return float(units["bead_diameter"]), units["length"]
-    return None
+    from ._build import length_of
+
+    return length_of(scene.units)
 
 
 def fit(scene, p: CouettePlan, opts, progress=None):
@@ -554,9 +553,9 @@ def _fit_batch(probs, previous, p, fid, opts, progress):
     order = list(range(len(probs)))
     if previous:
         order.sort(key=lambda i: _cost_hint(previous[-1][i]))
-    total = sum(len(first(i)) for i in range(len(probs)))
-    bar = progress(f"{len(probs)} profiles ({fid})", total) if progress else None
-    ran = D.fit_many([probs[i] for i in order], opts, starts_of=lambda j: first(order[j]), progress=bar)
+    firsts = [first(i) for i in order]  # built once (the progress count built them a second time)
+    bar = progress(f"{len(probs)} profiles ({fid})", sum(map(len, firsts))) if progress else None
+    ran = D.fit_many([probs[i] for i in order], opts, starts_of=firsts.__getitem__, progress=bar)
     outs = [None] * len(probs)
     for i, o in zip(order, ran):
         outs[i] = o

@@ -56,9 +56,12 @@ def _pct(hits) -> str:
 # 1. the shared-lambda test: size on every path, power
 
 
-def _joint(rng, lam_v, lam_rho, errors: bool):
+def _joint(rng, lam_v, lam_rho, errors: bool, shape: str = "sum"):
+    """One joint scene's tables. Velocity noise ``shape``: "sum", 5 % |v| + 1e-4 (the error rule
+    adds the two in quadrature, so its weights have not quite the noise's shape), or
+    "quadrature", sqrt((5 % v)^2 + 1e-4^2) (the rule's own shape)."""
     v = _velocity(lam=lam_v)
-    ve = V_REL * v + V_FLOOR
+    ve = V_REL * v + V_FLOOR if shape == "sum" else np.hypot(V_REL * v, V_FLOOR)
     rho = TRUTH["rho_cp"] * (1 - TRUTH["a"] * np.exp(-N / lam_rho))
     vel = pd.DataFrame({"n": N, "v": v + ve * rng.normal(size=N.size)})
     den = pd.DataFrame({"n": N, "rho": rho + RHO_SIGMA * rng.normal(size=N.size)})
@@ -68,14 +71,14 @@ def _joint(rng, lam_v, lam_rho, errors: bool):
     return {"velocity": vel, "density": den}
 
 
-def _shared_lambda_runs(count, seed, *, lam_v, lam_rho, errors, n_bootstrap, progress):
+def _shared_lambda_runs(count, seed, *, lam_v, lam_rho, errors, n_bootstrap, progress, shape="sum"):
     scene = {"scene": "couette", "fidelity": "one_sided", "data": {"velocity": {}, "density": {}},
              "options": {"shared_lambda_bootstrap": n_bootstrap}}
     rng = np.random.default_rng(seed)
     rows = []
     t0 = time.perf_counter()
     for i in range(count):
-        res = granjax.fit_scene(scene, data=_joint(rng, lam_v, lam_rho, errors), progress=False)
+        res = granjax.fit_scene(scene, data=_joint(rng, lam_v, lam_rho, errors, shape), progress=False)
         t = res.tests.get("shared_lambda")
         if t is None or not t["testable"]:
             rows.append(None)
@@ -95,6 +98,8 @@ def study_shared_lambda(quick: bool, progress=True, cases=None) -> dict:
         "estimated scales, shared (size)": dict(lam_v=4.0, lam_rho=4.0, errors=False, n_bootstrap=0, count=k),
         "estimated scales, shared, bootstrap (size)": dict(lam_v=4.0, lam_rho=4.0, errors=False,
                                                            n_bootstrap=99, count=kb),
+        "estimated scales, noise in the rule's shape, shared (size)": dict(
+            lam_v=4.0, lam_rho=4.0, errors=False, n_bootstrap=0, count=k, shape="quadrature"),
         "given errors, shared (size)": dict(lam_v=4.0, lam_rho=4.0, errors=True, n_bootstrap=0, count=k),
         "estimated scales, lam_v = 3, lam_rho = 5 (power)": dict(lam_v=3.0, lam_rho=5.0, errors=False,
                                                                 n_bootstrap=0, count=k // 4),
@@ -115,13 +120,20 @@ def study_shared_lambda(quick: bool, progress=True, cases=None) -> dict:
 def section_shared_lambda(data: dict) -> list[str]:
     lines = ["## 1. The shared-lambda test: size on each path, and power", "",
              "Joint velocity + density profiles (20 layers, one-sided model, truth lam = 4, lam_star = 1.2, "
-             "a = 0.3, rho_cp = 0.6; velocity noise 5 % + 1e-4, density noise 0.004, Gaussian), fitted by "
+             "a = 0.3, rho_cp = 0.6; velocity noise 5 % |v| + 1e-4, density noise 0.004, Gaussian), fitted by "
              "`granjax.fit_scene` (fidelity one_sided). *Estimated scales*: the tables have no error "
              "columns, so each table's error scale is estimated from the scatter (the bundled DEM scenes' "
              "path); *given errors*: `v_err`/`rho_err` columns with the true sigmas. Rejection rates at "
              "alpha = 0.05 and 0.01 of each p-value granjax reports (chi-square(1), the F-type test, the "
-             "parametric bootstrap with 99 draws), with binomial errors; mean T is 1 where chi-square(1) "
-             "holds. Scenes where the test was not testable (a density fit at a = 0) are left out.", ""]
+             "parametric bootstrap with 99 draws: wild draws, the separate fit's residuals over 1 - their "
+             "leverage with random signs, for a table whose scale is estimated), with binomial errors; "
+             "mean T is 1 where chi-square(1) "
+             "holds. With 99 draws the bootstrap's p-value is at least 0.01, so its 1 % column is 0 by "
+             "construction. The error rule adds its relative part and its floor in quadrature, the "
+             "simulated noise adds them: the rule's weights have not quite the noise's shape, as with real "
+             "data; the row *noise in the rule's shape* draws the noise as sqrt((0.05 v)^2 + 1e-4^2), where "
+             "the F-type test is exact up to the model's curvature. Scenes where the test was not testable "
+             "(a density fit at a = 0) are left out.", ""]
     lines += ["| case | scenes (testable) | default method | mean T | chi2 5 % | chi2 1 % | F 5 % | F 1 % | "
               "bootstrap 5 % | bootstrap 1 % |", "|" + "---|" * 10]
     for name, d in data.items():
@@ -154,11 +166,12 @@ def section_shared_lambda(data: dict) -> list[str]:
 # 2. goodness of fit with misstated error bars; 3. interval coverage
 
 
-def _velocity_batch(rng, count, *, err_factor=None, lam_star=TRUTH["lam_star"]):
+def _velocity_batch(rng, count, *, err_factor=None, lam_star=TRUTH["lam_star"], shape="sum"):
     """A table of ``count`` velocity profiles (column profile_id); ``err_factor``: a v_err column
-    of ``err_factor`` x the true sigma, or None for no error column (scale estimated)."""
+    of ``err_factor`` x the true sigma, or None for no error column (scale estimated); ``shape``
+    of the noise as in :func:`_joint`."""
     v = _velocity(lam_star=lam_star)
-    ve = V_REL * v + V_FLOOR
+    ve = V_REL * v + V_FLOOR if shape == "sum" else np.hypot(V_REL * v, V_FLOOR)
     frames = []
     for i in range(count):
         f = pd.DataFrame({"profile_id": f"p{i:05d}", "n": N, "v": v + ve * rng.normal(size=N.size)})
@@ -226,8 +239,10 @@ def _exact_depth(lam, lam_star, drop):
 def study_coverage(quick: bool, progress=True) -> dict:
     count = 300 if quick else 3000
     out = {}
-    for j, (name, factor) in enumerate((("given errors", 1.0), ("estimated scale", None))):
-        res = _batch_fit(_velocity_batch(np.random.default_rng(300 + j), count, err_factor=factor))
+    cases = (("given errors", 1.0, "sum"), ("estimated scale", None, "sum"),
+             ("estimated scale, noise in the rule's shape", None, "quadrature"))
+    for j, (name, factor, shape) in enumerate(cases):
+        res = _batch_fit(_velocity_batch(np.random.default_rng(300 + j), count, err_factor=factor, shape=shape))
         pr = res.profiles
         ok = np.asarray(pr["converged"], bool)
         out[name] = {"simulated": count, "dof": np.asarray(pr["dof"], int)[ok].tolist(),
@@ -242,9 +257,12 @@ def section_coverage(data: dict) -> list[str]:
 
     lines = ["## 3. Coverage of the 68 % and 95 % intervals", "",
              "Single velocity profiles (20 layers, one-sided velocity model: log_v0, lam, lam_star; noise "
-             "5 % + 1e-4) fitted as one multi-profile table. *Given errors*: a `v_err` column with the "
+             "5 % |v| + 1e-4) fitted as one multi-profile table. *Given errors*: a `v_err` column with the "
              "true sigmas (normal quantiles apply); *estimated scale*: no error column, the error rule's "
-             "weights and their common scale estimated from each profile's own scatter. Coverage of "
+             "weights (refined from each fit: the rule on the model's values, the floor from the residuals "
+             "where it dominates) and their common scale estimated from each profile's own scatter; *noise "
+             "in the rule's shape*: the noise drawn as sqrt((0.05 v)^2 + 1e-4^2), the shape the rule assumes "
+             "(the other rows add the two parts, as in §1). Coverage of "
              "value +- q stderr with q the normal quantile and with granjax's quantile (Student-t with the "
              "fit's dof where the scale is estimated, `ci68`/`ci95` in result.json).", "",
              "The depths' truth is the exact crossing of the generating one-sided profile (the positive root "

@@ -528,8 +528,8 @@ def _run_on_dask(jobs, plots, progress, done, scheduler, workers, guard, out):
             _resource_tracker_now()
             # without dask's statistical profiler in the workers: it walks every thread's
             # stack 100 times a second (for a dashboard this cluster does not have), and a
-            # worker tracing and lowering granjax's programs holds the GIL; two cold scenes
-            # over 1 worker took 13.1-14.5 s instead of 14.8-16.2 s (3 pairs); no dashboard,
+            # worker tracing and lowering granjax's programs holds the GIL (benchmarks/DESIGN.md,
+            # "Dask workers without the profiler"); no dashboard,
             # and the scheduler's HTTP server (started all the same) on a free port of this
             # host, not on 8787, where another cluster's dashboard would make it warn on stderr
             children = set(multiprocessing.active_children())

@@ -391,9 +391,8 @@ def _log_v_from_ratios(x, log_v0):
 
     Up to ``_SUM_AS_PRODUCT`` layers the running sum is one product with the strictly lower
     triangle of ones, ``L (M+1 x M) @ x``: one kernel, where an associative scan is ~20 small
-    kernels, each compiled on its own by XLA:CPU (60 of the 391 kernels of the solver of a
-    40-layer symmetric fit; 338 with the product, jaxlib 0.10.2), and no slower to run at these
-    sizes. Its O(M^2) work is why longer profiles keep the scan (log depth, pairwise rounding);
+    kernels, each compiled on its own by XLA:CPU (benchmarks/DESIGN.md, "A running sum as one
+    product"), and no slower to run at these sizes. Its O(M^2) work is why longer profiles keep the scan (log depth, pairwise rounding);
     ``jnp.cumsum`` lowers to an O(M^2) ``reduce_window`` on CPU either way.
 
     The product sums the finite terms; counts of the non-finite ones (ride-along columns of the

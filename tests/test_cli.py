@@ -222,14 +222,23 @@ def test_posterior_of_a_batch_is_refused_but_a_joint_incline_fit_is_sampled(tmp_
 
 @pytest.mark.slow
 def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
-    """fits/dem_shear_U0.5 under flat priors has two modes (lam at its bound 200 with lam_star
+    """fits/dem_shear_U0.5 with the velocity floor fixed at 1.354e-5 (the error rule's first floor
+    of these data, 1.4826 median |v| of the deepest quarter; a number is used as it is, not
+    refined from the fit), under flat priors, has two modes (lam at its bound 200 with lam_star
     ~0.7; lam ~1.6 with lam_star from 2 up to its bound): the NUTS chains disagree, ``auto``
-    samples again with replica exchange, and then every chain visits both modes and they agree."""
+    samples again with replica exchange, and then every chain visits both modes and they agree.
+    (With the floor refined from the fit, 9.2e-5, the NUTS chains agree: ``why`` is None.)"""
     import csv
+    import shutil
 
     import numpy as np
 
-    scene = Path(__file__).resolve().parents[1] / "fits" / "dem_shear_U0.5" / "scene.toml"
+    folder = tmp_path / "scene"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "fits" / "dem_shear_U0.5", folder)
+    scene = folder / "scene.toml"
+    text = scene.read_text()
+    assert 'floor = "auto"' in text
+    scene.write_text(text.replace('floor = "auto"', "floor = 1.354e-5"))
     out = tmp_path / "post"
     assert main(["fit", str(scene), "--out", str(out), "--posterior", "-q"]) == 0
     res = json.loads((out / "result.json").read_text())

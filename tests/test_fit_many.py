@@ -3,8 +3,9 @@ gives for each (run in its own process), a bad scene is recorded and does not st
 the output folder's rules, the run without dask, a remote scheduler, Ctrl-C, SIGTERM and SIGHUP,
 and the worker count.
 
-JAX's persistent compilation cache is off in every process here (GRANJAX_CACHE_DIR=off), so
-each process compiles its own programs.
+Every process here (fit-many's, its dask workers', `granjax fit`'s) uses the test session's
+program cache (tests/conftest.py), as a lab's repeated runs use theirs; fit-many and `granjax fit`
+give the same numbers whether a program was loaded or compiled.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ INCLINE = "fits/forterre_pouliquen_2003/scene.toml"
 
 
 def _env(**extra):
-    env = dict(os.environ, GRANJAX_CACHE_DIR="off", PYTHONPATH=os.pathsep.join(
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
     env.pop("XLA_FLAGS", None)
     env.update(extra)

@@ -20,9 +20,8 @@ __all__ = ["fit_batch", "fit_ragged"]
 
 #: Members fitted at once by ``fit_batch(..., chunk_size="auto")`` on a CPU: large enough to fill
 #: the vector units and both intra-op threads, small enough that a chunk's working set stays in
-#: the caches (measured on the 2-core benchmark machine: 10,000 Couette profiles in chunks of 500
-#: ran 1.1x-1.5x faster than one vmap over all of them, over repeated runs; chunks of 250-400 were
-#: slower than no chunking, as their fusions no longer split over both threads).
+#: the caches; smaller chunks no longer split their fusions over both threads
+#: (benchmarks/DESIGN.md, "Chunk size of a CPU batch").
 CPU_CHUNK = 512
 
 #: The name of the one mesh axis that ``fit_batch`` shards the batch over.

@@ -152,12 +152,9 @@ def _lm(fn, u0, opts, rtol, atol, edge_fn, first_run=None):
     kept as if it had never been paused (where it ended degenerate, the better of it and the
     retry, compared as above). Why: with MINPACK's scaling (the running maximum of the column
     norms) a parameter that runs towards a bound, where the bound's transform flattens its column, stays
-    damped as when its column was largest, and the first run crawls: on fits/dem_shear_U0.1 every
-    start of the coupled fit, with ``lam`` going to its bound 200, spent its 1,000 steps
-    zig-zagging down (chi-square 152 to 144), and the retry, damped in the internal coordinates,
-    then reached the minimum (138.2) in 17 to 84 steps. With a first run of
-    :data:`FIRST_RUN_STEPS` they take 117 to 184, and the scene's fit 2.3 s instead of 3.5 to
-    3.9 s (programs in memory), with the same result.json, bit for bit.
+    damped as when its column was largest, and the first run crawls towards the bound, where a
+    retry damped in the internal coordinates reaches the minimum in tens of steps
+    (benchmarks/DESIGN.md, "The first run's pause").
     The result differs from running the first run to its end only where the retry converged
     no higher than the paused run (the first run would have gone on down, to the same minimum or
     another); the 11 bundled scenes gave the same result.json, bit for bit, but for one value

@@ -129,9 +129,8 @@ def _profile_chi2(residuals, params, name, grid, args, options):
     # one call of the single fit's program per held value, not one vmapped batch (as the scene
     # driver fits its starts): the program is least_squares' own with the parameter held, which
     # traces in a third of the time vmap takes to batch the Levenberg-Marquardt loop, and a loop
-    # of 2 * n_points + 1 fits of a millisecond each costs no more than the batch. Measured with
-    # a warm cache (the one-sided Couette profile of notebooks/04, two parameters): 1.2 s
-    # against 2.4 s in a new process, 0.03 s against 0.01 s once compiled
+    # of 2 * n_points + 1 fits of a millisecond each costs no more than the batch
+    # (benchmarks/DESIGN.md, "Profile points in a loop")
     starts = np.tile(np.asarray(x0), (grid.size, 1))
     starts[:, i] = grid
     return np.array([float(_core(residuals, layout, opts, x, args, None).chi2) for x in starts])

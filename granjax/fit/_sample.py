@@ -205,9 +205,9 @@ def _sampler_fn(residuals, layout, treedef, static, priors, num_warmup, num_samp
     """The sampler for one set of static inputs:
     ``run(keys, x_all, dynamic) -> (draws, divergent, n_leapfrog, step_size, swaps)``, one
     chain per key of ``keys`` (the leading axis of every output). :func:`sample` calls it with
-    one key at a time, the chains in threads: on a CPU two chains in one ``vmap`` take twice as
-    long as one (fits/guillard2016_shear, 8 replicas: 2.2 s against 1.0 s), while one chain per
-    call runs each on a core of its own.
+    one key at a time, the chains in threads: on a CPU two chains in one ``vmap`` take about
+    twice as long as one, while one chain per call runs each on a core of its own
+    (benchmarks/DESIGN.md, "Chains in threads").
 
     ``betas``: the inverse temperatures of the replicas of each chain, ``betas[0] == 1`` the
     posterior itself; one replica is plain NUTS (``swaps`` is then empty)."""

@@ -304,8 +304,7 @@ def _post_fn(model, names, free, tables):
         # Out: the flat vectors as they are, and each quantity's shape as an empty array (no
         # data): the host cuts the vectors (:func:`_posted`). Every quantity and error as an
         # output array of its own cost a copy kernel each, and XLA:CPU compiles every kernel on
-        # its own (with the pick in ``q``: 89 kernels, not 109, in the post program of a 40-layer
-        # symmetric Couette fit, jaxlib 0.10.2).
+        # its own (benchmarks/DESIGN.md, "Kernels of the post program").
         layout = {k: jnp.zeros((*shape, 0), x_all.dtype) for k, shape in zip(keys, shapes)}
         return values[:-1], sd[:-1], values[-1] > 0.5, layout
 
@@ -382,14 +381,76 @@ def _scales_update(problem: Problem, chi2b: dict, n_free: int) -> dict:
 
 def _m2loglike(problem: Problem, chi2_raw: dict, chi2_used: dict) -> float:
     """-2 ln L (constants dropped): chi2 of blocks with known errors, n_t ln(chi2_t/n_t) of
-    blocks whose error scale is estimated (profiled out)."""
+    blocks whose error scale is estimated (profiled out), plus 2 sum ln sigma_i of blocks whose
+    weights the fit refined (:func:`_refined`): their weights depend on the model, so two
+    models of the same data weigh it differently and the term no longer cancels between them."""
     total = 0.0
     for b in problem.blocks:
         if b.estimated:
             total += b.n * math.log(max(chi2_raw[b.table], 1e-300) / b.n)
         else:
             total += chi2_used[b.table]
+        if b.rule.get("refine"):
+            total += 2.0 * float(np.sum(np.log(b.sigma)))
     return total
+
+
+#: rounds of the weights' refinement (:func:`_refined`) at most, and when it has settled: no
+#: weight moved by more than this, relative (it moves the estimates by ~1e-3 of their errors)
+_REFINE_ROUNDS, _REFINE_RTOL = 8, 1e-3
+
+
+def _refined(problem: Problem, best: dict) -> Problem | None:
+    """The problem with the weights of every block that refines them (one profile, an error
+    rule with an ``auto`` floor: ``rule["refine"]``) taken from the fit ``best``; None where
+    none moved by more than :data:`_REFINE_RTOL` (or the fit has no finite chi2).
+
+    The rule's first weights, ``sqrt((rel |y|)^2 + floor^2)`` with the floor from the deepest
+    quarter's values, are noisy twice: each point's weight follows its own noise, and the floor
+    rests on a few points. Refined: ``sqrt((rel |model|)^2 + floor^2)`` with
+    ``floor = 1.4826 median |y - model|`` over the points where the floor dominates
+    (``rel |model| < floor``, at least the three smallest), repeated with the fit (iteratively
+    reweighted least squares) until the weights settle. Why: with the data's weights and a floor
+    from a few points the intervals of a fit with an estimated scale cover less than they say
+    (docs/validation.md §3)."""
+    if not np.isfinite(best["chi2"]):
+        return None
+    preds = _preds(problem, best)
+    blocks, moved = [], False
+    for b in problem.blocks:
+        rule = b.rule
+        if not rule.get("refine"):
+            blocks.append(b)
+            continue
+        model = np.abs(preds[b.table])
+        rel, floor = float(rule["relative"]), float(rule["floor_value"])
+        where = np.flatnonzero(rel * model < floor)
+        if where.size < 3:
+            where = np.argsort(model, kind="stable")[:3]
+        new = 1.4826 * float(np.median(np.abs(b.y - preds[b.table])[where]))
+        sig = np.hypot(rel * model, new)
+        if not (new > 0 and np.all(np.isfinite(sig))):
+            blocks.append(b)
+            continue
+        moved |= not np.allclose(sig, b.sigma, rtol=_REFINE_RTOL, atol=0.0)
+        text = rule["rule"].split(" | refined")[0]
+        blocks.append(dataclasses.replace(b, sigma=sig, rule={
+            **rule, "floor_value": new, "floor": float(f"{new:.4g}"),
+            "rule": f"{text} | refined from the fit: sigma = sqrt(({rel:g} |model|)^2 + floor^2), floor = 1.4826 "
+                    f"median|residual| of the {where.size} points where the floor dominates = {new:.4g}"}))
+    return dataclasses.replace(problem, blocks=tuple(blocks)) if moved else None
+
+
+def _refine(problem: Problem, best: dict, refit) -> tuple:
+    """``(problem, best)`` after the weights' refinement (:func:`_refined`), refitting from the
+    last values each round (``refit(sigma, best) -> best``)."""
+    for _ in range(_REFINE_ROUNDS):
+        new = _refined(problem, best)
+        if new is None:
+            break
+        problem = new
+        best = refit(_raw_sigma(problem), best)
+    return problem, best
 
 
 _MESSAGES = {0: "converged", 1: "maximum number of steps reached before the tolerances were met",
@@ -522,6 +583,7 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
         r = _host(prog(x0, d, problem.grid), problem)
         return _with_post(post, problem, r, d) if np.isfinite(r["chi2"]) else best
 
+    problem, best = _refine(problem, best, refit)
     best, sigma, scales = _estimate_scales(problem, best, refit)
     return _finish(problem, best, sigma, scales)
 
@@ -642,14 +704,9 @@ def _segments(n: int) -> list:
     """``(start, stop, chunk size)``: whole chunks of ``CHUNK``, then the rest in chunks of
     ``SMALL_CHUNK``. Two sizes only: each batched fit program takes 10 to 25 s to compile on a
     small CPU. The rest is not padded to a whole ``CHUNK``: every padded member of a vmapped fit
-    costs as much as a real one (200 bootstrap draws in one chunk of 512 did 2.6x the work;
-    fits/dem_shear_U0.1 ran 20 % faster in chunks of 32, with the same numbers). And a vmapped
-    loop runs until its slowest member ends: the bootstrap of fits/dem_shear_U0.5, whose draws
-    mostly converge in tens of steps but a few in every 32 run to the pass's budget, took 17 %
-    less time in chunks of 16 (whole process, 5 interleaved pairs: median 5.87 s against
-    7.06 s; the same p-value and T* quantiles, bit for bit), where the 200-profile table of
-    ``benchmarks/bench_startup.py`` took the same (medians 2.84 s and 2.83 s, 8 pairs). Chunks
-    of 8 were slower on both bootstraps (more calls, each with its own fixed cost)."""
+    costs as much as a real one. And a vmapped loop runs until its slowest member ends, so
+    small chunks keep a few slow members from holding many fast ones; smaller chunks cost more
+    calls, each with its own fixed cost (benchmarks/DESIGN.md, "Chunks of a scene batch")."""
     whole = n // CHUNK * CHUNK
     out = [(0, whole, CHUNK)] if whole else []
     if n > whole:
@@ -722,6 +779,17 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
     for i, r in zip(owner, results):
         best[i] = r if best[i] is None else best[i]
     best = _with_posts(post, list(zip(problems, best, datas)), grid)
+    problems = list(problems)
+    for _ in range(_REFINE_ROUNDS):  # the weights' refinement (_refined), in batches
+        moving = []
+        for i, p in enumerate(problems):
+            new = _refined(p, best[i])
+            if new is not None:
+                problems[i] = new
+                moving.append(i)
+        if not moving:
+            break
+        _refit_members(prog, post, problems, best, moving, [_data(problems[i], sizes) for i in moving], grid)
     sigma = [_raw_sigma(p) for p in problems]
     scales = [{} for _ in problems]
     multi = []
@@ -743,10 +811,16 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
             sigma[i] = {b.table: b.sigma * new.get(b.table, 1.0) for b in p.blocks}
         if not moving:
             break
-        data = [_data(problems[i], sizes, sigma[i]) for i in moving]
-        refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), d) for i, d in zip(moving, data)]
-        again = _run_members(prog, refit, grid, lambda o: _host(o, problems[0]))
-        kept = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r["chi2"])]
-        for (i, _, _), r in zip(kept, _with_posts(post, [(problems[i], r, d) for i, r, d in kept], grid)):
-            best[i] = r
+        _refit_members(prog, post, problems, best, moving, [_data(problems[i], sizes, sigma[i]) for i in moving],
+                       grid)
     return [_finish(p, b, s, sc) for p, b, s, sc in zip(problems, best, sigma, scales)]
+
+
+def _refit_members(prog, post, problems, best, moving, data, grid) -> None:
+    """Refit problems ``moving`` on their new ``data`` from their last values, in one batch;
+    ``best[i]`` is replaced where the refit has a finite chi2."""
+    refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), d) for i, d in zip(moving, data)]
+    again = _run_members(prog, refit, grid, lambda o: _host(o, problems[0]))
+    kept = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r["chi2"])]
+    for (i, _, _), r in zip(kept, _with_posts(post, [(problems[i], r, d) for i, r, d in kept], grid)):
+        best[i] = r

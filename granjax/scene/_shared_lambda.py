@@ -13,16 +13,18 @@ the chosen fidelity, with one ``lam`` (``lam_link = "shared"``, the paper) and w
 (no parameter on or next to a bound), T is chi-square with one degree of freedom under the shared
 hypothesis (Wilks): ``p = erfc(sqrt(T/2))``. Where a parameter sits on a bound or next to one
 (the density amplitude ``a`` at 0, ``lam`` at its maximum), Wilks' theorem does not apply and a
-**parametric bootstrap** is used: ``n_bootstrap`` data sets are drawn from the shared fit with the
-data's error model (the errors used, Gaussian), both models are refitted to each in one vmapped
-batch, and ``p = (1 + #{T* >= T}) / (n_bootstrap + 1)`` with its Monte-Carlo error
+**parametric bootstrap** is used: ``n_bootstrap`` data sets are drawn from the shared fit (a
+table with known errors: Gaussian with those errors; a table whose error scale is estimated: the
+wild bootstrap, the separate fit's residuals with random signs, :func:`_resampled`), both models are
+refitted to each in one vmapped batch, and ``p = (1 + #{T* >= T}) / (n_bootstrap + 1)`` with its Monte-Carlo error
 ``sqrt(p (1 - p) / n_bootstrap)``.
 
 Where an error scale is estimated from the scatter (a table without an error column, as in
 the bundled DEM scenes, or ``scale_errors = true``), T is not chi-square(1) in samples of this
 size: the scales' own noise inflates it (an audit found a mean of 1.19 and a size of 8.2 % at a
 nominal 5 % with ~40 points). The bootstrap is then used too (its draws estimate their scales
-again, so its law includes that noise), and ``method`` says why. Every test also reports the
+again, so its law includes that noise; its wild draws keep the data's own noise level at each
+point, which the error rule only approximates), and ``method`` says why. Every test also reports the
 F-type p-value ``p_value_f``: ``F = (exp(T/n) - 1) (n - k)`` against ``F(1, n - k)``, with ``n``
 the points and ``k`` the separate model's free parameters plus the estimated scales less one
 (``dof_f = n - k``; exact for one estimated scale and a model linear in its parameters; with
@@ -101,27 +103,65 @@ def _with_values(specs, values):
     return {k: s.with_value(values[k]) for k, s in specs.items()}
 
 
-def _resampled(problem, outcome, rng, tables=None):
-    """The problem with every block's values drawn from the fit: model + sigma_used * N(0, 1).
+def _resampled(problem, outcome, rng, tables=None, noise=None):
+    """The problem with every block's values drawn from the fit ``outcome`` (the shared model).
+
+    A block with known errors: model + sigma * N(0, 1). A block whose error scale is estimated
+    (the error rule, or ``scale_errors``): a **wild bootstrap** draw, model + r_i e_i, with r_i
+    the residuals of the fit ``noise`` (default ``outcome``; the test passes the separate
+    model's fit), each over 1 - its leverage (:func:`_leverage_corrected`), and e_i = +1 or -1
+    at random (Rademacher).
+
+    Why wild: the rule's weights only approximate how the noise varies along the profile, and a
+    Gaussian draw with the rule's sigmas tests against the rule's noise, not the data's.
+    Rademacher signs keep each point's own noise level, so the draws' law is right whatever
+    that shape (Davidson and Flachaire 2008, J. Econometrics 146, 162). On velocity noise
+    5 % |v| + 1e-4 (a sum, where the rule adds in quadrature) the Gaussian draws rejected a true
+    shared lambda 8.0 +/- 1.6 % of the time at 5 %. Why the separate fit's residuals: they are
+    the noise under either hypothesis, where the shared fit's also hold its misfit when the
+    lambdas differ, which makes the draws' T* as large as the data's (power 27 +/- 4 % at
+    lam_v = 3, lam_rho = 5, against 89 % for the F-type test; 100 scenes, 99 draws each).
+    docs/validation.md §1 has the tables.
 
     A block whose errors came from the error rule (no error column; ``tables``: the scene's
     tables by name) gets the rule applied to the drawn values again, as the fit applied it to
     the data: its weights are then as noisy in the draws as in the data. (With the weights of
     the data held fixed the bootstrap's statistic was narrower than the test's: 10.7 +/- 1.8 %
-    rejections at a nominal 5 %, docs/validation.md.)"""
+    rejections at a nominal 5 %.)"""
     from ._spec import ERROR_COLUMN, rule_sigmas
 
+    noise = outcome if noise is None else noise
     blocks = []
     for b in problem.blocks:
-        y = outcome.pred(b.table) + outcome.sigma[b.table] * rng.standard_normal(b.n)
+        pred = outcome.pred(b.table)
+        if b.estimated:
+            y = pred + _leverage_corrected(noise, b) * rng.choice(np.array([-1.0, 1.0]), size=b.n)
+        else:
+            y = pred + outcome.sigma[b.table] * rng.standard_normal(b.n)
         t = (tables or {}).get(b.table)
         if b.estimated and t is not None and ERROR_COLUMN[t.kind] not in t.columns:
-            sig, _ = rule_sigmas(t.kind, y, {k: v for k, v in b.x.items() if k in ("n", "z")},
-                                 np.zeros(b.n, dtype=int), t.error_model)
-            blocks.append(dataclasses.replace(b, y=y, sigma=sig))
+            sig, rule = rule_sigmas(t.kind, y, {k: v for k, v in b.x.items() if k in ("n", "z")},
+                                    np.zeros(b.n, dtype=int), t.error_model)
+            blocks.append(dataclasses.replace(b, y=y, sigma=sig, rule={**b.rule, **rule}))
         else:
             blocks.append(dataclasses.replace(b, y=y))
     return dataclasses.replace(problem, blocks=tuple(blocks))
+
+
+def _leverage_corrected(fit, block) -> np.ndarray:
+    """The fit's residuals of ``block`` divided by 1 - h_i, h_i the leverage of point i (HC3,
+    the jackknife's; MacKinnon and White 1985): a fitted point's residual is smaller than its
+    noise, most where a few points fix a parameter. HC3, not HC2's sqrt(1 - h_i): with HC2 the
+    test rejected a true shared lambda 10.0 +/- 1.5 % of the time at 5 % (400 simulated
+    scenes, 39 draws each), with HC3 1.8 +/- 0.7 % (and 3.7 +/- 1.1 % with 99 draws,
+    docs/validation.md §1): conservative, where too many rejections are the error that matters. h_i = (sd of the model at i /
+    sigma_i)^2, the delta-method band of the fit over its errors used: both carry the same
+    error scale, so h_i is the diagonal of J (J^T J)^-1 J^T of the weighted Jacobian J. Capped
+    at 0.99 (a point that fixes a parameter alone)."""
+    model, band = (np.asarray(a, float) for a in fit.quantities[f"pred/{block.table}"])
+    h = np.clip((band[:block.n] / fit.sigma[block.table]) ** 2, 0.0, 0.99)
+    h = np.where(np.isfinite(h), h, 0.0)
+    return (block.y - model[:block.n]) / (1.0 - h)
 
 
 def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap, opts=None, seed=_SEED,
@@ -136,7 +176,7 @@ def bootstrap_statistics(shared, sep, sep_problem, sep_specs, start, n_bootstrap
     sh_prob = shared.problem
     draws_sh, draws_sep = [], []
     for _ in range(n_bootstrap):
-        sh_b = _resampled(sh_prob, shared, rng, tables)
+        sh_b = _resampled(sh_prob, shared, rng, tables, noise=sep)
         draws_sh.append(dataclasses.replace(sh_b, starts=(_with_values(sh_prob.specs, shared.values),)))
         draws_sep.append(dataclasses.replace(sep_problem, blocks=sh_b.blocks,
                                              starts=(_with_values(sep_specs, sep.values),
@@ -155,9 +195,9 @@ def _fit_draws(draws, opts):
 
     Why: most draws converge in tens of steps, but a few crawl towards a bound (``lam`` at its
     maximum) for a thousand; in one batch those few hold every member's loop (a vmapped loop
-    runs until its slowest member ends). On fits/dem_shear_U0.5 this is 3x faster than one
-    batch. One compiled program (the short one) serves every pass. A continued draw starts
-    from its last values and estimates its tables' error scales again (``fit_many``), so it
+    runs until its slowest member ends; benchmarks/DESIGN.md, "Bootstrap passes"). One
+    compiled program (the short one) serves every pass. A continued draw starts from its last
+    values and estimates its tables' error scales again (``fit_many``), so it
     ends at the same fixed point (values converged at the scales their own residuals give) as
     a draw that converged in the first pass."""
     from . import _driver as D
@@ -189,11 +229,10 @@ def _settled(before: float, after: float) -> bool:
     """A draw whose -2 ln L moved by at most :data:`_SETTLED` (relative) over a whole pass is
     done: the bootstrap needs its T*, not its parameters.
 
-    Such draws crawl along a direction the likelihood does not see (on fits/dem_shear_U0.1, lam
-    at its bound 200 with a at 0, where lam_rho has no effect): their -2 ln L changed by 1e-14 to
-    2e-9 per pass of 100 steps (about 45 in size), and went on like that to the full budget
-    of 2,000 steps (19 passes, 4 s of the 12 s fit). T* is then known to 1e-9 relative; the
-    p-value counts T* >= T and was unchanged."""
+    Such draws crawl along a direction the likelihood does not see (lam at its bound with a at
+    0, where lam_rho has no effect) until the full budget is spent; their T* is known to
+    :data:`_SETTLED` relative, which no p-value can see (benchmarks/DESIGN.md, "Settled
+    bootstrap draws")."""
     return math.isfinite(before) and math.isfinite(after) and (
         abs(after - before) <= _SETTLED * max(1.0, abs(before), abs(after)))
 
@@ -230,8 +269,7 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     estimated = sorted(b.table for b in shared.problem.blocks if b.estimated)
     # the programs this test calls load in the background while the separate fit runs; of the
     # bootstrap's two, the separate model's first: it is needed second, but takes the longer to
-    # load (fits/dem_shear_U0.1: 1.1 s against 0.6 s; loaded after it, the bootstrap waited
-    # 0.6 s for it after the shared model's draws)
+    # load
     D.prefetch([prob], opts)
     if n_bootstrap > 0 and (method == "bootstrap" or (method is None and (_near_bound(shared) or estimated))):
         D.prefetch([prob], _short(opts), members=2 * n_bootstrap)

@@ -125,7 +125,9 @@ def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool =
     relative 0.05, floor 0; density equal weights, ``floor = "scatter"`` = 1.4826 x median
     |difference of successive values| / sqrt(2) of each profile, ordered by depth: the point-to-
     point noise, which a smooth profile barely changes); the errors then only weight the points
-    and their common scale is estimated from the scatter (reported as ``scale``). The scatter
+    and their common scale is estimated from the scatter (reported as ``scale``). With an
+    ``auto`` floor and one profile the fit then refines the weights from its own model
+    (``rule["refine"]``, :func:`granjax.scene._driver._refined`). The scatter
     floor only sets the first fit's weights (the scale estimate replaces its size), but a floor
     of the right size matters there: with a floor of 1 a density table weighs ~1e-3 of its
     proper weight against a velocity table in the joint fit's multistart, whose choice and
@@ -197,14 +199,23 @@ def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, erro
         floor_desc = uniq[0] if len(uniq) == 1 else uniq
         rule = (f"no {col} column: sigma = sqrt(({rel:g} |{vcol}|)^2 + floor^2), floor = 1.4826 "
                 f"median|{vcol}| of the deepest quarter = {floor_desc if len(uniq) < 6 else f'{len(uniq)} values'}")
+        if len(set(pid.tolist())) == 1 and rel > 0:
+            # one profile: the fit refines these weights from its own model (scene._driver._refined)
+            return _positive(sig), {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False,
+                                    "refine": True, "floor_value": float(floors[0])}
     else:
         sig = np.sqrt((rel * vals) ** 2 + float(floor) ** 2)
         floor_desc = float(floor)
         rule = f"no {col} column: sigma = sqrt(({rel:g} |{vcol}|)^2 + {float(floor):g}^2)"
+    return _positive(sig), {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False}
+
+
+def _positive(sig: np.ndarray) -> np.ndarray:
+    """``sig`` with every error that is not positive replaced by the smallest positive one."""
     bad = ~(sig > 0)
     if bad.any():
         sig = np.where(bad, np.min(sig[~bad]) if (~bad).any() else 1.0, sig)
-    return sig, {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False}
+    return sig
 
 
 def bucket(n: int, smallest: int = 8) -> int:

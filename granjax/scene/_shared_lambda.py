@@ -211,7 +211,8 @@ def _fit_draws(draws, opts):
         before = {i: out[i].m2loglike for i in slow}
         for g in range(0, len(slow), D.SMALL_CHUNK):
             group = slow[g:g + D.SMALL_CHUNK]
-            again = [dataclasses.replace(draws[i], starts=(_with_values(draws[i].specs, out[i].values),))
+            # from where it stopped: its last values and its weights as far as they were refined
+            again = [dataclasses.replace(out[i].problem, starts=(_with_values(draws[i].specs, out[i].values),))
                      for i in group]
             for i, o in zip(group, D.fit_many(again, short)):
                 out[i] = o

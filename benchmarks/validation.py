@@ -56,12 +56,17 @@ def _pct(hits) -> str:
 # 1. the shared-lambda test: size on every path, power
 
 
+def _velocity_sigma(v, shape: str = "sum"):
+    """The velocity noise's sigma. ``shape``: "sum", 5 % |v| + 1e-4 (the error rule adds the two
+    in quadrature, so its weights have not quite the noise's shape), or "quadrature",
+    sqrt((5 % v)^2 + 1e-4^2) (the rule's own shape)."""
+    return V_REL * v + V_FLOOR if shape == "sum" else np.hypot(V_REL * v, V_FLOOR)
+
+
 def _joint(rng, lam_v, lam_rho, errors: bool, shape: str = "sum"):
-    """One joint scene's tables. Velocity noise ``shape``: "sum", 5 % |v| + 1e-4 (the error rule
-    adds the two in quadrature, so its weights have not quite the noise's shape), or
-    "quadrature", sqrt((5 % v)^2 + 1e-4^2) (the rule's own shape)."""
+    """One joint scene's tables, velocity noise of ``shape`` (:func:`_velocity_sigma`)."""
     v = _velocity(lam=lam_v)
-    ve = V_REL * v + V_FLOOR if shape == "sum" else np.hypot(V_REL * v, V_FLOOR)
+    ve = _velocity_sigma(v, shape)
     rho = TRUTH["rho_cp"] * (1 - TRUTH["a"] * np.exp(-N / lam_rho))
     vel = pd.DataFrame({"n": N, "v": v + ve * rng.normal(size=N.size)})
     den = pd.DataFrame({"n": N, "rho": rho + RHO_SIGMA * rng.normal(size=N.size)})
@@ -169,9 +174,9 @@ def section_shared_lambda(data: dict) -> list[str]:
 def _velocity_batch(rng, count, *, err_factor=None, lam_star=TRUTH["lam_star"], shape="sum"):
     """A table of ``count`` velocity profiles (column profile_id); ``err_factor``: a v_err column
     of ``err_factor`` x the true sigma, or None for no error column (scale estimated); ``shape``
-    of the noise as in :func:`_joint`."""
+    of the noise as in :func:`_velocity_sigma`."""
     v = _velocity(lam_star=lam_star)
-    ve = V_REL * v + V_FLOOR if shape == "sum" else np.hypot(V_REL * v, V_FLOOR)
+    ve = _velocity_sigma(v, shape)
     frames = []
     for i in range(count):
         f = pd.DataFrame({"profile_id": f"p{i:05d}", "n": N, "v": v + ve * rng.normal(size=N.size)})

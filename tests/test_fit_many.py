@@ -330,9 +330,9 @@ def test_stop_signal_stops_cleanly(tmp_path, signame, to_group):
     # the signal came after the first folder appeared and before the last scene ended: the
     # line counts exactly the complete folders on disk, at least one and not all
     assert finished == len(folders), (finished, folders)
-    why = (f"the stop came after the first folder appeared and before the last scene ended, so "
-           f"between 1 and {len(scenes) - 1} of {len(scenes)} scenes are finished; got {finished} ({folders})")
-    assert 1 <= finished < len(scenes), why
+    # the stop came after the first folder appeared and before the last scene ended
+    assert finished >= 1, f"no scene finished before the stop: {folders}"
+    assert finished <= len(scenes) - 1, f"all {len(scenes)} scenes finished before the stop: {folders}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]  # nothing next to --out
     assert _session_ends(proc.pid) == []
 
@@ -355,9 +355,9 @@ def test_sighup_ignored_by_nohup_stays_ignored(tmp_path):
     assert code == 143, err
     finished = _interrupted_line(err, "SIGTERM")
     assert finished == len(_complete(out)), err  # the line counts the complete folders
-    why = (f"the SIGTERM came after the first folder appeared and before the last scene ended, so "
-           f"between 1 and {len(scenes) - 1} of {len(scenes)} scenes are finished; got {finished}: {err}")
-    assert 1 <= finished < len(scenes), why
+    # the SIGTERM came after the first folder appeared and before the last scene ended
+    assert finished >= 1, f"no scene finished before the SIGTERM: {err}"
+    assert finished <= len(scenes) - 1, f"all {len(scenes)} scenes finished before the SIGTERM: {err}"
     assert _session_ends(proc.pid) == []
 
 

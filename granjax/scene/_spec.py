@@ -166,6 +166,7 @@ def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, erro
         floor = 1.0
     vals = np.abs(signed)
     pid = np.asarray(profile_id)
+    refine = {}
     if floor == "scatter":
         floors = np.zeros_like(vals)
         depth = positions["n"] if "n" in positions else np.arange(len(vals), dtype=float)
@@ -201,21 +202,15 @@ def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, erro
                 f"median|{vcol}| of the deepest quarter = {floor_desc if len(uniq) < 6 else f'{len(uniq)} values'}")
         if len(set(pid.tolist())) == 1 and rel > 0:
             # one profile: the fit refines these weights from its own model (scene._driver._refined)
-            return _positive(sig), {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False,
-                                    "refine": True, "floor_value": float(floors[0])}
+            refine = {"refine": True, "floor_value": float(floors[0])}
     else:
         sig = np.sqrt((rel * vals) ** 2 + float(floor) ** 2)
         floor_desc = float(floor)
         rule = f"no {col} column: sigma = sqrt(({rel:g} |{vcol}|)^2 + {float(floor):g}^2)"
-    return _positive(sig), {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False}
-
-
-def _positive(sig: np.ndarray) -> np.ndarray:
-    """``sig`` with every error that is not positive replaced by the smallest positive one."""
     bad = ~(sig > 0)
     if bad.any():
         sig = np.where(bad, np.min(sig[~bad]) if (~bad).any() else 1.0, sig)
-    return sig
+    return sig, {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False, **refine}
 
 
 def bucket(n: int, smallest: int = 8) -> int:

@@ -13,13 +13,14 @@ import importlib
 
 from . import _config  # noqa: F401  (float64 before any array is made)
 from ._errors import DataError, FitError, GranjaxError, NoSolutionError, OutputError, ParameterError
+from ._status import Status
 
 __version__ = "0.1.0"
 
 _SUBMODULES = ("couette", "incline", "fit", "scene", "plot")
 _FROM_SCENE = ("SceneResult", "compare_scene", "fit_scene", "load_scene", "simulate_scene", "validate_scene")
 
-__all__ = ["DataError", "FitError", "GranjaxError", "NoSolutionError", "OutputError", "ParameterError",
+__all__ = ["DataError", "FitError", "GranjaxError", "NoSolutionError", "OutputError", "ParameterError", "Status",
            "enable_compilation_cache", "__version__", *_SUBMODULES, *_FROM_SCENE]
 
 

@@ -272,11 +272,6 @@ def _run(args) -> int:
         post = ({"num_samples": args.posterior_samples, "num_warmup": args.posterior_samples,
                  "temperatures": args.posterior_temperatures,
                  "cutoff_width": args.posterior_cutoff_width} if args.posterior else None)
-        if post and scene.kind == "couette" and any(t.multi for t in scene.tables.values()):
-            # a Couette table of several profiles is a batch of fits (an incline scene fits its
-            # profiles jointly: one fit, one posterior)
-            raise DataError(f"--posterior samples one fit; the Couette scene {args.scene} holds several "
-                            "profiles, each fitted on its own (give one profile per scene)")
         res = _api.fit_scene(scene, fidelity=args.fidelity, progress=progress, posterior=post,
                              scale_errors=True if args.scale_errors else None)
         path = res.write(out, figures=_figures(args))

@@ -63,7 +63,7 @@ def numbers_block(result) -> str:
         lines += ["| quantity | value |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows]
         lines.append("")
     for name, test in (result.tests or {}).items():
-        if isinstance(test, dict) and test.get("verdict"):
+        if test.get("verdict"):
             lines.append(f"Test {name}: {test['verdict']}")
             lines.append("")
     if result.profiles is not None:

@@ -15,7 +15,7 @@ from granjax import DataError
 from granjax.cli import main
 from granjax.scene import load_scene, schema
 from granjax.scene._keys import DOC, map_columns, read_header, reference, sections
-from granjax.scene._load import KIND_KEYS, KIND_OPTIONS
+from granjax.scene._load import kind_keys, kind_options
 
 
 def _nodes(node, path=()):
@@ -77,10 +77,10 @@ def test_reference_names_every_key_and_section():
 
 def test_keys_of_one_scene_kind_say_so():
     props = schema("scene")["properties"]
-    for kind, keys in KIND_KEYS.items():
+    for kind, keys in kind_keys().items():
         for k in keys:
             assert props[k]["description"].lower().startswith(kind), k
-    for kind, keys in KIND_OPTIONS.items():
+    for kind, keys in kind_options().items():
         for k in keys:
             assert props["options"]["properties"][k]["description"].lower().startswith(kind), k
 

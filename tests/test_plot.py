@@ -290,3 +290,25 @@ def test_write_scene_plots_every_png_has_its_csv(tmp_path):
 
     vel = {f.stem: f for f in scene_figures(res)}["couette_velocity"]
     assert "mm/s" in vel.panels[0].ylabel  # the scene's unit, not "data units"
+
+
+def test_every_character_of_the_labels_has_a_glyph(tmp_path):
+    """Every non-ASCII character in granjax's sources (axis labels such as λ_ρ, √(g h), θ, −)
+    is in matplotlib's default font: drawing them warns of no missing glyph (a batch run would
+    print one warning per figure and character on stderr)."""
+    import pathlib
+    import warnings
+
+    from matplotlib.figure import Figure
+
+    root = pathlib.Path(gp.__file__).resolve().parents[1]
+    chars = sorted({c for p in root.rglob("*.py") for c in p.read_text(encoding="utf-8") if ord(c) > 127})
+    assert {"λ", "ρ", "θ", "√", "−"} <= set(chars)  # the labels' own characters are found
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fig = Figure()
+        ax = fig.subplots()
+        ax.set_title("".join(chars))
+        ax.set_xlabel("".join(chars))
+        fig.savefig(tmp_path / "glyphs.png")
+    assert not [str(w.message) for w in caught]

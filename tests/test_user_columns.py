@@ -157,7 +157,8 @@ GOOD_RUNS = [(24.0, 20.0, 80.0), (26.0, 30.0, 150.0), (28.0, 24.0, 190.0), (25.0
 def test_incline_geometry_checks(tmp_path, capsys):
     """Angles all below pi/2 read as radians and a flowing layer thinner than half a grain are
     exit 2 with the column named; an angle where steady flow is unusual is a note."""
-    from granjax.scene._load import ANGLE_PLAUSIBLE, load_scene
+    from granjax.scene._load import load_scene
+    from granjax.scene.kinds.incline import ANGLE_PLAUSIBLE
 
     ok = load_scene(_chute(tmp_path, GOOD_RUNS))
     assert ok.tables["flow"].notes == []

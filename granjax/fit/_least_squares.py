@@ -20,6 +20,18 @@ import numpy as np
 
 from .._errors import FitError, GranjaxError, ParameterError
 from .._text import safe
+from .._status import (
+    AT_BOUND,
+    FIXED,
+    ILL_CONDITIONED,
+    NO_DOF,
+    NOT_CONVERGED,
+    SINGULAR,
+    STATUS_CONVERGED,
+    STATUS_FAILED,
+    STATUS_MAX_STEPS,
+    STATUS_NONFINITE,
+)
 from ._implicit import Optimum, at_optimum, twice, value_and_jac
 from ._linalg import damped_step, qr_r, svd_small
 from ._losses import check_loss, robust_residuals
@@ -36,19 +48,7 @@ from ._params import (
     to_internal,
     to_user,
 )
-from ._result import (
-    AT_BOUND,
-    FIXED,
-    ILL_CONDITIONED,
-    NO_DOF,
-    NOT_CONVERGED,
-    SINGULAR,
-    STATUS_CONVERGED,
-    STATUS_FAILED,
-    STATUS_MAX_STEPS,
-    STATUS_NONFINITE,
-    FitResult,
-)
+from ._result import FitResult
 
 __all__ = ["least_squares"]
 

@@ -12,29 +12,8 @@ import numpy as np
 
 __all__ = ["FitResult"]
 
-# Solver status codes.
-STATUS_CONVERGED, STATUS_MAX_STEPS, STATUS_NONFINITE, STATUS_FAILED = 0, 1, 2, 3
-_MESSAGES = {
-    STATUS_CONVERGED: "converged",
-    STATUS_MAX_STEPS: "maximum number of steps reached before the tolerances were met",
-    STATUS_NONFINITE: "non-finite residuals or parameters",
-    STATUS_FAILED: "the solver failed (singular or divergent steps)",
-}
-
-# Bit flags: why an error bar is missing or unreliable.
-AT_BOUND, SINGULAR, ILL_CONDITIONED, NOT_CONVERGED, NO_DOF, FIXED = 1, 2, 4, 8, 16, 32
-_REASONS = {
-    AT_BOUND: "at bound",
-    SINGULAR: "singular J^T J",
-    ILL_CONDITIONED: "ill-conditioned J^T J",
-    NOT_CONVERGED: "not converged",
-    NO_DOF: "no degrees of freedom",
-    FIXED: "fixed",
-}
-
-
-def reason_text(code: int) -> str:
-    return "; ".join(text for bit, text in _REASONS.items() if int(code) & bit)
+from .._status import reason_text
+from .._status import SOLVER_MESSAGES as _MESSAGES
 
 
 def _elementwise(fn, array):

@@ -560,14 +560,9 @@ def scene_figures(result) -> list:
     """The :class:`FigureData` of every figure of a scene result."""
     frames = dict(result.curves)
     out = []
-    if result.scene == "couette":
-        if result.profiles is None:
-            out += _couette_figures(result, frames)
-        else:
-            out.append(_couette_examples(result, frames))
-            out.append(_summary(result))
-    else:
-        out += _incline_figures(result, frames)
+    from ..scene._kind import scene_kind
+
+    out += scene_kind(result.scene).figures(result, frames)
     corr = _correlation(result)
     if corr is not None:
         out.append(corr)

@@ -14,24 +14,52 @@ A minimal Couette scene::
 
 Entry points: :func:`fit_scene`, :func:`simulate_scene`, :func:`compare_scene`,
 :func:`validate_scene`, :func:`load_scene`; the CLI ``granjax`` wraps them. One pipeline for every
-scene kind: the kinds are declarative specs (``_couette.py``, ``_incline.py``: parameters,
-data blocks, a pure JAX model, derived quantities, curves), one driver (``_driver.py``) fits them
-with :mod:`granjax.fit`, and the result is typed (``_result.py``). Schemas of the tables, of the
+scene kind: each kind is a :class:`SceneKind` (``_kind.py``: its tables, keys, checks, plan,
+fit, candidate models and figures) in a registry; the built-in ``couette`` and ``incline``
+(``kinds/``, with their models in ``_couette.py`` and ``_incline.py``) are fitted by one driver
+(``_driver.py``) on :mod:`granjax.fit`, and a package of its own adds a kind with
+:func:`register_kind` (its fit may call :func:`granjax.fit.least_squares` and
+:func:`result_of_fit`). Results are typed (``_result.py``). Schemas of the tables, of the
 scene file and of result.json: ``granjax/schemas/*.json``.
 """
 
 from ._api import compare_scene, fit_scene, simulate_scene, validate_scene
+from ._kind import Candidate, SceneKind, TableSpec, kinds, register_kind, scene_kind, unregister_kind
 from ._load import Scene, Table, load_scene
-from ._result import Estimate, Frame, Quantity, SceneResult, Statistics
+from ._result import (
+    Cutoff,
+    Estimate,
+    FidelityFit,
+    Frame,
+    PosteriorSummary,
+    Quantity,
+    Record,
+    SceneResult,
+    SharedLambdaTest,
+    Statistics,
+)
 from ._schemas import SCHEMA_NAMES, schema
 
 __all__ = [
     "SCHEMA_NAMES",
+    "Candidate",
+    "Cutoff",
+    "FidelityFit",
+    "PosteriorSummary",
+    "Record",
+    "SceneKind",
+    "TableSpec",
+    "kinds",
+    "register_kind",
+    "result_of_fit",
+    "scene_kind",
+    "unregister_kind",
     "Estimate",
     "Frame",
     "Quantity",
     "Scene",
     "SceneResult",
+    "SharedLambdaTest",
     "Statistics",
     "Table",
     "compare_scene",
@@ -41,3 +69,13 @@ __all__ = [
     "simulate_scene",
     "validate_scene",
 ]
+
+
+def __getattr__(name):
+    # result_of_fit lives with the result builders, which import the fit engine (JAX): loaded on
+    # first use, so that ``granjax validate`` stays free of JAX
+    if name == "result_of_fit":
+        from ._build import result_of_fit
+
+        return result_of_fit
+    raise AttributeError(f"module 'granjax.scene' has no attribute {name!r}")

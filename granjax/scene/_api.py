@@ -11,6 +11,7 @@ import numpy as np
 
 from .._errors import DataError, ParameterError
 from .._text import safe
+from ._kind import Candidate, scene_kind
 from ._load import Scene, did_you_mean, load_scene
 
 __all__ = ["fit_scene", "simulate_scene", "compare_scene", "validate_scene", "load_scene"]
@@ -219,14 +220,18 @@ def _progress(progress):
     return make
 
 
+def _kind(sc, where, fidelity=None):
+    """The scene's kind (:mod:`granjax.scene._kind`), with ``fidelity`` checked against it."""
+    kind = scene_kind(sc.kind)
+    if fidelity is not None and fidelity not in kind.fidelities:
+        raise ParameterError(f"{where}: fidelity {fidelity!r} is not one of a {sc.kind} scene "
+                             + (f"({', '.join(map(repr, kind.fidelities))})" if kind.fidelities
+                                else "(it has one model: give fidelity=None)"))
+    return kind
+
+
 def _plan(sc, fidelity=None):
-    if sc.kind == "couette":
-        from . import _couette
-
-        return _couette.plan(sc, fidelity)
-    from . import _incline
-
-    return _incline.plan(sc)
+    return scene_kind(sc.kind).plan(sc, fidelity)
 
 
 def validate_scene(scene, data=None, *, base_dir=None) -> Scene:
@@ -265,21 +270,11 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
     if scale_errors is not None:
         sc = dataclasses.replace(sc, options={**sc.options, "scale_errors": scale_errors}, plans={})
     opts = _options(sc)
-    if sc.kind == "couette":
-        from . import _couette
-
-        p = _couette.plan(sc, fidelity)
-        if post is not None and p.multi:
-            raise DataError(f"fit_scene: posterior samples one fit, but the Couette scene {sc.label} is a "
-                            f"table of {len(p.ids)} profile(s), each fitted on its own (give one profile "
-                            "per scene).")
-        fits, choices = _couette.fit(sc, p, opts, _progress(progress))
-        res = _couette.result(sc, p, fits, choices, opts)
-    else:
-        from . import _incline
-
-        p = _incline.plan(sc)
-        res = _incline.fit(sc, p, opts, _progress(progress))
+    kind = _kind(sc, "fit_scene", fidelity)
+    p = kind.plan(sc, fidelity)
+    if post is not None:
+        kind.check_posterior(sc, p)
+    res = kind.fit(sc, p, options=opts, progress=_progress(progress))
     if sc.raw.get("plot", {}).get("x") is not None:  # checked against the tables by load_scene
         res.options["plot_x"] = sc.raw["plot"]["x"]
     if post is not None:
@@ -295,13 +290,8 @@ def simulate_scene(scene, data=None, *, fidelity=None, base_dir=None):
     scene's; ``auto`` there means ``one_sided``)."""
     _check_fidelity("simulate_scene", fidelity, FIDELITY_CHOICES[:3])
     sc = load_scene(scene, data, base_dir=base_dir)
-    if sc.kind == "couette":
-        from . import _couette
-
-        return _couette.simulate(sc, _couette.plan(sc, fidelity), fidelity)
-    from . import _incline
-
-    return _incline.simulate(sc, _incline.plan(sc))
+    kind = _kind(sc, "simulate_scene", fidelity)
+    return kind.simulate(sc, kind.plan(sc, fidelity), fidelity)
 
 
 def compare_scene(scene, data=None, *, base_dir=None, progress=None):
@@ -317,15 +307,8 @@ def compare_scene(scene, data=None, *, base_dir=None, progress=None):
     _check_progress("compare_scene", progress)
     sc = load_scene(scene, data, base_dir=base_dir)
     opts = _options(sc)
-    if sc.kind == "couette":
-        from . import _couette
-
-        rows = _couette.compare(sc, _couette.plan(sc), opts)
-    else:
-        from . import _incline
-
-        rows = _incline.compare(sc, _incline.plan(sc), opts)
-    return _rank(rows)
+    kind = scene_kind(sc.kind)
+    return _rank([Candidate.of(r) for r in kind.compare(sc, kind.plan(sc), options=opts)])
 
 
 def _rank(rows):
@@ -335,7 +318,7 @@ def _rank(rows):
 
     groups = {}
     for r in rows:
-        groups.setdefault(r["data"], []).append(r)
+        groups.setdefault(r.data, []).append(dataclasses.asdict(r))
     out = []
     for data, rs in groups.items():
         finite = [r["aic"] for r in rs if r["aic"] is not None and np.isfinite(r["aic"])]
@@ -344,7 +327,6 @@ def _rank(rows):
         best_bic = min(finite_b) if finite_b else np.nan
         rs = sorted(rs, key=lambda r: (r["aic"] is None or not np.isfinite(r["aic"]), r["aic"] or 0.0))
         for k, r in enumerate(rs, 1):
-            r = dict(r)
             r["rank"] = k
             r["delta_aic"] = (r["aic"] - best_aic) if r["aic"] is not None else np.nan
             r["delta_bic"] = (r["bic"] - best_bic) if r["bic"] is not None else np.nan

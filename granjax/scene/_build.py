@@ -7,12 +7,13 @@ import math
 import numpy as np
 
 from ..fit._stats import goodness_of_fit, interval_rule, quantile, sigma_level
+from .._status import Status
 from ._result import Estimate, Frame, Quantity, Statistics
 
-__all__ = ["estimates", "correlation", "statistics", "gof_notes", "batch_statistics", "quantity", "table_info",
+__all__ = ["estimates", "correlation", "statistics", "result_of_fit", "gof_notes", "batch_statistics", "quantity", "table_info",
            "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns", "length_of"]
 
-STATUS_RANK = {"converged": 0, "simulated": 0, "at_bound": 1, "not_converged": 2, "no_solution": 3}
+STATUS_RANK = {s.value: s.rank for s in Status}
 
 
 def _f(x):
@@ -254,3 +255,47 @@ def per_run_columns(ids, tables, taken) -> dict:
             if per is not None:
                 out[col] = np.asarray(per, dtype=object if values.dtype == object else values.dtype)
     return out
+
+
+def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, notes=()) :
+    """The :class:`~granjax.scene.SceneResult` of one :func:`granjax.fit.least_squares` fit of
+    a scene (what a plugin kind's :meth:`~granjax.scene.SceneKind.fit` returns): its parameters
+    as :class:`Estimate` s with their intervals, its :class:`Statistics` (status from the one
+    :class:`~granjax.Status`), the tables' provenance, ``curves`` (name -> :class:`Frame`,
+    written as ``<name>.csv``) and ``observables`` (name -> :class:`Quantity`)."""
+    from .._status import AT_BOUND, of_fit
+    from ._result import SceneResult
+
+    codes = np.asarray(fit.reason_codes)
+    at_bound = bool(np.any(codes & AT_BOUND))
+    status = of_fit(bool(fit.converged), at_bound)
+    absolute = bool(fit.absolute_sigma)
+    chi2, dof = _f(fit.chi2), int(fit.dof)
+    ci68, ci95 = fit.interval(sigma_level(1.0)), fit.interval(0.95)
+    bounds = dict(zip(fit.names, fit.bounds)) if fit.bounds else {}
+    params = {}
+    for i, name in enumerate(fit.names):
+        err = _f(fit.stderr[name])
+        lo, hi = bounds.get(name) or (None, None)
+        params[name] = Estimate(name=name, value=float(fit.values[name]), stderr=err, min=lo, max=hi,
+                                vary=name in fit.param_names, reason=fit.stderr_reason[name],
+                                ci68=ci68[name] if err is not None else None,
+                                ci95=ci95[name] if err is not None else None)
+    p, verdict, note = _gof(chi2, dof, absolute, False)
+    stats = Statistics(chi2=chi2, dof=dof, n_points=int(fit.ndata), n_free=fit.nfree, redchi=_f(fit.redchi),
+                       aic=_f(fit.aic), bic=_f(fit.bic), converged=status.ok, status=status.value,
+                       message=str(fit.message), n_steps=int(fit.n_steps), absolute_sigma=absolute,
+                       gof_p_value=p, gof=verdict, intervals="ci68/ci95 = value +- q stderr, "
+                       + interval_rule(absolute, dof))
+    free = list(fit.param_names)
+    corr = np.asarray(fit.correlation, float)
+    correlation = {a: {b: (float(corr[i, j]) if np.isfinite(corr[i, j]) else None) for j, b in enumerate(free)}
+                   for i, a in enumerate(free)} if free else None
+    tables = {name: {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
+                     "comment_lines": t.comment_lines, "notes": list(t.notes)} for name, t in scene.tables.items()}
+    return SceneResult(scene=scene.kind, scene_file=None if scene.path is None else str(scene.path),
+                       title=scene.title, operation="fit", model=model, parameters=params, derived={},
+                       observables=dict(observables or {}), correlation=correlation, statistics=stats,
+                       options={"units": dict(scene.units)}, tables=tables,
+                       notes=[*notes, *(n for t in scene.tables.values() for n in t.notes), *([note] if note else [])],
+                       curves=dict(curves or {}))

@@ -692,14 +692,16 @@ def _user_curves(scene, curves: dict) -> dict:
 
 
 def _fidelity_rows(fits, i):
+    from ._result import FidelityFit
+
     rows = []
     for f, outs in fits.items():
         o = outs[i]
-        rows.append({"fidelity": f, "status": o.status, "chi2": o.chi2, "aic": o.aic, "bic": o.bic,
-                     "n_steps": o.n_steps,
-                     "parameters": {k: {"value": o.values[k], "stderr": o.stderr.get(k)} for k in o.values},
-                     "observables": {k.split("/", 1)[1]: {"value": _finite(v), "stderr": _finite(e)}
-                                     for k, (v, e) in o.quantities.items() if k.startswith("obs/")}})
+        rows.append(FidelityFit(
+            fidelity=f, status=o.status, chi2=o.chi2, aic=o.aic, bic=o.bic, n_steps=o.n_steps,
+            parameters={k: {"value": o.values[k], "stderr": o.stderr.get(k)} for k in o.values},
+            observables={k.split("/", 1)[1]: {"value": _finite(v), "stderr": _finite(e)}
+                         for k, (v, e) in o.quantities.items() if k.startswith("obs/")}))
     return rows
 
 
@@ -893,14 +895,17 @@ def compare(scene, p: CouettePlan, opts):
         o = fits[fid][0]
         note = (f"2 ln(L_sep/L_shared) = {test['statistic']:.4g}, p = {test['p_value']:.3g} ({test['method']}"
                 + (f", {test['n_bootstrap']} draws" if test["n_bootstrap"] else "") + ")")
-        rows.append({**_compare_row("velocity+density", f"lam shared ({fid})", "one lam for both profiles",
-                                    [o]), "parameters": note})
+        from ._kind import Candidate
+
+        rows.append(dataclasses.replace(_compare_row("velocity+density", f"lam shared ({fid})",
+                                                     "one lam for both profiles", [o]), parameters=note))
         sep = test["separate"]
-        rows.append({"data": "velocity+density", "model": f"lam separate ({fid})", "formula": "lam_v and lam_rho",
-                     "k": o.n_free + 1, "n": o.n_points, "chi2": sep["chi2"], "aic": sep["aic"],
-                     "bic": sep["aic"] - 2 * (o.n_free + 1) + math.log(o.n_points) * (o.n_free + 1),
-                     "status": sep["status"], "converged": sep["status"] in ("converged", "at_bound"),
-                     "parameters": f"lam_v={test['lam_v']['value']:.4g}, lam_rho={test['lam_rho']['value']:.4g}"})
+        rows.append(Candidate(data="velocity+density", model=f"lam separate ({fid})", formula="lam_v and lam_rho",
+                              k=o.n_free + 1, n=o.n_points, chi2=sep["chi2"], aic=sep["aic"],
+                              bic=sep["aic"] - 2 * (o.n_free + 1) + math.log(o.n_points) * (o.n_free + 1),
+                              status=sep["status"], converged=sep["status"] in ("converged", "at_bound"),
+                              parameters=f"lam_v={test['lam_v']['value']:.4g}, "
+                              f"lam_rho={test['lam_rho']['value']:.4g}"))
     label = "velocity" + (f" ({len(p.ids)} profiles)" if p.multi else "")
     for fid in FIDELITIES:
         outs = [D.fit_one(pr, opts) for pr in _problems(scene, vel, fid)]
@@ -922,8 +927,10 @@ def _compare_row(data, model, formula, outs):
     status = max((o.status for o in outs), key=lambda s: ("converged", "at_bound", "not_converged",
                                                             "no_solution").index(s))
     params = "; ".join(", ".join(f"{k}={o.values[k]:.4g}" for k in o.free) for o in outs[:3])
-    return {"data": data, "model": model, "formula": formula, "k": sum(o.n_free for o in outs),
-            "n": sum(o.n_points for o in outs), "chi2": float(sum(o.chi2 for o in outs)),
-            "aic": float(sum(o.aic for o in outs)), "bic": float(sum(o.bic for o in outs)),
-            "status": status, "converged": all(o.converged for o in outs),
-            "parameters": params + ("; ..." if len(outs) > 3 else "")}
+    from ._kind import Candidate
+
+    return Candidate(data=data, model=model, formula=formula, k=sum(o.n_free for o in outs),
+                     n=sum(o.n_points for o in outs), chi2=float(sum(o.chi2 for o in outs)),
+                     aic=float(sum(o.aic for o in outs)), bic=float(sum(o.bic for o in outs)),
+                     status=status, converged=all(o.converged for o in outs),
+                     parameters=params + ("; ..." if len(outs) > 3 else ""))

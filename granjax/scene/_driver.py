@@ -30,16 +30,18 @@ import math
 import numpy as np
 
 from .._cache import Program
+from .._status import AT_BOUND as _AT_BOUND
+from .._status import SOLVER_MESSAGES as _MESSAGES
+from .._status import Status, of_fit, reason_text
 from .._threads import calls, workers
 from ._spec import bucket
 
 __all__ = ["Problem", "Outcome", "fit_one", "fit_many", "prefetch", "evaluate", "STATUSES", "FitOptions"]
 
-STATUSES = ("converged", "at_bound", "not_converged", "no_solution")
+STATUSES = tuple(s.value for s in Status if s is not Status.SIMULATED)
 NONFINITE = 1.0e6  # residual of a point where the model is not finite (e.g. h_stop = 0)
 NO_SOLUTION = math.nan  # residuals where the model has no solution: such a point is never accepted
 SMALL_CHUNK, CHUNK = 16, 512
-_AT_BOUND, _NOT_CONVERGED = 1, 8
 _MAX_SCALE_ROUNDS = 12
 
 
@@ -325,20 +327,39 @@ def _post_program(problem: Problem, batched: bool) -> Program:
 # --------------------------------------------------------------------------------------------
 
 
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """One start's fit of a problem, on the host: the solver's values, errors, covariance (of
+    the free parameters), chi2, convergence, steps, error-bar reason codes and solver status;
+    after the post program (:func:`_posted`) also its quantities ``q`` (name -> (value, error))
+    and whether the model has a solution (``exists``)."""
+
+    values: dict
+    stderr: dict
+    cov: np.ndarray
+    chi2: float
+    converged: bool
+    steps: int
+    codes: dict
+    status: int
+    free: tuple
+    q: dict | None = None
+    exists: bool | None = None
+
+
 def _x0(specs: dict) -> np.ndarray:
     return np.array([s.value for s in specs.values()], dtype=float)
 
 
-def _host(res, problem) -> dict:
-    """One member of a fit program's output as plain numpy."""
+def _host(res, problem) -> Start:
+    """One member of a fit program's output as a :class:`Start` (numpy)."""
     names = problem.names
-    return {"values": {k: float(np.asarray(res["values"][k])) for k in names},
-            "stderr": {k: float(np.asarray(res["stderr"][k])) for k in names},
-            "cov": np.asarray(res["covariance"], float), "chi2": float(np.asarray(res["chi2"])),
-            "converged": bool(np.asarray(res["converged"])), "steps": int(np.asarray(res["n_steps"])),
-            "codes": {n: int(c) for n, c in zip(names, np.asarray(res["reason_codes"]))},
-            "status": int(np.asarray(res["status"])), "free": problem.free,
-            "q": None, "exists": None}  # (from the post program: _with_post, _with_posts)
+    return Start(values={k: float(np.asarray(res["values"][k])) for k in names},
+                 stderr={k: float(np.asarray(res["stderr"][k])) for k in names},
+                 cov=np.asarray(res["covariance"], float), chi2=float(np.asarray(res["chi2"])),
+                 converged=bool(np.asarray(res["converged"])), steps=int(np.asarray(res["n_steps"])),
+                 codes={n: int(c) for n, c in zip(names, np.asarray(res["reason_codes"]))},
+                 status=int(np.asarray(res["status"])), free=problem.free)
 
 
 def _member(res, i) -> dict:
@@ -348,19 +369,19 @@ def _member(res, i) -> dict:
     return jax.tree_util.tree_map(lambda a: a[i], res)
 
 
-def _better(a: dict, b: dict | None) -> bool:
+def _better(a: Start, b: Start | None) -> bool:
     """Converged first, then the lower cost (finite only)."""
     if b is None:
-        return np.isfinite(a["chi2"])
-    if not np.isfinite(a["chi2"]):
+        return np.isfinite(a.chi2)
+    if not np.isfinite(a.chi2):
         return False
-    if a["converged"] != b["converged"]:
-        return a["converged"]
-    return a["chi2"] < b["chi2"] * (1 - 1e-12)
+    if a.converged != b.converged:
+        return a.converged
+    return a.chi2 < b.chi2 * (1 - 1e-12)
 
 
 def _preds(problem, best) -> dict:
-    return {b.table: np.asarray(best["q"][f"pred/{b.table}"][0])[:b.n] for b in problem.blocks}
+    return {b.table: np.asarray(best.q[f"pred/{b.table}"][0])[:b.n] for b in problem.blocks}
 
 
 def _chi2_blocks(problem, sigma, preds) -> dict:
@@ -400,7 +421,7 @@ def _m2loglike(problem: Problem, chi2_raw: dict, chi2_used: dict) -> float:
 _REFINE_ROUNDS, _REFINE_RTOL = 8, 1e-3
 
 
-def _refined(problem: Problem, best: dict) -> Problem | None:
+def _refined(problem: Problem, best: Start) -> Problem | None:
     """The problem with the weights of every block that refines them (one profile, an error
     rule with an ``auto`` floor: ``rule["refine"]``) taken from the fit ``best``; None where
     none moved by more than :data:`_REFINE_RTOL` (or the fit has no finite chi2).
@@ -413,7 +434,7 @@ def _refined(problem: Problem, best: dict) -> Problem | None:
     reweighted least squares) until the weights settle. Why: with the data's weights and a floor
     from a few points the intervals of a fit with an estimated scale cover less than they say
     (docs/validation.md §3)."""
-    if not np.isfinite(best["chi2"]):
+    if not np.isfinite(best.chi2):
         return None
     preds = _preds(problem, best)
     blocks, moved = [], False
@@ -441,7 +462,7 @@ def _refined(problem: Problem, best: dict) -> Problem | None:
     return dataclasses.replace(problem, blocks=tuple(blocks)) if moved else None
 
 
-def _refine(problem: Problem, best: dict, refit) -> tuple:
+def _refine(problem: Problem, best: Start, refit) -> tuple:
     """``(problem, best)`` after the weights' refinement (:func:`_refined`), refitting from the
     last values each round (``refit(sigma, best) -> best``)."""
     for _ in range(_REFINE_ROUNDS):
@@ -453,49 +474,33 @@ def _refine(problem: Problem, best: dict, refit) -> tuple:
     return problem, best
 
 
-_MESSAGES = {0: "converged", 1: "maximum number of steps reached before the tolerances were met",
-             2: "non-finite residuals or parameters", 3: "the solver failed (singular or divergent steps)"}
-_REASONS = {1: "at bound", 2: "singular J^T J", 4: "ill-conditioned J^T J", 8: "not converged",
-            16: "no degrees of freedom", 32: "fixed"}
-
-
-def _reason(code: int) -> str:
-    return "; ".join(t for bit, t in _REASONS.items() if code & bit)
-
-
-def _finish(problem: Problem, best: dict, sigma: dict, scales: dict) -> Outcome:
-    q = dict(best["q"])
+def _finish(problem: Problem, best: Start, sigma: dict, scales: dict) -> Outcome:
+    q = dict(best.q)
     preds = _preds(problem, best)
     for b in problem.blocks:
         q[f"pred/{b.table}"] = (preds[b.table], np.asarray(q[f"pred/{b.table}"][1])[:b.n])
     chi2_used = _chi2_blocks(problem, sigma, preds)
     chi2_raw = _chi2_blocks(problem, _raw_sigma(problem), preds)
-    exists = best["exists"]
-    at_bound = any(c & _AT_BOUND for c in best["codes"].values())
-    if not exists:
-        status, message = "no_solution", "the model has no solution for these data at the best parameters found"
-    elif not best["converged"]:
-        status, message = "not_converged", _MESSAGES.get(best["status"], "not converged")
-    elif at_bound:
-        status, message = "at_bound", "converged with a parameter at a bound"
-    else:
-        status, message = "converged", "converged"
-    reasons = {k: _reason(c) for k, c in best["codes"].items()}
-    return Outcome(problem=problem, values=best["values"], stderr=best["stderr"], reasons=reasons,
-                   free=best["free"], covariance=best["cov"], engine_converged=best["converged"],
-                   status=status, message=message, n_steps=best["steps"], sigma=sigma, scales=scales,
+    exists = best.exists
+    at_bound = any(c & _AT_BOUND for c in best.codes.values())
+    status = of_fit(bool(best.converged), at_bound, bool(exists)).value
+    message = {"no_solution": "the model has no solution for these data at the best parameters found",
+               "not_converged": _MESSAGES.get(best.status, "not converged"),
+               "at_bound": "converged with a parameter at a bound", "converged": "converged"}[status]
+    reasons = {k: reason_text(c) for k, c in best.codes.items()}
+    return Outcome(problem=problem, values=best.values, stderr=best.stderr, reasons=reasons,
+                   free=best.free, covariance=best.cov, engine_converged=best.converged,
+                   status=status, message=message, n_steps=best.steps, sigma=sigma, scales=scales,
                    chi2_blocks=chi2_used, chi2=float(sum(chi2_used.values())),
-                   n_points=sum(b.n for b in problem.blocks), n_free=len(best["free"]),
+                   n_points=sum(b.n for b in problem.blocks), n_free=len(best.free),
                    m2loglike=_m2loglike(problem, chi2_raw, chi2_used), quantities=q, exists=exists)
 
 
-def _scaled(best: dict, factor: float) -> dict:
+def _scaled(best: Start, factor: float) -> Start:
     """A fit with raw error bars, with every error scaled by the estimated factor."""
-    out = dict(best)
-    out["cov"] = best["cov"] * factor ** 2
-    out["stderr"] = {k: v * factor for k, v in best["stderr"].items()}
-    out["q"] = {k: (v, s * factor) for k, (v, s) in best["q"].items()}
-    return out
+    return dataclasses.replace(best, cov=best.cov * factor ** 2,
+                               stderr={k: v * factor for k, v in best.stderr.items()},
+                               q={k: (v, s * factor) for k, (v, s) in best.q.items()})
 
 
 def _estimate_scales(problem, best, refit):
@@ -506,21 +511,27 @@ def _estimate_scales(problem, best, refit):
     est = [b for b in problem.blocks if b.estimated]
     if not est:
         return best, sigma, {}
-    n_free = len(best["free"])
+    n_free = len(best.free)
     if len(problem.blocks) == 1:
         b = problem.blocks[0]
         s = _scales_update(problem, _chi2_blocks(problem, sigma, _preds(problem, best)), n_free)[b.table]
         return _scaled(best, s), {b.table: b.sigma * s}, {b.table: s}
     scales = {b.table: 1.0 for b in est}
     for _ in range(_MAX_SCALE_ROUNDS):
-        new = _scales_update(problem, _chi2_blocks(problem, _raw_sigma(problem), _preds(problem, best)), n_free)
-        done = all(abs(new[k] / scales[k] - 1) < 1e-6 for k in new)
-        scales = new
-        sigma = {b.table: b.sigma * scales.get(b.table, 1.0) for b in problem.blocks}
-        if done:
+        scales, sigma, settled = _scale_round(problem, best, scales)
+        if settled:
             break
         best = refit(sigma, best)
     return best, sigma, scales
+
+
+def _scale_round(problem: Problem, best: Start, scales: dict) -> tuple:
+    """One round of the error scales of a problem of several blocks: ``(scales, sigma,
+    settled)``, the scales from the fit ``best`` (:func:`_scales_update`), the blocks' errors
+    with them, and whether no scale moved by more than 1e-6 from ``scales``."""
+    new = _scales_update(problem, _chi2_blocks(problem, _raw_sigma(problem), _preds(problem, best)), len(best.free))
+    settled = all(abs(new[k] / scales[k] - 1) < 1e-6 for k in new)
+    return new, {b.table: b.sigma * new.get(b.table, 1.0) for b in problem.blocks}, settled
 
 
 def _post_args(problem: Problem, data: dict) -> tuple:
@@ -534,7 +545,7 @@ def _post_member(problem: Problem, values: dict, cov, data: dict) -> tuple:
     return np.array([values[k] for k in problem.names]), cov, data
 
 
-def _posted(r: dict, out) -> dict:
+def _posted(r: Start, out) -> Start:
     """Fit ``r`` with the post program's output: its quantities (cut out of the program's flat
     values and errors, in the order and shapes of its ``layout``) and whether the model has a
     solution."""
@@ -546,12 +557,12 @@ def _posted(r: dict, out) -> dict:
         stop = start + math.prod(shape)
         q[k] = (values[start:stop].reshape(shape).copy(), sd[start:stop].reshape(shape).copy())
         start = stop
-    return dict(r, q=q, exists=bool(exists))
+    return dataclasses.replace(r, q=q, exists=bool(exists))
 
 
-def _with_post(post: Program, problem: Problem, r: dict, data: dict) -> dict:
+def _with_post(post: Program, problem: Problem, r: Start, data: dict) -> Start:
     """Fit ``r`` with the post quantities at its values (one call of the post program)."""
-    return _posted(r, post(*_post_member(problem, r["values"], r["cov"], data), problem.grid))
+    return _posted(r, post(*_post_member(problem, r.values, r.cov, data), problem.grid))
 
 
 def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -> Outcome:
@@ -578,10 +589,10 @@ def fit_one(problem: Problem, opts: FitOptions = FitOptions(), *, starts=None) -
     best = _with_post(post, problem, r if best is None else best, data)  # (None: no finite start)
 
     def refit(sigma, best):
-        x0 = np.array([best["values"][k] for k in problem.names])
+        x0 = np.array([best.values[k] for k in problem.names])
         d = _data(problem, sizes, sigma)
         r = _host(prog(x0, d, problem.grid), problem)
-        return _with_post(post, problem, r, d) if np.isfinite(r["chi2"]) else best
+        return _with_post(post, problem, r, d) if np.isfinite(r.chi2) else best
 
     problem, best = _refine(problem, best, refit)
     best, sigma, scales = _estimate_scales(problem, best, refit)
@@ -625,9 +636,9 @@ def evaluate(problem: Problem, values: dict) -> Outcome:
     """The model at given parameter values (no fit): ``granjax simulate``."""
     sizes = _sizes([problem])
     k = len(problem.free)
-    best = {"values": dict(values), "stderr": {n: math.nan for n in problem.names},
-            "cov": np.full((k, k), np.nan), "chi2": math.nan, "converged": False, "steps": 0,
-            "codes": {n: 0 for n in problem.names}, "status": 0, "free": problem.free}
+    best = Start(values=dict(values), stderr={n: math.nan for n in problem.names}, cov=np.full((k, k), np.nan),
+                 chi2=math.nan, converged=False, steps=0, codes={n: 0 for n in problem.names}, status=0,
+                 free=problem.free)
     best = _with_post(_post_program(problem, batched=False), problem, best, _data(problem, sizes))
     out = _finish(problem, best, _raw_sigma(problem), {})
     out.status, out.message = ("no_solution", "the model has no solution at these parameter values") \
@@ -747,7 +758,7 @@ def _run_chunks(prog, members, size, grid, host, progress):
 def _with_posts(post: Program, items: list, grid) -> list:
     """Every fit of ``items`` (problem, fit, data) with its post quantities: one batched call of
     the post program (in chunks)."""
-    members = [_post_member(p, r["values"], r["cov"], d) for p, r, d in items]
+    members = [_post_member(p, r.values, r.cov, d) for p, r, d in items]
     return [_posted(r, o) for (_, r, _), o in zip(items, _run_members(post, members, grid, lambda o: o))]
 
 
@@ -803,12 +814,9 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
     for _ in range(_MAX_SCALE_ROUNDS if multi else 0):
         moving = []
         for i in multi:
-            p = problems[i]
-            new = _scales_update(p, _chi2_blocks(p, _raw_sigma(p), _preds(p, best[i])), len(best[i]["free"]))
-            if not all(abs(new[k] / scales[i][k] - 1) < 1e-6 for k in new):
+            scales[i], sigma[i], settled = _scale_round(problems[i], best[i], scales[i])
+            if not settled:
                 moving.append(i)
-            scales[i] = new
-            sigma[i] = {b.table: b.sigma * new.get(b.table, 1.0) for b in p.blocks}
         if not moving:
             break
         _refit_members(prog, post, problems, best, moving, [_data(problems[i], sizes, sigma[i]) for i in moving],
@@ -819,8 +827,8 @@ def fit_many(problems: list, opts: FitOptions = FitOptions(), *, starts_of=None,
 def _refit_members(prog, post, problems, best, moving, data, grid) -> None:
     """Refit problems ``moving`` on their new ``data`` from their last values, in one batch;
     ``best[i]`` is replaced where the refit has a finite chi2."""
-    refit = [(np.array([best[i]["values"][k] for k in problems[i].names]), d) for i, d in zip(moving, data)]
+    refit = [(np.array([best[i].values[k] for k in problems[i].names]), d) for i, d in zip(moving, data)]
     again = _run_members(prog, refit, grid, lambda o: _host(o, problems[0]))
-    kept = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r["chi2"])]
+    kept = [(i, r, d) for i, r, d in zip(moving, again, data) if np.isfinite(r.chi2)]
     for (i, _, _), r in zip(kept, _with_posts(post, [(problems[i], r, d) for i, r, d in kept], grid)):
         best[i] = r

@@ -809,7 +809,7 @@ def _profile_tables(scene, p, o):
     return profiles, Frame(cols)
 
 
-def _cutoff(scene, p, o) -> dict:
+def _cutoff(scene, p, o):
     """The cutoff constraints at the best fit: which are active, which cannot be reconciled,
     and (a flow table without h_stop data) the scale of h_stop that the runs allow."""
     c = p.data.constraints
@@ -831,8 +831,9 @@ def _cutoff(scene, p, o) -> dict:
             unreconciled.append(entry)
         elif gi > -10 * PENALTY_MARGIN:
             active.append(entry)
-    out = {"constraints": int(len(g)), "weight": PENALTY_WEIGHT, "margin": PENALTY_MARGIN,
-           "active": active, "unreconciled": unreconciled}
+    from ._result import Cutoff
+
+    bracket = None
     m = p.model
     if "flow" in m.tables and "h_stop" not in m.tables:
         hs = np.asarray(_h_stop_np(m, o.values, c["theta"]))
@@ -840,13 +841,14 @@ def _cutoff(scene, p, o) -> dict:
         hi = float(np.min(c["h"][flowing] / hs[flowing]))
         lo = float(np.max(c["h"][~flowing] / hs[~flowing])) if (~flowing).any() else 0.0
         lp = LENGTH_PARAM[m.family]
-        out["scale_bracket"] = {
+        bracket = {
             "parameter": lp, "factor_min": lo, "factor_max": hi,
             "min": lo * o.values[lp], "max": hi * o.values[lp],
             "meaning": (f"the flow table fixes beta/{lp}; multiplying {lp} and beta by a factor in "
                         f"[factor_min, factor_max) keeps every flowing run above h_stop and every stopped "
                         "run at or below it")}
-    return out
+    return Cutoff(constraints=int(len(g)), weight=PENALTY_WEIGHT, margin=PENALTY_MARGIN, active=tuple(active),
+                  unreconciled=tuple(unreconciled), scale_bracket=bracket)
 
 
 # --------------------------------------------------------------------------------------------
@@ -910,9 +912,12 @@ def _variant(scene, **changes):
 
 
 def _row(data, model, formula, o):
-    return {"data": data, "model": model, "formula": formula, "k": o.n_free, "n": o.n_points,
-            "chi2": o.chi2, "aic": o.aic, "bic": o.bic, "status": o.status, "converged": o.converged,
-            "parameters": ", ".join(f"{k}={o.values[k]:.4g}" for k in o.free[:8]) + (", ..." if len(o.free) > 8 else "")}
+    from ._kind import Candidate
+
+    return Candidate(data=data, model=model, formula=formula, k=o.n_free, n=o.n_points, chi2=o.chi2,
+                     aic=o.aic, bic=o.bic, status=o.status, converged=o.converged,
+                     parameters=", ".join(f"{k}={o.values[k]:.4g}" for k in o.free[:8])
+                     + (", ..." if len(o.free) > 8 else ""))
 
 
 def compare(scene, p: InclinePlan, opts):

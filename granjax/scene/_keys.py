@@ -25,7 +25,11 @@ from pathlib import Path
 
 from .._errors import DataError, OutputError
 from .._text import safe
-from ._schemas import TABLE_KINDS, schema
+from ._schemas import schema, table_kinds
+
+#: the built-in kinds' tables (``granjax keys`` and ``granjax init`` cover those: a plugin kind
+#: documents its own)
+TABLE_KINDS = {k: t for k, t in table_kinds().items() if k in ("couette", "incline")}
 
 __all__ = ["reference", "misplaced", "init_scene", "read_header", "map_columns", "DOC"]
 
@@ -543,7 +547,7 @@ def init_scene(scene_kind: str, table, out=None) -> str:
     there, a new file (never over an existing one), and the table's path is relative to it."""
     from ._couette import parameter_names
     from ._incline import LENGTH_PARAM, InclineModel
-    from ._load import KIND_KEYS, KIND_OPTIONS, TABLE_COLUMNS
+    from ._load import kind_keys, kind_options, table_columns
 
     if scene_kind not in TABLE_KINDS:
         raise DataError(f"init: unknown scene kind {safe(scene_kind)!r}; the kinds are "
@@ -564,8 +568,8 @@ def init_scene(scene_kind: str, table, out=None) -> str:
     except ValueError:  # another drive (Windows)
         rel = str(table.resolve())
     by_ending = ("tsv" if table.suffix.lower() in (".tsv", ".tab") else "csv")
-    other = {k for o, keys in KIND_KEYS.items() if o != scene_kind for k in keys}
-    other |= {k for o, keys in KIND_OPTIONS.items() if o != scene_kind for k in keys}
+    other = {k for o, keys in kind_keys().items() if o != scene_kind for k in keys}
+    other |= {k for o, keys in kind_options().items() if o != scene_kind for k in keys}
     skip = {"couette": {"g"}, "incline": {"y"}}[scene_kind]  # refused by the loader for the kind
 
     lines = [f"# granjax scene ({scene_kind}) for the table {safe(table.name)}, written by "
@@ -576,7 +580,7 @@ def init_scene(scene_kind: str, table, out=None) -> str:
              "#", f"# Columns of {safe(table.name)}:"]
     for name in names:
         canon = next((c for c, n in mapped.items() if n == name), None)
-        used = canon is not None and any(canon in TABLE_COLUMNS[TABLE_KINDS[scene_kind][t]] + ("profile_id",)
+        used = canon is not None and any(canon in table_columns(TABLE_KINDS[scene_kind][t]) + ("profile_id",)
                                          for t in tables)
         lines.append(f"#   {safe(name)} -> {canon}" if used else
                      f"#   {safe(name)}: not used ({'not a column of the tables below' if canon else 'not recognised'};"
@@ -600,7 +604,7 @@ def init_scene(scene_kind: str, table, out=None) -> str:
     for t in tables:
         lines.append("")
         kind = TABLE_KINDS[scene_kind][t]
-        cols = TABLE_COLUMNS[kind] + ("profile_id",)
+        cols = table_columns(kind) + ("profile_id",)
         aliases = {c: n for c, n in mapped.items() if c in cols and c != n}
         s = schema(kind)
         lines += [f"[data.{t}]"] + _comment(f"{s['title']}: columns {_columns_text(kind).replace('`', '')}.")

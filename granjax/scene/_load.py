@@ -29,33 +29,29 @@ import numpy as np
 
 from .._errors import DataError
 from .._text import safe
-from ._schemas import TABLE_KINDS, schema, validator
+from ._kind import kinds, scene_kind, table_spec
+from ._schemas import row_schema, validator
 from ._tables import LIMITS, RawTable, check_readable_file, from_frame, read_table, to_float
 
-__all__ = ["Problems", "Scene", "Table", "load_scene", "TABLE_COLUMNS"]
+__all__ = ["Problems", "Scene", "Table", "load_scene", "table_columns"]
 
 LENGTH_UNITS_M = {"um": 1e-6, "mm": 1e-3, "cm": 1e-2, "m": 1.0}
 VELOCITY_UNITS_MS = {"mm/s": 1e-3, "cm/s": 1e-2, "m/s": 1.0}
 _MAX_LISTED = 12
 
-#: Scene-level keys that belong to one scene kind only.
-KIND_KEYS = {"couette": ("fidelity", "lam_link"),
-             "incline": ("xi_family", "froude", "angle_factor", "flow_rule", "h_start_law",
-                         "profile_xi")}
-KIND_OPTIONS = {"couette": ("wall_at", "n_layers", "shared_lambda_bootstrap"), "incline": ("base_slip", "solid_fraction")}
-
-#: Sort keys of each table kind (after profile_id), in order; every other column follows.
-SORT_KEYS = {"couette_velocity": ("n",), "couette_density": ("n",),
-             "incline_flow": ("theta_deg", "h", "u"), "h_stop": ("theta_deg",),
-             "h_start": ("theta_deg",), "profile": ("theta_deg", "h", "z")}
+def kind_keys() -> dict:
+    """Scene kind -> the scene-level keys that belong to it only (``fidelity``, ``xi_family``, ...)."""
+    return {name: tuple(k.keys) for name, k in kinds().items()}
 
 
-def _table_columns(kind: str) -> tuple[str, ...]:
-    return tuple(k for k in schema(kind)["properties"] if k != "profile_id")
+def kind_options() -> dict:
+    """Scene kind -> the ``[options]`` keys that belong to it only."""
+    return {name: tuple(k.options) for name, k in kinds().items()}
 
 
-#: Canonical columns of every table kind (the row schema's properties).
-TABLE_COLUMNS = {kind: _table_columns(kind) for kinds in TABLE_KINDS.values() for kind in kinds.values()}
+def table_columns(kind: str) -> tuple[str, ...]:
+    """Canonical columns of a table kind (its row schema's properties, without profile_id)."""
+    return tuple(k for k in row_schema(kind)["properties"] if k != "profile_id")
 
 
 class Problems:
@@ -372,17 +368,17 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
 
     kind = raw["scene"]
     probs = Problems(f"scene {label}")
-    allowed = TABLE_KINDS[kind]
+    allowed = {t: spec.kind for t, spec in scene_kind(kind).tables.items()}
     for name in raw["data"]:
         if name not in allowed:
             probs.add(f"key data.{safe(name)}: a {kind} scene has no table {safe(name)!r}"
                       f"{did_you_mean(name, allowed)} (its tables: {', '.join(allowed)})")
-    for other, keys in KIND_KEYS.items():
+    for other, keys in kind_keys().items():
         if other != kind:
             for key in keys:
                 if key in raw:
                     probs.add(f"key {key}: is an option of {other} scenes, not used by a {kind} scene")
-    for other, keys in KIND_OPTIONS.items():
+    for other, keys in kind_options().items():
         if other != kind:
             for key in keys:
                 if key in raw.get("options", {}):
@@ -393,7 +389,7 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
             probs.add(f"data[{safe(name)!r}]: no such table in the scene")
     probs.raise_if_any()
 
-    units = _check_units(kind, dict(raw.get("units", {})), raw["data"], probs)
+    units = scene_kind(kind).check_units(dict(raw.get("units", {})), raw["data"], probs)
     options = dict(raw.get("options", {}))
     wall = options.get("wall_at")
     if wall is not None and wall > LIMITS.layer:
@@ -419,36 +415,6 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
     return Scene(kind=kind, path=path, base_dir=base, raw=raw, tables=tables, units=units,
                  options=options, parameters=dict(raw.get("parameters", {})),
                  title=raw.get("title"))
-
-
-def _check_units(kind, units, tables, probs) -> dict:
-    length = units.get("length", "d")
-    units["length"] = length
-    if kind == "couette":
-        units.setdefault("velocity", "arbitrary")
-        if "g" in units:
-            probs.add("key units.g: gravity does not enter the Couette model")
-        return units
-    # incline: g in the data's own units, so that Fr = u / sqrt(g_eff h [cos theta])
-    if length == "d":
-        vel = units.setdefault("velocity", "sqrt(g d)")
-        if vel not in ("sqrt(g d)", "arbitrary"):
-            probs.add(f"key units.velocity: velocities in {vel!r} with lengths in bead diameters "
-                      "need the bead size: give units.length in mm or m, or velocities in 'sqrt(g d)'")
-        if "g" in units and units["g"] != 1.0:
-            probs.add("key units.g: with lengths in d and velocities in sqrt(g d), g = 1 by definition")
-        units["g_eff"] = 1.0
-    else:
-        vel = units.setdefault("velocity", "m/s")
-        if vel == "sqrt(g d)":
-            probs.add(f"key units.velocity: 'sqrt(g d)' goes with lengths in 'd', not {length!r}")
-            return units
-        g = units.setdefault("g", 9.81)
-        units["g_eff"] = None if vel == "arbitrary" else g * LENGTH_UNITS_M[length] / VELOCITY_UNITS_MS[vel] ** 2
-    if units.get("g_eff") is None and "flow" in tables:
-        probs.add("key units.velocity: a flow table needs a velocity unit (the Froude number is "
-                  "dimensionless), not 'arbitrary'")
-    return units
 
 
 # --------------------------------------------------------------------------------------------
@@ -549,7 +515,7 @@ def _canonical_id(x) -> str:
 
 def _apply_aliases(raw: RawTable, name, kind, columns, probs) -> dict | None:
     """``{canonical name: array}`` of the file's columns after ``columns = {canon = "file"}``."""
-    known = TABLE_COLUMNS[kind] + ("profile_id",)
+    known = table_columns(kind) + ("profile_id",)
     cols = dict(raw.columns)
     ok = True
     for canon, src in columns.items():
@@ -575,9 +541,9 @@ def _apply_aliases(raw: RawTable, name, kind, columns, probs) -> dict | None:
 
 
 def _missing_required(kind, cols, name, label, probs) -> bool:
-    row_schema = schema(kind)
-    missing = [c for c in row_schema.get("required", []) if c not in cols]
-    either = row_schema.get("x-one-of-columns")
+    rules = row_schema(kind)
+    missing = [c for c in rules.get("required", []) if c not in cols]
+    either = rules.get("x-one-of-columns")
     if either and not any(c in cols for c in either):
         missing.append(" or ".join(either))
     if not missing:
@@ -597,7 +563,7 @@ def _missing_required(kind, cols, name, label, probs) -> bool:
 
 def _check_values(kind, name, label, values, keep_mask, rows, probs) -> None:
     """Range rules of the row schema, vectorised (minimum, exclusive bounds, integers)."""
-    props = schema(kind)["properties"]
+    props = row_schema(kind)["properties"]
     for col, v in values.items():
         rule = props.get(col, {})
         bad = np.zeros(len(v), bool)
@@ -648,7 +614,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                 raws.append(raw)
     if len(probs.items) > n_before or not raws:
         return None
-    known = TABLE_COLUMNS[kind]
+    known = table_columns(kind)
     aliases = dict(spec.get("columns") or {})
     constants = dict(spec.get("constants") or {})
     keep = dict(spec.get("keep") or {})
@@ -657,8 +623,9 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
         if cname not in known:
             probs.add(f"key data.{name}.constants: {safe(cname)!r} is not a column of a {name} table"
                       f"{did_you_mean(cname, known)} (its columns: {', '.join(known)})")
-    if ytr is not None and scene_kind != "couette":
-        probs.add(f"key data.{name}.y: distances from a wall are for Couette tables")
+    if ytr is not None and "y" not in known:
+        probs.add(f"key data.{name}.y: distances from a wall are for tables with positions y (a "
+                  f"{name} table has the columns {', '.join(known)})")
     if len(probs.items) > n_before:
         return None
     multi_file = len(raws) > 1
@@ -787,7 +754,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
 
 def _sort(table: Table) -> Table:
     """Canonical row order: profile (natural order), the kind's keys, then every other column."""
-    keys = [c for c in SORT_KEYS[table.kind] if c in table.columns]
+    keys = [c for c in table_spec(table.kind).sort if c in table.columns]
     keys += [c for c in table.columns if c not in keys]
     ranks = {pid: i for i, pid in enumerate(table.ids)}
     pid_rank = np.array([ranks[p] for p in table.profile_id], dtype=np.int64)
@@ -795,42 +762,17 @@ def _sort(table: Table) -> Table:
     return table.subset(order)
 
 
-def _finish(table: Table, units, scene_kind, probs) -> Table | None:
-    name, kind = table.name, table.kind
-    row_schema = schema(kind)
-    label = ", ".join(safe(f, 160) for f in table.files)
-    # Couette: layers from distances
-    if scene_kind == "couette" and "n" not in table.columns:
-        if units["length"] != "d" and "bead_diameter" not in units:
-            probs.add(f"distances y are in {units['length']!r}: give units.bead_diameter (the layer "
-                      "thickness, in the same unit) to turn them into layers n", file=label)
-            return None
-        bd = 1.0 if units["length"] == "d" else float(units["bead_diameter"])
-        y = table.columns["y"]
-        if units["length"] != "d" and np.max(y) < bd:
-            probs.add(f"the bead diameter {bd:g} {units['length']} is larger than the whole profile "
-                      f"(y reaches {np.max(y):g} {units['length']}): check units.bead_diameter and "
-                      "units.length", file=label)
-            return None
-        n = y / bd
-        deep = float(np.max(n)) if len(n) else 0.0
-        if units["length"] != "d" and deep > LAYERS_IMPLAUSIBLE:
-            probs.add(f"with units.bead_diameter = {bd:g} {units['length']} the profile is "
-                      f"{deep:,.0f} layers deep (y reaches {np.max(y):g} {units['length']}); a shear "
-                      f"zone is a few to a few hundred grains: is bead_diameter in {units['length']}, "
-                      "the unit of the scene's lengths?", file=label)
-            return None
-        if units["length"] != "d" and deep > LAYERS_SUSPICIOUS:
-            table.notes.append(f"{name}: with bead_diameter = {bd:g} {units['length']} the profile "
-                               f"spans {deep:,.0f} layers (more than {LAYERS_SUSPICIOUS}): check "
-                               "units.bead_diameter")
-        frac = np.abs(n - np.round(n))
-        if np.all(frac < 1e-6):
-            n = np.round(n)
-        else:
-            table.notes.append(f"{name}: distances y are not whole layers; the model is evaluated at "
-                               "fractional layer positions n = y / bead_diameter")
-        table.columns["n"] = n
+def _finish(table: Table, units, kind_name, probs) -> Table | None:
+    """The scene kind's preparation (:meth:`~granjax.scene.SceneKind.prepare_table`), the
+    layer limit, the canonical order, duplicates and the smallest size per profile (the row
+    schema's ``x-unique`` and ``x-min-rows``), then the kind's own checks
+    (:meth:`~granjax.scene.SceneKind.check_table`)."""
+    kind = scene_kind(kind_name)
+    table = kind.prepare_table(table, units, probs)
+    if table is None:
+        return None
+    name = table.name
+    rules = row_schema(table.kind)
     if "n" in table.columns:
         big = np.flatnonzero(table.columns["n"] > LIMITS.layer)
         for i in big[:5]:
@@ -839,38 +781,18 @@ def _finish(table: Table, units, scene_kind, probs) -> Table | None:
                       f"({LIMITS.layer}); is the column in layers?", file=f, row=r, column="n")
         if len(big):
             return None
-    # incline: angles in degrees
-    if "theta_deg" in table.columns:
-        th = table.columns["theta_deg"]
-        if len(th) and np.all(np.abs(th) < 2.0):
-            probs.add(f"every angle in column 'theta_deg' is below 2 degrees (largest {np.max(th):g}): "
-                      "are they in radians? The column is in degrees", file=label, column="theta_deg")
-            return None
-    # incline profiles: keep 0 <= z <= h
-    if kind == "profile":
-        inside = (table.columns["z"] >= 0) & (table.columns["z"] <= table.columns["h"])
-        if not inside.any():
-            probs.add(f"no row of table {name!r} lies inside the flowing layer 0 <= z <= h "
-                      "(check that z is the height above the base, in the unit of h)", file=label)
-            return None
-        if (~inside).any():
-            table.notes.append(f"{name}: {int((~inside).sum())} row(s) with z < 0 or z > h (outside "
-                               "the flowing layer) dropped")
-            table = table.subset(inside)
     table = _sort(table)
-    # duplicates, table size and plausibility, per profile
-    uniq = [c for c in row_schema.get("x-unique", []) if c in table.columns]
-    min_rows = int(row_schema.get("x-min-rows", 2))
+    label = ", ".join(safe(f, 160) for f in table.files)
+    uniq = [c for c in rules.get("x-unique", []) if c in table.columns]
+    together = [c for c in table_spec(table.kind).unique_by if c in table.columns]
+    min_rows = int(rules.get("x-min-rows", 2))
     for pid, idx in _profiles(table):
         where = f" profile {safe(pid)!r}" if pid != "all" else ""
         for c in uniq:
             vals = table.columns[c][idx]
             # the canonical order sorts by the unique key first (profiles: theta, h, then z)
-            if kind == "profile":
-                key = np.stack([table.columns["theta_deg"][idx], table.columns["h"][idx], vals], 1)
-                same = np.flatnonzero(np.all(np.diff(key, axis=0) == 0, axis=1))
-            else:
-                same = np.flatnonzero(np.diff(vals) == 0)
+            key = np.stack([table.columns[k][idx] for k in (together or [c])], 1)
+            same = np.flatnonzero(np.all(np.diff(key, axis=0) == 0, axis=1))
             for k in same[:5]:
                 (_, r1), (f2, r2) = table.where(idx[k]), table.where(idx[k + 1])
                 probs.add(f"duplicate {'layer' if c == 'n' else c} {c} = {vals[k]:g}{where} "
@@ -879,69 +801,8 @@ def _finish(table: Table, units, scene_kind, probs) -> Table | None:
             f = table.files[int(table.file_index[idx[0]])] if len(idx) else label
             probs.add(f"table {name!r}{where} has {len(idx)} usable row(s); at least {min_rows} "
                       "are needed", file=f)
-        if kind == "profile":
-            for c in ("theta_deg", "h"):
-                if len(np.unique(table.columns[c][idx])) > 1:
-                    probs.add(f"profile {safe(pid)!r}: column {c!r} must be constant within a profile "
-                              f"(found {len(np.unique(table.columns[c][idx]))} values); give each "
-                              "profile its own profile_id", file=label, column=c)
-    _data_the_model_cannot_describe(table, probs)
-    if scene_kind == "incline":
-        _incline_geometry(table, units, probs)
+    kind.check_table(table, units, probs)
     return table
-
-
-#: steady dense flows down a rough incline: angles between these (degrees) are plausible; the
-#: Pouliquen flow rule and h_stop law are measured between about 18 and 35 degrees (glass beads,
-#: sand), steady flow needs tan(theta) between mu_1 and mu_2, and beyond ~60 degrees no granular
-#: material flows steadily (it accelerates)
-ANGLE_PLAUSIBLE = (5.0, 60.0)
-#: every angle below this (in a theta_deg column) reads as radians (pi/2 = 1.571)
-ANGLE_RADIANS = 1.6
-#: thickness in grain diameters: a flowing layer h below the first is thinner than half a grain
-#: (surely a unit mistake, exit 2; h_stop and h_start are not checked there, as h_stop -> 0 where
-#: tan(theta) -> mu_2); any thickness above the second gets a note (dense flows run 2-100 d)
-THICKNESS_GRAINS = (0.5, 1000.0)
-
-
-def _incline_geometry(table: Table, units, probs) -> None:
-    """Plausibility of an incline table's angles and thicknesses in the scene's units: exit 2
-    where the numbers are surely in another unit (angles that are all radians, layers thinner
-    than half a grain), a note where they are only unusual (see the constants above)."""
-    label = ", ".join(safe(f, 160) for f in table.files)
-    th = table.columns.get("theta_deg")
-    if th is not None and len(th):
-        if np.max(th) < ANGLE_RADIANS:
-            probs.add(f"table {table.name!r}: every angle in theta_deg is below {ANGLE_RADIANS:g} "
-                      f"(largest {np.max(th):g}): these read as radians; give degrees (theta_deg = "
-                      "degrees(theta))", file=label, column="theta_deg")
-            return
-        lo, hi = ANGLE_PLAUSIBLE
-        odd = (th < lo) | (th > hi)
-        if odd.any():
-            table.notes.append(f"{table.name}: {int(odd.sum())} row(s) with an angle outside {lo:g}-{hi:g} "
-                               f"degrees (from {np.min(th):g} to {np.max(th):g}), where steady dense flow is "
-                               "unusual: check theta_deg")
-    bd = 1.0 if units.get("length", "d") == "d" else units.get("bead_diameter")
-    if bd is None:
-        return
-    unit = units.get("length", "d")
-    for col in ("h", "h_stop", "h_start"):
-        h = table.columns.get(col)
-        if h is None or not len(h):
-            continue
-        grains = h / float(bd)
-        thin, thick = THICKNESS_GRAINS
-        if col == "h" and np.min(grains) < thin:  # (h_stop -> 0 at mu_2: thin deposits are physical)
-            i = int(np.argmin(grains))
-            f, r = table.where(i)
-            probs.add(f"thickness {h[i]:g} {unit} is {grains[i]:.3g} grain diameters (bead_diameter = {bd:g} "
-                      f"{unit}), thinner than half a grain: check units.length and units.bead_diameter",
-                      file=f, row=r, column=col)
-        elif np.max(grains) > thick:
-            table.notes.append(f"{table.name}: column {col} reaches {np.max(grains):,.0f} grain diameters "
-                               f"(bead_diameter = {bd:g} {unit}); dense-flow layers are rarely more than "
-                               f"{thick:,.0f}: check units.length and units.bead_diameter")
 
 
 def _profiles(table: Table):
@@ -950,59 +811,12 @@ def _profiles(table: Table):
     return [(pid, groups[pid]) for pid in table.ids]
 
 
-#: a Couette profile deeper than this many layers (positions / bead_diameter) is refused: the
-#: bead diameter is surely in another unit than the positions
-LAYERS_IMPLAUSIBLE = 2_000
-#: deeper than this, a note
-LAYERS_SUSPICIOUS = 500
-#: a Couette profile whose far half's median velocity is this many times its near half's is
-#: measured from the wrong wall (exit 2)
-RISE_FACTOR = 2.0
-
-
-def _rises_away_from_the_wall(n, v) -> tuple[float, float, float] | None:
-    """``(median v near, median v far, split n)`` where a Couette profile's velocity rises away
-    from the moving wall at n = 0: the median velocity of the layers beyond the median layer is
-    more than :data:`RISE_FACTOR` times that of the layers up to it, and the largest velocity
-    lies beyond it (the model's velocity decays strictly with n, so a profile measured from the
-    moving wall has its large velocities near it; a profile of noise about zero is not flagged).
-    None otherwise."""
-    if len(n) < 4:
-        return None
-    split = float(np.median(n))
-    near, far = v[n <= split], v[n > split]
-    if len(near) == 0 or len(far) == 0:
-        return None
-    a, b = float(np.median(near)), float(np.median(far))
-    rising = b > 0 and b > RISE_FACTOR * max(a, 0.0) and np.max(far) >= np.max(near)
-    return (a, b, split) if rising else None
-
-
-def _data_the_model_cannot_describe(table: Table, probs) -> None:
-    """Velocity profiles with no positive velocity at all, or (Couette) rising away from the
-    moving wall: no flow the models could describe."""
-    col = {"couette_velocity": "v", "profile": "v"}.get(table.kind)
-    if col is None:
-        return
-    for pid, idx in _profiles(table):
-        v = table.columns[col][idx]
-        if table.kind == "couette_velocity" and np.any(v > 0):
-            rise = _rises_away_from_the_wall(table.columns["n"][idx], v)
-            if rise is not None:
-                where = f" profile {safe(pid)!r}" if pid != "all" else ""
-                probs.add(f"table {table.name!r}{where}: the velocity rises away from the moving wall "
-                          f"(median v {rise[0]:.4g} at layers n <= {rise[2]:g}, {rise[1]:.4g} beyond): "
-                          "the model's n = 0 is the layer at the moving wall. Are the positions "
-                          f"measured from the other wall? Then give data.{table.name}.y = {{ column = "
-                          "\"<your column>\", wall_at = <the moving wall's position> }} (n = |wall_at - "
-                          "y| / bead_diameter)", file=", ".join(safe(table.files[i], 160)
-                                                                for i in sorted(set(table.file_index[idx]))),
-                          column=col)
-                continue
-        if len(v) and not np.any(v > 0):
-            where = f" profile {safe(pid)!r}" if pid != "all" else ""
-            what = "zero" if np.all(v == 0) else "zero or negative"
-            probs.add(f"table {table.name!r}{where}: every velocity is {what}; the model describes "
-                      "a flowing layer (v > 0 next to the moving wall or at the surface)",
-                      file=", ".join(safe(table.files[i], 160) for i in sorted(set(table.file_index[idx]))),
-                      column=col)
+def no_flow(table: Table, pid, v, column: str, probs) -> None:
+    """A velocity profile with no positive velocity at all: no flow a model could describe."""
+    if len(v) and not np.any(v > 0):
+        where = f" profile {safe(pid)!r}" if pid != "all" else ""
+        what = "zero" if np.all(v == 0) else "zero or negative"
+        idx = table.groups.get(pid, ())
+        files = ", ".join(safe(table.files[i], 160) for i in sorted(set(table.file_index[idx])))
+        probs.add(f"table {table.name!r}{where}: every velocity is {what}; the model describes "
+                  "a flowing layer (v > 0 next to the moving wall or at the surface)", file=files, column=column)

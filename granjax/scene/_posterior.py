@@ -139,12 +139,13 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
         f", replica exchange of {len(post.betas)} tempered replicas per chain" if exchange else "")
         + ", the fit's own Gaussian likelihood, flat priors inside the bounds" + (
             f"; the cutoff constraints as one-sided walls {width:g} wide in ln h" if width else ""))
-    result.extra["posterior"] = {
-        "sampler": sampler, "num_chains": num_chains, "num_warmup": num_warmup,
-        "num_samples": num_samples, "seed": seed, "divergences": [int(d) for d in post.divergences],
-        "temperatures": [float(b) for b in post.betas], "cutoff_width": width,
-        "swap_acceptance": np.asarray(post.swap_acceptance, float).round(4).tolist(),
-        "why": why, "summary": summary, "file": "posterior.csv"}
+    from ._result import PosteriorSummary
+
+    result.extra["posterior"] = PosteriorSummary(
+        sampler=sampler, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples, seed=seed,
+        divergences=tuple(int(d) for d in post.divergences), temperatures=tuple(float(b) for b in post.betas),
+        cutoff_width=width, swap_acceptance=np.asarray(post.swap_acceptance, float).round(4).tolist(),
+        why=why, summary=summary, file="posterior.csv")
     panel, series, x, y = [], [], [], []
     for name, d in post.draws.items():
         d = np.asarray(d, float)

@@ -66,7 +66,7 @@ def report(r) -> str:
         for f in r.fidelities:
             lines.append(f"    {f['fidelity']:>10}: chi2 = {f['chi2']:.6g}, AIC = {f['aic']:.6g} ({f['status']})")
     for name, test in (r.tests or {}).items():
-        if isinstance(test, dict) and "verdict" in test:
+        if "verdict" in test:
             lines.append(f"  [[test {name}]] {test['verdict']}")
     if r.cutoff:
         c = r.cutoff

@@ -164,6 +164,125 @@ class Statistics:
         return jsonable(dataclasses.asdict(self))
 
 
+class Record:
+    """A typed part of a result that reads like the mapping result.json writes for it:
+    ``part["key"]``, ``part.get(key)``, ``key in part`` and ``part.keys()`` are those of
+    :meth:`to_dict` (a frozen dataclass's fields; None-valued optional fields left out)."""
+
+    #: fields written only where they are not None
+    _OPTIONAL: tuple = ()
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for k in self._OPTIONAL:
+            if d[k] is None:
+                d.pop(k)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    def __getitem__(self, key):
+        return self.to_dict()[key]
+
+    def __contains__(self, key) -> bool:
+        return key in self.to_dict()
+
+    def get(self, key, default=None):
+        return self.to_dict().get(key, default)
+
+    def keys(self):
+        return self.to_dict().keys()
+
+
+@dataclasses.dataclass(frozen=True)
+class SharedLambdaTest(Record):
+    """The likelihood-ratio test of one lambda shared by a Couette scene's velocity and density
+    (:func:`granjax.scene._shared_lambda.shared_lambda_test`; ``result.tests["shared_lambda"]``).
+
+    ``statistic``: 2 ln(L_separate / L_shared); ``p_value`` by ``method`` (``chi2``, ``f`` or
+    ``bootstrap``), with the other paths' ``p_value_chi2`` and ``p_value_f`` (F(1, ``dof_f``));
+    ``scales_estimated``: the tables whose error scale was estimated; ``lam_shared``, ``lam_v``,
+    ``lam_rho``: ``{"value", "stderr"}``; ``separate``: the separate fit's status, chi2, AIC;
+    ``testable``: whether the density shows a free-volume profile at all; ``verdict``: in words.
+    A bootstrap adds ``n_bootstrap``, ``mc_error`` (of the p-value), ``effective_dof`` (the mean
+    statistic of the draws), ``bootstrap_statistic_quantiles`` and ``chi2_size`` (the chi-square
+    test's actual size on these data)."""
+
+    statistic: float
+    p_value: float
+    method: str
+    p_value_chi2: float
+    p_value_f: float | None
+    dof_f: int
+    scales_estimated: tuple
+    fidelity: str
+    lam_shared: dict
+    lam_v: dict
+    lam_rho: dict
+    separate: dict
+    parameters_at_bounds: tuple
+    testable: bool
+    verdict: str
+    n_bootstrap: int = 0
+    mc_error: float | None = None
+    effective_dof: float | None = None
+    bootstrap_statistic_quantiles: dict | None = None
+    chi2_size: dict | None = None
+
+    _OPTIONAL = ("mc_error", "effective_dof", "bootstrap_statistic_quantiles", "chi2_size")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cutoff(Record):
+    """An incline fit's cutoff constraints at the best fit (``result.cutoff``): how many runs
+    constrain h_stop/h_start (``constraints``), the penalty's ``weight`` and ``margin``, the
+    ``active`` and ``unreconciled`` runs, and (a flow table without h_stop data) the
+    ``scale_bracket`` of h_stop's length that the runs allow."""
+
+    constraints: int
+    weight: float
+    margin: float
+    active: tuple
+    unreconciled: tuple
+    scale_bracket: dict | None = None
+
+    _OPTIONAL = ("scale_bracket",)
+
+
+@dataclasses.dataclass(frozen=True)
+class FidelityFit(Record):
+    """One fidelity's fit of a Couette scene, each at its own optimum (``result.fidelities``):
+    its status, chi2, AIC, BIC, steps, parameters and observables (``{"value", "stderr"}``)."""
+
+    fidelity: str
+    status: str
+    chi2: float
+    aic: float
+    bic: float
+    n_steps: int
+    parameters: dict
+    observables: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class PosteriorSummary(Record):
+    """The posterior of a fit (``result.extra["posterior"]``, result.json's ``posterior``): the
+    sampler in words, its settings, divergences per chain, the tempered ladder and its swap
+    acceptance, why tempering was switched on (``why``), the per-parameter ``summary`` (mean,
+    sd, quantiles, R-hat, ESS) and the draws' ``file``."""
+
+    sampler: str
+    num_chains: int
+    num_warmup: int
+    num_samples: int
+    seed: int | None
+    divergences: tuple
+    temperatures: tuple
+    cutoff_width: float | None
+    swap_acceptance: list
+    why: str
+    summary: dict
+    file: str
+
+
 class Frame:
     """A small column table: ordered columns of equal-length 1-D arrays (numbers or strings)."""
 
@@ -272,7 +391,7 @@ class SceneResult:
         simulated."""
         if self.statistics is not None:
             return self.statistics.status
-        return "converged"
+        return "simulated" if self.operation == "simulate" else "converged"
 
     @property
     def failed(self) -> bool:

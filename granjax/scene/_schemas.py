@@ -5,7 +5,7 @@ One copy: the package data ``granjax/schemas/*.json`` (loaded here with ``import
 table spec once (``$defs/table``).
 
 Schemas: ``couette_velocity``, ``couette_density``, ``incline_flow``, ``h_stop``, ``h_start``,
-``profile`` (one per table kind: each describes one *row*; extra ``x-granjax`` keys give the
+``profile`` (one per built-in table kind: each describes one *row*; extra ``x-granjax`` keys give the
 table-level rules: ``x-one-of-columns``, ``x-unique``, ``x-min-rows``), ``scene`` (the TOML scene
 file) and ``result`` (``result.json``).
 """
@@ -27,25 +27,69 @@ SCHEMA_NAMES = (
     "result",
 )
 
-#: table name in a scene file -> table-kind schema, per scene kind
-TABLE_KINDS = {
-    "couette": {"velocity": "couette_velocity", "density": "couette_density"},
-    "incline": {"flow": "incline_flow", "h_stop": "h_stop", "h_start": "h_start", "profile": "profile"},
-}
+def table_kinds() -> dict:
+    """Scene kind -> {table name in a scene file -> table kind (its row schema)}, of every
+    registered kind (:mod:`granjax.scene._kind`)."""
+    from ._kind import kinds
+
+    return {name: {t: spec.kind for t, spec in k.tables.items()} for name, k in kinds().items()}
 
 
 @functools.lru_cache(maxsize=None)
 def schema(name: str) -> dict:
-    """The JSON Schema ``name`` (see :data:`SCHEMA_NAMES`) as a dict."""
+    """The JSON Schema ``name`` (see :data:`SCHEMA_NAMES`) as a dict: the package's file (the
+    scene schema without the keys of plugin kinds: :func:`scene_schema` has them)."""
     if name not in SCHEMA_NAMES:
         raise KeyError(f"no schema {name!r}; known: {', '.join(SCHEMA_NAMES)}")
     text = resources.files("granjax").joinpath("schemas", f"{name}.json").read_text("utf-8")
     return json.loads(text)
 
 
+def row_schema(table_kind: str) -> dict:
+    """The row schema of a table kind: a built-in kind's package file, or the one a plugin
+    kind's :class:`~granjax.scene.TableSpec` carries."""
+    from ._kind import table_spec
+
+    spec = table_spec(table_kind)
+    return dict(spec.row_schema) if spec.row_schema is not None else schema(table_kind)
+
+
+@functools.lru_cache(maxsize=None)
+def scene_schema() -> dict:
+    """The scene file's schema with every registered kind: the package's ``scene.json``, its
+    ``scene`` enum, ``data`` tables, top-level keys and ``[options]`` extended by the plugin
+    kinds' declarations (a built-in kind's keys are in the file already)."""
+    import copy
+
+    from ._kind import kinds
+
+    s = copy.deepcopy(schema("scene"))
+    props = s["properties"]
+    for name, k in kinds().items():
+        if name not in props["scene"]["enum"]:
+            props["scene"]["enum"].append(name)
+            props["scene"]["description"] += f"; {name} ({k.description})"
+        for t in k.tables:
+            props["data"]["properties"].setdefault(t, {"$ref": "#/$defs/table"})
+        for key, frag in k.keys.items():
+            if frag is not None:
+                props.setdefault(key, dict(frag))
+        for key, frag in k.options.items():
+            if frag is not None:
+                props["options"]["properties"].setdefault(key, dict(frag))
+    return s
+
+
 @functools.lru_cache(maxsize=None)
 def validator(name: str):
+    """A jsonschema validator of ``name`` (``"scene"``: :func:`scene_schema`)."""
     import jsonschema
 
-    s = schema(name)
+    s = scene_schema() if name == "scene" else schema(name)
     return jsonschema.Draft202012Validator(s)
+
+
+def forget() -> None:
+    """Drop the schemas built from the registry (a kind was registered or removed)."""
+    scene_schema.cache_clear()
+    validator.cache_clear()

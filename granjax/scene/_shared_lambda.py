@@ -128,7 +128,8 @@ def _resampled(problem, outcome, rng, tables=None, noise=None):
     the data: its weights are then as noisy in the draws as in the data. (With the weights of
     the data held fixed the bootstrap's statistic was narrower than the test's: 10.7 +/- 1.8 %
     rejections at a nominal 5 %.)"""
-    from ._spec import ERROR_COLUMN, rule_sigmas
+    from ._kind import table_spec
+    from ._spec import rule_sigmas
 
     noise = outcome if noise is None else noise
     blocks = []
@@ -139,7 +140,7 @@ def _resampled(problem, outcome, rng, tables=None, noise=None):
         else:
             y = pred + outcome.sigma[b.table] * rng.standard_normal(b.n)
         t = (tables or {}).get(b.table)
-        if b.estimated and t is not None and ERROR_COLUMN[t.kind] not in t.columns:
+        if b.estimated and t is not None and table_spec(t.kind).error not in t.columns:
             sig, rule = rule_sigmas(t.kind, y, {k: v for k, v in b.x.items() if k in ("n", "z")},
                                     np.zeros(b.n, dtype=int), t.error_model)
             blocks.append(dataclasses.replace(b, y=y, sigma=sig, rule={**b.rule, **rule}))
@@ -347,7 +348,10 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
                            f"so lam_rho is not identified and the p-value is no evidence for a shared "
                            f"lambda; {numbers}")
     profile = _profile(scene, sep_plan, sep, fid, opts, profile_points)
-    return test, profile
+    from ._result import SharedLambdaTest
+
+    test.update(scales_estimated=tuple(estimated), parameters_at_bounds=tuple(boundary))
+    return SharedLambdaTest(**test), profile
 
 
 def _f_type_p_value(stat: float, n: int, dof: int) -> float | None:

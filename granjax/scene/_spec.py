@@ -16,6 +16,7 @@ import numpy as np
 
 from .._text import safe
 from ._load import Problems, Table, did_you_mean
+from ._kind import table_spec
 
 __all__ = ["ParamSpec", "Block", "merge_parameters", "sigmas", "bucket"]
 
@@ -104,16 +105,6 @@ class Block:
         return int(len(self.y))
 
 
-ERROR_COLUMN = {"couette_velocity": "v_err", "couette_density": "rho_err", "incline_flow": "u_err",
-                "h_stop": "h_stop_err", "h_start": "h_start_err", "profile": "v_err"}
-VALUE_COLUMN = {"couette_velocity": "v", "couette_density": "rho", "incline_flow": "u",
-                "h_stop": "h_stop", "h_start": "h_start", "profile": "v"}
-#: (relative, floor) of the error rule where a table has no error column
-DEFAULT_RULE = {"couette_velocity": (0.05, "auto"), "profile": (0.05, "auto"),
-                "incline_flow": (0.05, 0.0), "h_stop": (0.05, 0.0), "h_start": (0.05, 0.0),
-                "couette_density": (0.0, "scatter")}
-
-
 def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool = False) -> tuple[np.ndarray, dict]:
     """One-sigma errors of a table's values (canonical rows ``rows``) and the rule used.
 
@@ -139,8 +130,8 @@ def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool =
     from the scatter (the covariance rescaled by the reduced chi-square), which the rule says.
     """
     rows = np.arange(table.n_rows) if rows is None else np.asarray(rows)
-    col = ERROR_COLUMN[table.kind]
-    vcol = VALUE_COLUMN[table.kind]
+    spec = table_spec(table.kind)
+    col, vcol = spec.error, spec.value
     if col in table.columns:
         if scale_errors:
             return table.columns[col][rows].astype(float), {
@@ -158,8 +149,9 @@ def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, erro
     profile ids and ``error_model``. The parametric bootstrap applies it to each draw again, so
     that its statistics include the weights' own noise (:mod:`granjax.scene._shared_lambda`)."""
     em = dict(error_model or {})
-    d_rel, d_floor = DEFAULT_RULE[kind]
-    col, vcol = ERROR_COLUMN[kind], VALUE_COLUMN[kind]
+    spec = table_spec(kind)
+    d_rel, d_floor = spec.rule
+    col, vcol = spec.error, spec.value
     rel = float(em.get("relative", d_rel))
     floor = em.get("floor", d_floor)
     if floor not in ("auto", "scatter") and rel == 0 and float(floor) == 0:

@@ -1,0 +1,168 @@
+"""The incline scene kind: flows down a rough inclined plane, the flow rule, h_stop and h_start
+curves and velocity profiles (docs/physics.md §2). Model, plan and result:
+:mod:`granjax.scene._incline`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..._text import safe
+from .._kind import SceneKind, TableSpec
+
+#: steady dense flows down a rough incline: angles between these (degrees) are plausible; the
+#: Pouliquen flow rule and h_stop law are measured between about 18 and 35 degrees (glass beads,
+#: sand), steady flow needs tan(theta) between mu_1 and mu_2, and beyond ~60 degrees no granular
+#: material flows steadily (it accelerates)
+ANGLE_PLAUSIBLE = (5.0, 60.0)
+#: every angle below this (in a theta_deg column) reads as radians (pi/2 = 1.571)
+ANGLE_RADIANS = 1.6
+#: thickness in grain diameters: a flowing layer h below the first is thinner than half a grain
+#: (surely a unit mistake, exit 2; h_stop and h_start are not checked there, as h_stop -> 0 where
+#: tan(theta) -> mu_2); any thickness above the second gets a note (dense flows run 2-100 d)
+THICKNESS_GRAINS = (0.5, 1000.0)
+
+
+def _units(units, tables, probs) -> dict:
+    """g in the data's own units, so that Fr = u / sqrt(g_eff h [cos theta])."""
+    from .._load import LENGTH_UNITS_M, VELOCITY_UNITS_MS
+
+    length = units.get("length", "d")
+    units["length"] = length
+    if length == "d":
+        vel = units.setdefault("velocity", "sqrt(g d)")
+        if vel not in ("sqrt(g d)", "arbitrary"):
+            probs.add(f"key units.velocity: velocities in {vel!r} with lengths in bead diameters "
+                      "need the bead size: give units.length in mm or m, or velocities in 'sqrt(g d)'")
+        if "g" in units and units["g"] != 1.0:
+            probs.add("key units.g: with lengths in d and velocities in sqrt(g d), g = 1 by definition")
+        units["g_eff"] = 1.0
+    else:
+        vel = units.setdefault("velocity", "m/s")
+        if vel == "sqrt(g d)":
+            probs.add(f"key units.velocity: 'sqrt(g d)' goes with lengths in 'd', not {length!r}")
+            return units
+        g = units.setdefault("g", 9.81)
+        units["g_eff"] = None if vel == "arbitrary" else g * LENGTH_UNITS_M[length] / VELOCITY_UNITS_MS[vel] ** 2
+    if units.get("g_eff") is None and "flow" in tables:
+        probs.add("key units.velocity: a flow table needs a velocity unit (the Froude number is "
+                  "dimensionless), not 'arbitrary'")
+    return units
+
+
+def _geometry(table, units, probs) -> None:
+    """Plausibility of an incline table's angles and thicknesses in the scene's units: exit 2
+    where the numbers are surely in another unit (angles that are all radians, layers thinner
+    than half a grain), a note where they are only unusual (see the constants above)."""
+    label = ", ".join(safe(f, 160) for f in table.files)
+    th = table.columns.get("theta_deg")
+    if th is not None and len(th):
+        if np.max(th) < ANGLE_RADIANS:
+            probs.add(f"table {table.name!r}: every angle in theta_deg is below {ANGLE_RADIANS:g} "
+                      f"(largest {np.max(th):g}): these read as radians; give degrees (theta_deg = "
+                      "degrees(theta))", file=label, column="theta_deg")
+            return
+        lo, hi = ANGLE_PLAUSIBLE
+        odd = (th < lo) | (th > hi)
+        if odd.any():
+            table.notes.append(f"{table.name}: {int(odd.sum())} row(s) with an angle outside {lo:g}-{hi:g} "
+                               f"degrees (from {np.min(th):g} to {np.max(th):g}), where steady dense flow is "
+                               "unusual: check theta_deg")
+    bd = 1.0 if units.get("length", "d") == "d" else units.get("bead_diameter")
+    if bd is None:
+        return
+    unit = units.get("length", "d")
+    for col in ("h", "h_stop", "h_start"):
+        h = table.columns.get(col)
+        if h is None or not len(h):
+            continue
+        grains = h / float(bd)
+        thin, thick = THICKNESS_GRAINS
+        if col == "h" and np.min(grains) < thin:  # (h_stop -> 0 at mu_2: thin deposits are physical)
+            i = int(np.argmin(grains))
+            f, r = table.where(i)
+            probs.add(f"thickness {h[i]:g} {unit} is {grains[i]:.3g} grain diameters (bead_diameter = {bd:g} "
+                      f"{unit}), thinner than half a grain: check units.length and units.bead_diameter",
+                      file=f, row=r, column=col)
+        elif np.max(grains) > thick:
+            table.notes.append(f"{table.name}: column {col} reaches {np.max(grains):,.0f} grain diameters "
+                               f"(bead_diameter = {bd:g} {unit}); dense-flow layers are rarely more than "
+                               f"{thick:,.0f}: check units.length and units.bead_diameter")
+
+
+class Incline(SceneKind):
+    name = "incline"
+    description = "an inclined plane: flow rule, h_stop and h_start curves, velocity profiles"
+    tables = {"flow": TableSpec("incline_flow", "u", "u_err", ("theta_deg", "h", "u")),
+              "h_stop": TableSpec("h_stop", "h_stop", "h_stop_err", ("theta_deg",)),
+              "h_start": TableSpec("h_start", "h_start", "h_start_err", ("theta_deg",)),
+              "profile": TableSpec("profile", "v", "v_err", ("theta_deg", "h", "z"), (0.05, "auto"),
+                                   unique_by=("theta_deg", "h", "z"))}
+    keys = {"xi_family": None, "froude": None, "angle_factor": None, "flow_rule": None,
+            "h_start_law": None, "profile_xi": None}
+    options = {"base_slip": None, "solid_fraction": None}
+
+    def check_units(self, units, tables, probs):
+        return _units(units, tables, probs)
+
+    def prepare_table(self, table, units, probs):
+        """Angles in degrees, and profile rows inside the flowing layer 0 <= z <= h."""
+        label = ", ".join(safe(f, 160) for f in table.files)
+        th = table.columns.get("theta_deg")
+        if th is not None and len(th) and np.all(np.abs(th) < 2.0):
+            probs.add(f"every angle in column 'theta_deg' is below 2 degrees (largest {np.max(th):g}): "
+                      "are they in radians? The column is in degrees", file=label, column="theta_deg")
+            return None
+        if table.kind != "profile":
+            return table
+        inside = (table.columns["z"] >= 0) & (table.columns["z"] <= table.columns["h"])
+        if not inside.any():
+            probs.add(f"no row of table {table.name!r} lies inside the flowing layer 0 <= z <= h "
+                      "(check that z is the height above the base, in the unit of h)", file=label)
+            return None
+        if (~inside).any():
+            table.notes.append(f"{table.name}: {int((~inside).sum())} row(s) with z < 0 or z > h (outside "
+                               "the flowing layer) dropped")
+            table = table.subset(inside)
+        return table
+
+    def check_table(self, table, units, probs):
+        from .._load import _profiles, no_flow
+
+        if table.kind == "profile":
+            label = ", ".join(safe(f, 160) for f in table.files)
+            for pid, idx in _profiles(table):
+                for c in ("theta_deg", "h"):
+                    if len(np.unique(table.columns[c][idx])) > 1:
+                        probs.add(f"profile {safe(pid)!r}: column {c!r} must be constant within a profile "
+                                  f"(found {len(np.unique(table.columns[c][idx]))} values); give each "
+                                  "profile its own profile_id", file=label, column=c)
+                no_flow(table, pid, table.columns["v"][idx], "v", probs)
+        _geometry(table, units, probs)
+
+    def plan(self, scene, fidelity=None):
+        from .. import _incline
+
+        return _incline.plan(scene)
+
+    def fit(self, scene, plan, *, options, progress):
+        from .. import _incline
+
+        return _incline.fit(scene, plan, options, progress)
+
+    def simulate(self, scene, plan, fidelity=None):
+        from .. import _incline
+
+        return _incline.simulate(scene, plan)
+
+    def compare(self, scene, plan, *, options):
+        from .. import _incline
+
+        return _incline.compare(scene, plan, options)
+
+    def figures(self, result, curves):
+        from ...plot import _scene
+
+        return _scene._incline_figures(result, curves)
+
+
+KIND = Incline()

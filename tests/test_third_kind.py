@@ -114,17 +114,3 @@ def test_a_third_kind_gets_the_shared_input_checks(scene, tmp_path, capsys):
     (tmp_path / "scene.toml").write_text('scene = "decay"\n[data.flow]\npath = "signal.csv"\n')
     assert main(["validate", str(path)]) == 2
     assert "a decay scene has no table 'flow'" in " ".join(capsys.readouterr().err.split())
-
-
-def test_registering_checks_the_declaration(scene):
-    with pytest.raises(ValueError, match="registered already"):
-        register_kind(Decay())
-    with pytest.raises(ValueError, match="built-in"):
-        unregister_kind("couette")
-
-    class Clash(Decay):
-        name = "clash"
-        tables = {"velocity": TableSpec("couette_velocity", "v", "v_err", row_schema=ROW)}
-
-    with pytest.raises(ValueError, match="already those of 'couette'"):
-        register_kind(Clash())

@@ -23,7 +23,8 @@ from collections.abc import Mapping
 
 from .._errors import DataError
 
-__all__ = ["Candidate", "SceneKind", "TableSpec", "kinds", "register_kind", "scene_kind", "table_spec"]
+__all__ = ["Candidate", "SceneKind", "TableSpec", "kinds", "known", "register_kind", "scene_kind", "table_spec",
+           "unregister_kind"]
 
 #: entry-point group of plugin kinds (``name = "package.module:KIND"``, a SceneKind instance)
 ENTRY_POINTS = "granjax.scene_kinds"
@@ -214,7 +215,28 @@ def _entry_points() -> None:
 
     for ep in metadata.entry_points(group=ENTRY_POINTS):
         if ep.name not in _KINDS:
-            register_kind(ep.load())
+            try:
+                register_kind(ep.load())
+            except Exception as exc:  # a broken plugin: said where a scene names it (known)
+                _FAILED[ep.name] = f"{ep.value}: {type(exc).__name__}: {exc}"
+
+
+#: plugin kinds of the entry-point group that failed to load: name -> why
+_FAILED: dict = {}
+
+
+def known(name: str) -> bool:
+    """Whether a scene kind ``name`` is registered, the plugins of the entry-point group loaded
+    once where it is not yet."""
+    _builtin()
+    if name not in _KINDS:
+        _entry_points()
+        if name in _FAILED:
+            from .._text import safe
+
+            raise DataError(f"The scene kind {safe(name)!r} is a plugin (entry point {ENTRY_POINTS!r}) that "
+                            f"failed to load: {safe(_FAILED[name], 300)}.")
+    return name in _KINDS
 
 
 def kinds() -> dict:
@@ -226,9 +248,7 @@ def kinds() -> dict:
 def scene_kind(name: str) -> SceneKind:
     """The registered kind ``name`` (plugins of the entry-point group loaded once, on a miss);
     KeyError if there is none."""
-    _builtin()
-    if name not in _KINDS:
-        _entry_points()
+    known(name)
     return _KINDS[name]
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from .._errors import DataError
 from .._text import safe
-from ._kind import kinds, scene_kind, table_spec
+from ._kind import kinds, known, scene_kind, table_spec
 from ._schemas import row_schema, validator
 from ._tables import LIMITS, RawTable, check_readable_file, from_frame, read_table, to_float
 
@@ -362,6 +362,8 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
         for name in data:
             raw_data.setdefault(name, {})
         raw = {**raw, "data": raw_data}
+    if isinstance(raw.get("scene"), str):
+        known(raw["scene"])  # a plugin kind of the entry-point group, loaded before the schema asks
     probs = _schema_problems(raw, label)
     _number_problems(raw, probs)
     probs.raise_if_any()

@@ -195,3 +195,44 @@ def test_surface_velocities_give_the_depth_averaged_flow_rule():
     scene["data"] = {"flow": {}, "h_stop": {"velocity": "surface"}}
     with pytest.raises(granjax.DataError, match="velocity"):
         granjax.fit_scene(scene, data=data, progress=False)
+
+
+def test_surface_velocities_with_a_basal_slip():
+    """``[data.flow] slip = s``: surface velocities of runs that slip by s u_surface at the base
+    average to (3/5 + 2/5 s) u_surface (docs/physics.md §2), which recovers beta; a scene whose
+    profiles fit a base slip reports their slip fraction v_slip / v(h) and notes a flow table
+    converted with another one."""
+    s = 0.3
+    data, beta = _chute(surface=True)
+    data["flow"]["u"] *= 0.6 / (0.6 + 0.4 * s)  # the same runs' surface velocity, slipping by s
+    scene = {"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"},
+             "data": {"flow": {"velocity": "surface", "slip": s}, "h_stop": {}}}
+    res = granjax.fit_scene(scene, data=data, progress=False)
+    b = res.parameters["beta"]
+    assert abs(b.value - beta) < 3 * b.stderr, (b.value, b.stderr)
+    np.testing.assert_allclose(res.curves["flow"]["u_mean"], (0.6 + 0.4 * s) * res.curves["flow"]["u"])
+    assert "slip of 0.3" in res.options["flow_velocity"]
+    scene["data"]["flow"] = {"slip": s}  # slip without surface velocities means nothing
+    with pytest.raises(granjax.DataError, match="slip"):
+        granjax.fit_scene(scene, data=data, progress=False)
+
+    # two profiles v = v_b + A (h^1.5 - (h - z)^1.5), slipping by v_b / v(h) = 0.25 and 0.40
+    rows = []
+    for pid, th, h, frac in (("p1", 24.0, 20.0, 0.25), ("p2", 27.0, 25.0, 0.40)):
+        z = np.linspace(0.0, h, 15)
+        amp = 0.01
+        vb = frac / (1 - frac) * amp * h ** 1.5
+        rows += [(pid, th, h, zz, vb + amp * (h ** 1.5 - (h - zz) ** 1.5)) for zz in z]
+    prof = pd.DataFrame(rows, columns=["profile_id", "theta_deg", "h", "z", "v"])
+    prof["v_err"] = 1e-3 * prof["v"].max()
+    res = granjax.fit_scene({"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"},
+                             "options": {"base_slip": True}, "data": {"profile": {}}},
+                            data={"profile": prof}, progress=False)
+    assert res.options["profile_slip_fraction"] == pytest.approx((0.25 + 0.40) / 2, rel=1e-6)
+    # with a flow table of surface velocities converted without slip: a note names the profiles' slip
+    data, _ = _chute(surface=True)
+    res = granjax.fit_scene({"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"},
+                             "options": {"base_slip": True},
+                             "data": {"flow": {"velocity": "surface"}, "h_stop": {}, "profile": {}}},
+                            data={**data, "profile": prof}, progress=False)
+    assert any("give [data.flow] slip = 0.325" in n for n in res.notes), res.notes

@@ -285,8 +285,14 @@ class InclineModel:
 # data: blocks, constraints, defaults
 
 
-#: depth average over surface velocity of the Bagnold profile v ~ 1 - (1 - z/h)^(3/2) (no slip)
-SURFACE_TO_MEAN = {"mean": 1.0, "surface": 0.6}
+def mean_over_surface(table) -> float:
+    """u_mean / u of a flow table: 1 for depth averages; for surface velocities the depth average
+    of the Bagnold profile with a basal slip v_b = slip u_s (docs/physics.md §2),
+    v(z) = v_b + (u_s - v_b) (1 - (1 - z/h)^(3/2)) averages to v_b + (3/5)(u_s - v_b), so
+    u_mean / u_s = 3/5 + (2/5) slip (3/5 without slip)."""
+    if table.velocity != "surface":
+        return 1.0
+    return 0.6 + 0.4 * float(table.slip)
 
 
 def froude_conversion(theta, h, g, convention) -> np.ndarray:
@@ -326,9 +332,9 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
         th = np.radians(ft.columns["theta_deg"][rows])
         h = ft.columns["h"][rows]
         sig_u, rule = sigmas(ft, rows, scale_errors=bool(scene.options.get("scale_errors", False)))
-        # surface velocities: the depth average of the Bagnold profile without slip is 3/5 of the
-        # surface value (physics.md §2), so the flow rule is fitted to 3/5 u_surface
-        conv = froude_conversion(th, h, g, convention) * SURFACE_TO_MEAN.get(ft.velocity, 1.0)
+        # surface velocities: the flow rule is fitted to the depth average of the Bagnold profile,
+        # (3/5 + 2/5 slip) u_surface (physics.md §2)
+        conv = froude_conversion(th, h, g, convention) * mean_over_surface(ft)
         fr = u[rows] * conv
         med = float(np.median(fr))
         if med > 100 or med < 1e-4:
@@ -606,7 +612,7 @@ def result(scene, p: InclinePlan, o, operation):
         if b.table == "flow":
             ft = scene.tables["flow"]
             rows = b.index
-            to_mean = SURFACE_TO_MEAN.get(ft.velocity, 1.0)
+            to_mean = mean_over_surface(ft)
             conv = froude_conversion(b.x["theta"], b.x["h"], m.g, m.convention) * to_mean
             hs = np.asarray(_h_stop_np(m, o.values, b.x["theta"]))
             mean = {"u_mean": ft.columns["u"][rows] * to_mean} if ft.velocity == "surface" else {}
@@ -672,10 +678,17 @@ def result(scene, p: InclinePlan, o, operation):
                "flow_rule": m.flow_rule, "h_start_law": m.h_start_law, "profile_xi": m.profile_xi,
                "g_data_units": m.g, "units": {k: v for k, v in scene.units.items() if k != "g_eff"},
                "base_slip": m.base_slip, "solid_fraction": m.solid_fraction, "loss": scene.options.get("loss", "linear"),
-               **({"flow_velocity": ("surface: the flow rule is fitted to the depth average u_mean = 3/5 u "
-                                     "(Bagnold profile without slip)") if scene.tables["flow"].velocity == "surface"
-                   else "mean (depth-averaged u)"} if "flow" in scene.tables else {}),
+               **({"flow_velocity": _flow_velocity(scene.tables["flow"])} if "flow" in scene.tables else {}),
                "fidelity_requested": None, "fidelity": None, "fidelity_reason": None}
+    slip = _profile_slip(p, o) if m.base_slip and "profile" in m.tables else None
+    if slip is not None:
+        options["profile_slip_fraction"] = slip
+        ft = scene.tables.get("flow")
+        if ft is not None and ft.velocity == "surface" and abs(ft.slip - slip) > SLIP_NOTE:
+            notes.append(f"the profiles' fitted basal slip is {slip:.3g} of their surface velocity (mean over "
+                         f"{len(m.profiles)} profile(s)), the flow table's surface velocities were converted with "
+                         f"slip = {ft.slip:g}: where the flow runs slip like the profiles, give [data.flow] slip = "
+                         f"{slip:.3g} (u_mean = (3/5 + 2/5 slip) u_surface)")
     stats = B.statistics(o) if operation == "fit" else None
     tables = B.table_info(scene, o)
     stopped = _stopped_runs(scene, p, o)
@@ -691,6 +704,39 @@ def result(scene, p: InclinePlan, o, operation):
                        correlation=B.correlation(o) if operation == "fit" else None, statistics=stats,
                        options=options, tables=tables, notes=notes + B.gof_notes(stats), profiles=profiles,
                        curves=curves, cutoff=cutoff, extra=extra, outcome=o if operation == "fit" else None)
+
+
+#: a note where the flow table's slip differs from the profiles' fitted one by more than this
+SLIP_NOTE = 0.05
+
+
+def _profile_slip(p, o) -> float:
+    """The mean over a scene's profiles of v_slip / v(h): each profile's fitted basal slip over
+    its model's surface velocity (what ``[data.flow] slip`` means for a flow table)."""
+    m = p.model
+    theta, h, angle, prof = [], [], [], []
+    a_index = {a: i for i, a in enumerate(m.angles)}
+    for i, pid in enumerate(m.profiles):
+        th_deg, hh, _ = p.data.profile_meta[pid]
+        theta.append(math.radians(th_deg))
+        h.append(hh)
+        angle.append(a_index[angle_label(th_deg)])
+        prof.append(i)
+    x = {"theta": np.asarray(theta), "h": np.asarray(h), "z": np.asarray(h),
+         "angle": np.asarray(angle, dtype=np.int32), "profile": np.asarray(prof, dtype=np.int32)}
+    surface = np.asarray(m.profile_v(o.values, x), float)
+    slips = np.array([o.values[f"v_slip[{pid}]"] for pid in m.profiles]) / surface
+    return float(np.mean(slips))
+
+
+def _flow_velocity(table) -> str:
+    """What the flow rule was fitted to, in words (result.json ``options.flow_velocity``)."""
+    if table.velocity != "surface":
+        return "mean (depth-averaged u)"
+    if table.slip:
+        return (f"surface: the flow rule is fitted to the depth average u_mean = {mean_over_surface(table):.4g} u "
+                f"(Bagnold profile with a basal slip of {table.slip:g} u: 3/5 + 2/5 slip)")
+    return "surface: the flow rule is fitted to the depth average u_mean = 3/5 u (Bagnold profile without slip)"
 
 
 def _master_curve(o, flow, profiles):

@@ -120,6 +120,8 @@ class Table:
     comment_lines: int = 0
     #: incline flow tables: what ``u`` measures, ``"mean"`` (depth average) or ``"surface"``
     velocity: str = "mean"
+    #: incline flow tables of surface velocities: the basal slip over the surface velocity
+    slip: float = 0.0
     #: the file's own columns, under the user's names and as read (strings or numbers), for the
     #: canonical rows: passed through to the output tables (:func:`granjax.scene._build.with_user_columns`)
     user: dict = dataclasses.field(default_factory=dict)
@@ -744,10 +746,14 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   file_index=np.concatenate([p[2] for p in parts]).astype(int),
                   row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
                   error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts),
-                  comment_lines=sum(r.comment_lines for r in raws), velocity=spec.get("velocity", "mean"))
+                  comment_lines=sum(r.comment_lines for r in raws), velocity=spec.get("velocity", "mean"),
+                  slip=float(spec.get("slip", 0.0)))
     if "velocity" in spec and kind != "incline_flow":
         probs.add(f"[data.{name}] velocity = {safe(repr(spec['velocity']), 40)}: says what an incline flow "
                   "table's u column measures (mean or surface); this table has no u column")
+    if "slip" in spec and (kind != "incline_flow" or spec.get("velocity") != "surface"):
+        probs.add(f"[data.{name}] slip = {safe(repr(spec['slip']), 40)}: the basal slip relates surface "
+                  "velocities to the depth average; it needs an incline flow table with velocity = \"surface\"")
     table = _finish(table, units, scene_kind, probs)
     if table is None or len(probs.items) > n_before:
         return None

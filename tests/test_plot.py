@@ -312,3 +312,29 @@ def test_every_character_of_the_labels_has_a_glyph(tmp_path):
         ax.set_xlabel("".join(chars))
         fig.savefig(tmp_path / "glyphs.png")
     assert not [str(w.message) for w in caught]
+
+
+def test_collapse_gives_every_angle_its_own_colour():
+    """The scene's master-curve figure with 12 angles: 12 distinct colours (the default cycle
+    of 10 would repeat), none of them the profiles' or the stopped runs'."""
+    import math
+
+    from granjax.plot._scene import scene_figures
+    from granjax.scene import fit_scene
+
+    rng = np.random.default_rng(3)
+    mu1, mu2, L, beta = math.tan(math.radians(20)), math.tan(math.radians(34)), 4.0, 0.136
+    theta = np.repeat(np.arange(21.0, 33.0), 3)
+    t = np.tan(np.radians(theta))
+    hs = L * (mu2 - t) / (t - mu1)
+    h = hs * rng.uniform(2.0, 6.0, theta.size)
+    u = beta * h / hs * np.sqrt(h) * (1 + 0.02 * rng.normal(size=theta.size))
+    ts = np.tan(np.radians(np.arange(21.0, 33.0)))
+    res = fit_scene({"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"},
+                     "data": {"flow": {}, "h_stop": {}}},
+                    data={"flow": pd.DataFrame({"theta_deg": theta, "h": h, "u": u}),
+                          "h_stop": pd.DataFrame({"theta_deg": np.arange(21.0, 33.0), "h_stop": L * (mu2 - ts) / (ts - mu1)})},
+                    progress=False)
+    fd = {f.stem: f for f in scene_figures(res)}["incline_collapse"]
+    runs = [s for s in fd.series if s.name.startswith("flow runs")]
+    assert len(runs) == 12 and len({s.color for s in runs}) == 12

@@ -402,10 +402,16 @@ def _incline_figures(result, fr):
                         [Panel("master curve", "h / h_stop(θ)", fr_label, ymin_zero=True)])
         xmax = 0.0
         if flow is not None:
+            from matplotlib.colors import to_hex
+
+            from ._common import angle_colors
+
+            # one colour per angle from a sequential map (the default cycle repeats after 10 angles)
+            shade = angle_colors(flow[C.THETA_DEG])
             for th in np.unique(flow[C.THETA_DEG]):
                 sel = flow[C.THETA_DEG] == th
                 fd.add("master curve", f"flow runs θ = {th:g}°", flow[C.H_OVER_H_STOP][sel], flow[C.FR][sel],
-                       flow[C.FR_ERR_USED][sel])
+                       flow[C.FR_ERR_USED][sel], color=to_hex(shade[float(np.round(th, 6))]))
             xmax = max(xmax, float(np.nanmax(flow[C.H_OVER_H_STOP][np.isfinite(flow[C.H_OVER_H_STOP])], initial=0)))
             stopped = _stopped(result)
             if stopped:
@@ -413,7 +419,7 @@ def _incline_figures(result, fr):
                        [0.0] * len(stopped), style="open", color="0.3")
         if profiles is not None and C.H_OVER_H_STOP in profiles:
             fd.add("master curve", "profiles (depth average)", profiles[C.H_OVER_H_STOP], profiles[C.FR],
-                   profiles[C.FR_ERR_USED], color="C4")
+                   profiles[C.FR_ERR_USED], color="C3")
             xmax = max(xmax, float(np.nanmax(profiles[C.H_OVER_H_STOP])))
         line = fr.get("master")
         if line is not None:

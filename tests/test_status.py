@@ -44,5 +44,6 @@ def test_typed_parts_read_like_their_json():
     d = t.to_dict()
     assert "mc_error" not in d and d["scales_estimated"] == ["velocity"] and t["lam_v"]["value"] == 2.1
     assert "verdict" in t and t.get("chi2_size") is None
+    assert dict(t) == d and len(t) == len(d) and list(t) == list(d) and dict(t.items()) == d
     c = Cutoff(constraints=3, weight=1.0, margin=0.01, active=(), unreconciled=())
     assert "scale_bracket" not in c.to_dict() and c["constraints"] == 3

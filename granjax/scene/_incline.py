@@ -710,9 +710,10 @@ def result(scene, p: InclinePlan, o, operation):
 SLIP_NOTE = 0.05
 
 
-def _profile_slip(p, o) -> float:
+def _profile_slip(p, o) -> float | None:
     """The mean over a scene's profiles of v_slip / v(h): each profile's fitted basal slip over
-    its model's surface velocity (what ``[data.flow] slip`` means for a flow table)."""
+    its model's surface velocity (what ``[data.flow] slip`` means for a flow table), over the
+    profiles whose model flows at the surface (None if none does)."""
     m = p.model
     theta, h, angle, prof = [], [], [], []
     a_index = {a: i for i, a in enumerate(m.angles)}
@@ -725,7 +726,10 @@ def _profile_slip(p, o) -> float:
     x = {"theta": np.asarray(theta), "h": np.asarray(h), "z": np.asarray(h),
          "angle": np.asarray(angle, dtype=np.int32), "profile": np.asarray(prof, dtype=np.int32)}
     surface = np.asarray(m.profile_v(o.values, x), float)
-    slips = np.array([o.values[f"v_slip[{pid}]"] for pid in m.profiles]) / surface
+    flowing = surface > 0  # (a profile whose model does not flow at its surface has no slip fraction)
+    if not flowing.any():
+        return None
+    slips = np.array([o.values[f"v_slip[{pid}]"] for pid in m.profiles])[flowing] / surface[flowing]
     return float(np.mean(slips))
 
 

@@ -144,8 +144,9 @@ class SceneKind:
 
 
 _KINDS: dict = {}
-_LOCK = threading.Lock()
-_STATE = {"builtin": False, "entry_points": False}
+_LOCK = threading.RLock()
+#: ``version`` counts the registrations: the scene schema built from the registry is cached per version
+_STATE = {"builtin": False, "entry_points": False, "version": 0}
 
 
 def _check(kind) -> None:
@@ -190,9 +191,8 @@ def register_kind(kind: SceneKind, *, replace: bool = False) -> SceneKind:
         if kind.name in _KINDS and not replace and _KINDS[kind.name] is not kind:
             raise ValueError(f"register_kind: a scene kind {kind.name!r} is registered already")
         _KINDS[kind.name] = kind
-    from ._schemas import forget
-
-    forget()
+        _FAILED.pop(kind.name, None)
+        _STATE["version"] += 1
     return kind
 
 
@@ -202,23 +202,33 @@ def unregister_kind(name: str) -> None:
         raise ValueError(f"unregister_kind: {name!r} is a built-in scene kind")
     with _LOCK:
         _KINDS.pop(name, None)
-    from ._schemas import forget
-
-    forget()
+        _FAILED.pop(name, None)
+        _STATE["version"] += 1
 
 
 def _entry_points() -> None:
+    """Load the plugin kinds of the entry-point group, once (under the registry's lock: a second
+    thread waits for them instead of seeing a half-loaded registry)."""
     if _STATE["entry_points"]:
         return
-    _STATE["entry_points"] = True
     from importlib import metadata
 
-    for ep in metadata.entry_points(group=ENTRY_POINTS):
-        if ep.name not in _KINDS:
-            try:
-                register_kind(ep.load())
-            except Exception as exc:  # a broken plugin: said where a scene names it (known)
-                _FAILED[ep.name] = f"{ep.value}: {type(exc).__name__}: {exc}"
+    with _LOCK:
+        if _STATE["entry_points"]:
+            return
+        for ep in metadata.entry_points(group=ENTRY_POINTS):
+            if ep.name not in _KINDS:
+                try:
+                    register_kind(ep.load())
+                except Exception as exc:  # a broken plugin: said where a scene names it (known)
+                    _FAILED[ep.name] = f"{ep.value}: {type(exc).__name__}: {exc}"
+        _STATE["entry_points"] = True
+
+
+def version() -> int:
+    """How many times the registry changed (the key of the schemas built from it)."""
+    _builtin()
+    return _STATE["version"]
 
 
 #: plugin kinds of the entry-point group that failed to load: name -> why

@@ -191,6 +191,18 @@ class Record:
     def keys(self):
         return self.to_dict().keys()
 
+    def values(self):
+        return self.to_dict().values()
+
+    def items(self):
+        return self.to_dict().items()
+
+    def __iter__(self):
+        return iter(self.to_dict())
+
+    def __len__(self) -> int:
+        return len(self.to_dict())
+
 
 @dataclasses.dataclass(frozen=True)
 class SharedLambdaTest(Record):

@@ -54,11 +54,18 @@ def row_schema(table_kind: str) -> dict:
     return dict(spec.row_schema) if spec.row_schema is not None else schema(table_kind)
 
 
-@functools.lru_cache(maxsize=None)
 def scene_schema() -> dict:
     """The scene file's schema with every registered kind: the package's ``scene.json``, its
     ``scene`` enum, ``data`` tables, top-level keys and ``[options]`` extended by the plugin
-    kinds' declarations (a built-in kind's keys are in the file already)."""
+    kinds' declarations (a built-in kind's keys are in the file already). Cached per state of
+    the registry (:func:`granjax.scene._kind.version`)."""
+    from ._kind import version
+
+    return _scene_schema(version())
+
+
+@functools.lru_cache(maxsize=8)
+def _scene_schema(version: int) -> dict:
     import copy
 
     from ._kind import kinds
@@ -80,16 +87,17 @@ def scene_schema() -> dict:
     return s
 
 
-@functools.lru_cache(maxsize=None)
 def validator(name: str):
-    """A jsonschema validator of ``name`` (``"scene"``: :func:`scene_schema`)."""
+    """A jsonschema validator of ``name`` (``"scene"``: of :func:`scene_schema`, per state of
+    the registry)."""
+    from ._kind import version
+
+    return _validator(name, version() if name == "scene" else 0)
+
+
+@functools.lru_cache(maxsize=32)
+def _validator(name: str, version: int):
     import jsonschema
 
-    s = scene_schema() if name == "scene" else schema(name)
+    s = _scene_schema(version) if name == "scene" else schema(name)
     return jsonschema.Draft202012Validator(s)
-
-
-def forget() -> None:
-    """Drop the schemas built from the registry (a kind was registered or removed)."""
-    scene_schema.cache_clear()
-    validator.cache_clear()

@@ -79,10 +79,16 @@ def gof_notes(stats: Statistics | None) -> list:
 
 
 def correlation(outcome) -> dict | None:
-    free = list(outcome.free)
+    return correlation_of(outcome.covariance, outcome.free)
+
+
+def correlation_of(covariance, free) -> dict | None:
+    """``{a: {b: corr}}`` of the free parameters from their covariance (None where no parameter
+    is free; a NaN entry as None)."""
+    free = list(free)
     if not free:
         return None
-    cov = np.asarray(outcome.covariance, float)
+    cov = np.asarray(covariance, float)
     sd = np.sqrt(np.abs(np.diag(cov)))
     with np.errstate(invalid="ignore", divide="ignore"):
         c = cov / np.outer(sd, sd)
@@ -144,8 +150,7 @@ def table_info(scene, outcome_or_outcomes) -> dict:
     outs = outcome_or_outcomes if isinstance(outcome_or_outcomes, list) else [outcome_or_outcomes]
     out = {}
     for name, t in scene.tables.items():
-        info = {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
-                "comment_lines": t.comment_lines, "notes": list(t.notes)}
+        info = _table_entry(t)
         block = next((b for b in outs[0].problem.blocks if b.table == name), None)
         if block is not None:
             rule = dict(block.rule)
@@ -160,6 +165,12 @@ def table_info(scene, outcome_or_outcomes) -> dict:
             info["errors"] = rule
         out[name] = info
     return out
+
+
+def _table_entry(t) -> dict:
+    """A table's provenance in result.json's ``tables``."""
+    return {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
+            "comment_lines": t.comment_lines, "notes": list(t.notes)}
 
 
 def profile_rows(ids, outcomes, extra=None) -> Frame:
@@ -274,7 +285,7 @@ def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, note
     ci68, ci95 = fit.interval(sigma_level(1.0)), fit.interval(0.95)
     bounds = dict(zip(fit.names, fit.bounds)) if fit.bounds else {}
     params = {}
-    for i, name in enumerate(fit.names):
+    for name in fit.names:
         err = _f(fit.stderr[name])
         lo, hi = bounds.get(name) or (None, None)
         params[name] = Estimate(name=name, value=float(fit.values[name]), stderr=err, min=lo, max=hi,
@@ -287,15 +298,11 @@ def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, note
                        message=str(fit.message), n_steps=int(fit.n_steps), absolute_sigma=absolute,
                        gof_p_value=p, gof=verdict, intervals="ci68/ci95 = value +- q stderr, "
                        + interval_rule(absolute, dof))
-    free = list(fit.param_names)
-    corr = np.asarray(fit.correlation, float)
-    correlation = {a: {b: (float(corr[i, j]) if np.isfinite(corr[i, j]) else None) for j, b in enumerate(free)}
-                   for i, a in enumerate(free)} if free else None
-    tables = {name: {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
-                     "comment_lines": t.comment_lines, "notes": list(t.notes)} for name, t in scene.tables.items()}
+    tables = {name: _table_entry(t) for name, t in scene.tables.items()}
     return SceneResult(scene=scene.kind, scene_file=None if scene.path is None else str(scene.path),
                        title=scene.title, operation="fit", model=model, parameters=params, derived={},
-                       observables=dict(observables or {}), correlation=correlation, statistics=stats,
+                       observables=dict(observables or {}),
+                       correlation=correlation_of(fit.covariance, fit.param_names), statistics=stats,
                        options={"units": dict(scene.units)}, tables=tables,
                        notes=[*notes, *(n for t in scene.tables.values() for n in t.notes), *([note] if note else [])],
                        curves=dict(curves or {}))

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import platform
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -164,10 +165,11 @@ class Statistics:
         return jsonable(dataclasses.asdict(self))
 
 
-class Record:
-    """A typed part of a result that reads like the mapping result.json writes for it:
-    ``part["key"]``, ``part.get(key)``, ``key in part`` and ``part.keys()`` are those of
-    :meth:`to_dict` (a frozen dataclass's fields; None-valued optional fields left out)."""
+class Record(Mapping):
+    """A typed part of a result that reads like the mapping result.json writes for it (a
+    read-only :class:`~collections.abc.Mapping` over :meth:`to_dict`: ``part["key"]``,
+    ``part.get(key)``, ``key in part``, iteration): a frozen dataclass's fields, None-valued
+    optional fields left out."""
 
     #: fields written only where they are not None
     _OPTIONAL: tuple = ()
@@ -181,21 +183,6 @@ class Record:
 
     def __getitem__(self, key):
         return self.to_dict()[key]
-
-    def __contains__(self, key) -> bool:
-        return key in self.to_dict()
-
-    def get(self, key, default=None):
-        return self.to_dict().get(key, default)
-
-    def keys(self):
-        return self.to_dict().keys()
-
-    def values(self):
-        return self.to_dict().values()
-
-    def items(self):
-        return self.to_dict().items()
 
     def __iter__(self):
         return iter(self.to_dict())

@@ -46,8 +46,7 @@ class Couette(SceneKind):
     fidelities = ("one_sided", "symmetric", "coupled", "auto")
 
     def check_units(self, units, tables, probs):
-        units["length"] = units.get("length", "d")
-        units.setdefault("velocity", "arbitrary")
+        units = super().check_units(units, tables, probs)
         if "g" in units:
             probs.add("key units.g: gravity does not enter the Couette model")
         return units

@@ -23,14 +23,15 @@ demo: $(STAMP)
 	$(PY) -m granjax.demo
 	$(PY) -m granjax.plot --readme-figures docs/figures
 
-# every test, on two workers; tests sharing an expensive module fixture (notebook runs, bundled
-# fits) stay on one worker (xdist_group)
+# every test, on two workers, each test file on one worker (--dist loadfile): a module's tests
+# share its fixtures and the programs JAX compiled for them in that process (one bundled fit, one
+# notebook run, one set of sharded runs), instead of each worker computing them again
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25 tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 tests
 
 # the fast tier: every test not marked slow (each module of granjax still exercised), minutes
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup -m "not slow" --durations=15 tests
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" --durations=15 tests
 
 # the validation report docs/validation.md (Monte-Carlo tables behind the statistical claims)
 validation: $(STAMP)

@@ -16,9 +16,8 @@ SCENES = sorted(p.parent.name for p in FITS.glob("*/scene.toml"))
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
 
-# the fits are shared by the tests of this module: on one pytest-xdist worker (--dist loadgroup)
-# each bundled scene is fitted once
-pytestmark = pytest.mark.xdist_group("fits")
+# the fits are shared by the tests of this module: make test runs a test file on one
+# pytest-xdist worker (--dist loadfile), so each is computed once, not once per worker
 
 
 @pytest.fixture(scope="module")

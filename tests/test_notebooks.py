@@ -5,7 +5,7 @@ directory or a parent of it, else beside the installed granjax package), and onc
 folder outside the repository. A cell error fails the test. The last cell of each notebook prints
 one line ``NOTEBOOK_SUMMARY {json}`` of its key numbers; the tests check them against independent
 expectations (a fit in this process, the published constants, a finite difference). Each
-notebook's wall time is printed (run with ``-s``); only a generous bound is asserted.
+notebook's wall time is printed (run with ``-s``); nothing about speed is asserted.
 """
 
 import json
@@ -45,9 +45,8 @@ def execute(path, cwd):
 
 
 _RUNS: dict = {}
-# the runs are shared by the tests of this module: on one pytest-xdist worker (--dist loadgroup,
-# as make test runs it) each notebook is executed once, not once per worker
-pytestmark = pytest.mark.xdist_group("notebooks")
+# the runs are shared by the tests of this module: make test runs a test file on one
+# pytest-xdist worker (--dist loadfile), so each is computed once, not once per worker
 
 
 def summary(stem):

@@ -2,6 +2,7 @@
 clearly (exit 2, file/row/column, nothing written), prints only safe text, and ends cleanly on
 Ctrl-C at any moment."""
 
+import contextlib
 import hashlib
 import json
 import os
@@ -36,6 +37,29 @@ def _tree(folder: Path) -> dict:
         else:
             out[rel] = "dir"
     return out
+
+
+def _programs() -> tuple:
+    """How many of granjax's programs this process has compiled, loaded or reused so far."""
+    from granjax._cache import compile_stats
+
+    return tuple(compile_stats[k] for k in ("compiled", "loaded", "reused"))
+
+
+@contextlib.contextmanager
+def _hang_guard(seconds: int):
+    """Fail (not hang) where the command blocks: a guard against a hang, not a timing claim."""
+
+    def hung(signum, frame):
+        raise AssertionError(f"still running after {seconds} s: blocked")
+
+    old = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
 
 
 @pytest.fixture
@@ -255,10 +279,11 @@ def test_hostile_input_is_exit_2_fast(case, command, tmp_path, capsys):
     path = _case(tmp_path, table, scene)
     out = tmp_path / "out"
     before = _tree(tmp_path)
-    t = time.perf_counter()
+    programs = _programs()
     argv = [command, path] + (["--out", out, "--no-plots"] if command == "fit" else [])
-    rc, err = _run(argv, capsys)
-    assert time.perf_counter() - t < 10
+    with _hang_guard(60):
+        rc, err = _run(argv, capsys)
+    assert _programs() == programs  # refused before any fit was compiled or loaded: fast
     assert rc == 2, err
     assert err.startswith("granjax: error: ")
     text = " ".join(err.split())
@@ -302,10 +327,11 @@ def test_only_regular_files_are_read(kind, tmp_path, capsys):
         (d / "velocity.csv").symlink_to("/dev/zero")
     else:
         (d / "velocity.csv").mkdir()
-    t = time.perf_counter()
-    rc, err = _run(["fit", d / "scene.toml", "--out", tmp_path / "o", "--no-plots"], capsys)
+    programs = _programs()
+    with _hang_guard(60):  # a FIFO opened for reading would wait for a writer forever
+        rc, err = _run(["fit", d / "scene.toml", "--out", tmp_path / "o", "--no-plots"], capsys)
     assert rc == 2 and "not a regular file" in err
-    assert time.perf_counter() - t < 5
+    assert _programs() == programs
     assert not (tmp_path / "o").exists()
 
 

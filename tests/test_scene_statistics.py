@@ -197,6 +197,7 @@ def test_surface_velocities_give_the_depth_averaged_flow_rule():
         granjax.fit_scene(scene, data=data, progress=False)
 
 
+@pytest.mark.slow
 def test_surface_velocities_with_a_basal_slip():
     """``[data.flow] slip = s``: surface velocities of runs that slip by s u_surface at the base
     average to (3/5 + 2/5 s) u_surface (docs/physics.md §2), which recovers beta; a scene whose

@@ -337,6 +337,7 @@ def test_the_package_uses_no_private_jax_and_replaces_no_jax_or_scipy_function()
 # and the project's machines are Linux, where this test always runs.
 @pytest.mark.skipif(not _cache._MAP_LIMIT, reason="no vm.max_map_count on this system (not Linux): "
                     "trim_compiled is a no-op there, tested by test_no_trim_where_the_map_limit_is_unknown")
+@pytest.mark.slow
 def test_compiled_programs_are_dropped_before_the_map_budget_runs_out(monkeypatch, no_program_cache):
     # Each XLA CPU executable holds ~18 memory maps; a worker that kept thousands reached
     # vm.max_map_count and died with SIGSEGV inside XLA. Here the budget is set just above the

@@ -78,6 +78,7 @@ def scene(tmp_path):
     unregister_kind(kind.name)
 
 
+@pytest.mark.slow
 def test_a_third_kind_validates_fits_and_compares_end_to_end(scene, tmp_path, capsys):
     from scipy.optimize import curve_fit
 

@@ -73,7 +73,9 @@ def test_grad_matches_finite_differences(fidelity, argnum):
     np.testing.assert_allclose(g, fd, rtol=1e-6)
 
 
-@pytest.mark.parametrize("fidelity", couette.FIDELITIES)
+# the coupled case compiles the closure's nested solve twice (10 s): slow tier
+@pytest.mark.parametrize("fidelity", [pytest.param(f, marks=pytest.mark.slow) if f == "coupled" else f
+                                      for f in couette.FIDELITIES])
 def test_jvp_matches_grad(fidelity):
     def f(lam):
         return log_v(fidelity, lam, 1.2, 0.0)

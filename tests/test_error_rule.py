@@ -52,6 +52,7 @@ def test_given_errors_are_not_refined():
     assert np.asarray(res.curves["velocity"]["v_err_used"], float) == pytest.approx(sig, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_wild_draws_keep_each_points_residual_and_flip_its_sign():
     """A table whose scale is estimated is redrawn as model + r_i / (1 - h_i) e_i (e_i = +-1,
     r_i the fit's residual, h_i its leverage); a table with given errors as model + sigma N(0, 1).

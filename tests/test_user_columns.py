@@ -106,6 +106,7 @@ def test_couette_parameters_in_layers_also_in_the_scenes_length_unit():
     assert layers.parameters["lam"].length_unit is None and "value_length" not in layers.to_dict()["parameters"]["lam"]
 
 
+@pytest.mark.slow
 def test_couette_figures_in_the_scenes_length_unit(tmp_path):
     """The velocity figure's x axis is the distance from the moving wall in mm (the user's own
     positions), the layers on a top axis; the figure's data file holds the same numbers."""

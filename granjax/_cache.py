@@ -21,7 +21,9 @@ writable by others, and the key file must belong to the user and be readable by 
 otherwise the cache is not used and :data:`compile_stats` ``note`` says why. A read-only cache is
 used for loading. Entries are written to a temporary file and renamed, so an interrupted write
 never leaves a partial entry; temporary files of processes that died are removed at the next
-write. With the cache off (``GRANJAX_CACHE_DIR=off``) every number is the same.
+write. Processes that need the same program at once compile it once: each compile holds
+the entry's lock (``<cache dir>/locks``, ``fcntl.flock``), and a process that waited for it loads
+the other one's entry (:func:`_compiling`). With the cache off (``GRANJAX_CACHE_DIR=off``) every number is the same.
 
 Where: ``$GRANJAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/granjax`` (default
 ``~/.cache/granjax``). ``GRANJAX_CACHE_DIR=off`` (or ``0``/``none``/empty) disables it. The cache
@@ -31,6 +33,7 @@ is safe to delete at any time. Which JAX versions it applies to, and its one wor
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import hmac
@@ -278,6 +281,53 @@ def _seal(key: bytes, name: str, payload) -> bytes:
     return mac.digest()
 
 
+#: longest wait for another process's compile of the same program before compiling it here too
+LOCK_WAIT_S = 600.0
+
+
+@contextlib.contextmanager
+def _compiling(path: Path | None):
+    """Hold the entry's compile lock (``<cache dir>/locks/<entry>.lock``, ``fcntl.flock``) while
+    this process compiles it: a second process that needs the same program at the same moment
+    (fit-many's workers, a notebook beside a CLI run, two test workers) waits for the first one's
+    entry and loads it, instead of compiling it too. Never an error, never a hang: without
+    ``fcntl``, or where the lock cannot be made, nothing is locked; a process that dies releases
+    its lock; after :data:`LOCK_WAIT_S` the waiter compiles anyway. Yields a function that says
+    whether this process waited for another one (so the entry may be on disk now)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        fcntl = None
+    fd, waited = None, False
+    if path is not None and fcntl is not None:
+        try:
+            folder = path.parent.parent / "locks"
+            folder.mkdir(mode=0o700, exist_ok=True)
+            fd = os.open(folder / f"{path.name}.lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        except OSError:
+            fd = None
+    try:
+        if fd is not None:
+            import time
+
+            deadline = time.monotonic() + LOCK_WAIT_S
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    waited = True
+                    if time.monotonic() > deadline:
+                        break
+                    time.sleep(0.05)
+                except OSError:
+                    break
+        yield lambda: waited
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
+
+
 def _remove_stale_temporaries(folder: Path) -> None:
     """Remove ``.tmp-<pid>-*`` files of processes that no longer run (a SIGKILL mid-write)."""
     try:
@@ -458,6 +508,13 @@ class Program:
     def _compile(self, args, path, lowered=None):
         """The executable for ``args`` (from ``lowered``, :meth:`_lower`, where given), written to
         ``path`` where that is not None."""
+        with _compiling(path) as waited:
+            exe = self._load(path) if waited() else None  # the other process's entry
+            if exe is None:
+                exe = self._compile_unlocked(args, path, lowered)
+        return exe
+
+    def _compile_unlocked(self, args, path, lowered):
         import time
 
         lowered, started, t = lowered or self._lower(args)

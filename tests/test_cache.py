@@ -66,6 +66,59 @@ def test_a_prefetched_program_is_loaded_once_for_every_thread_that_needs_it(tmp_
 
 
 
+def _hold_compile_lock(prog, x):
+    """Take ``prog``'s compile lock for ``x`` as another process would (its own open file)."""
+    import fcntl
+
+    path = prog._path(prog._id((x,)))
+    folder = path.parent.parent / "locks"
+    folder.mkdir(mode=0o700, exist_ok=True)
+    fd = os.open(folder / f"{path.name}.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd, path
+
+
+def test_a_program_another_process_is_compiling_is_waited_for_and_loaded(tmp_path, monkeypatch):
+    """While another process holds a program's compile lock, a call that needs the program waits
+    and then loads that process's entry: one compile between them, not two."""
+    import threading
+    import time
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    x = np.linspace(0.0, 1.0, 11)
+    prog = _program("locked")
+    fd, path = _hold_compile_lock(prog, x)
+    loaded, compiled = _cache.compile_stats["loaded"], _cache.compile_stats["compiled"]
+    out = {}
+    waiter = threading.Thread(target=lambda: out.setdefault("y", np.asarray(_program("locked")(x))))
+    waiter.start()
+    time.sleep(1.0)  # the waiter has found no entry and waits for the lock
+    assert waiter.is_alive() and not path.exists()
+    prog._compile_unlocked((x,), path, None)  # "the other process": compiles and writes the entry
+    assert _cache.compile_stats["compiled"] == compiled + 1
+    os.close(fd)  # its compile is done: the lock is released
+    waiter.join(60)
+    assert not waiter.is_alive()
+    assert _cache.compile_stats["compiled"] == compiled + 1  # the waiter compiled nothing
+    assert _cache.compile_stats["loaded"] == loaded + 1
+    np.testing.assert_array_equal(out["y"], np.cumsum(np.sin(x)) * 2.0)
+
+
+def test_a_compile_lock_never_held_forever_blocks_a_fit(tmp_path, monkeypatch):
+    """A lock that is not released (a process stopped with SIGSTOP) delays a compile by at most
+    LOCK_WAIT_S; then the program is compiled here and runs."""
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_cache, "LOCK_WAIT_S", 0.3)
+    x = np.linspace(0.0, 1.0, 12)
+    fd, _ = _hold_compile_lock(_program("stuck"), x)
+    try:
+        compiled = _cache.compile_stats["compiled"]
+        np.testing.assert_array_equal(np.asarray(_program("stuck")(x)), np.cumsum(np.sin(x)) * 2.0)
+        assert _cache.compile_stats["compiled"] == compiled + 1
+    finally:
+        os.close(fd)
+
+
 def _entry(tmp_path, tag):
     (path,) = (tmp_path / "programs").glob(f"test-{tag}-*.bin")
     return path

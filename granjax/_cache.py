@@ -22,8 +22,9 @@ otherwise the cache is not used and :data:`compile_stats` ``note`` says why. A r
 used for loading. Entries are written to a temporary file and renamed, so an interrupted write
 never leaves a partial entry; temporary files of processes that died are removed at the next
 write. Processes that need the same program at once compile it once: each compile holds
-the entry's lock (``<cache dir>/locks``, ``fcntl.flock``), and a process that waited for it loads
-the other one's entry (:func:`_compiling`). With the cache off (``GRANJAX_CACHE_DIR=off``) every number is the same.
+the entry's lock (``<cache dir>/locks``, one empty file per program, ``fcntl.flock``), and a
+process that waited for it loads the other one's entry (:func:`_compiling`). With the cache off
+(``GRANJAX_CACHE_DIR=off``) every number is the same.
 
 Where: ``$GRANJAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/granjax`` (default
 ``~/.cache/granjax``). ``GRANJAX_CACHE_DIR=off`` (or ``0``/``none``/empty) disables it. The cache
@@ -282,7 +283,25 @@ def _seal(key: bytes, name: str, payload) -> bytes:
 
 
 #: longest wait for another process's compile of the same program before compiling it here too
-LOCK_WAIT_S = 600.0
+LOCK_WAIT_S = 120.0
+
+
+_held: set = set()  # the compile locks' file descriptors this process holds open now
+
+
+def _release_in_child() -> None:
+    """A forked child shares its parent's open lock files: close its copies, so that a lock is
+    never held for the child's whole life (``os.register_at_fork``)."""
+    for fd in list(_held):
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _held.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_release_in_child)
 
 
 @contextlib.contextmanager
@@ -292,8 +311,9 @@ def _compiling(path: Path | None):
     (fit-many's workers, a notebook beside a CLI run, two test workers) waits for the first one's
     entry and loads it, instead of compiling it too. Never an error, never a hang: without
     ``fcntl``, or where the lock cannot be made, nothing is locked; a process that dies releases
-    its lock; after :data:`LOCK_WAIT_S` the waiter compiles anyway. Yields a function that says
-    whether this process waited for another one (so the entry may be on disk now)."""
+    its lock (a forked child closes its copy); after :data:`LOCK_WAIT_S` the waiter compiles
+    anyway. Yields a function that says whether the entry may have been written by another
+    process meanwhile (this one holds the lock and waited for it, or finds the entry there)."""
     try:
         import fcntl
     except ImportError:  # not POSIX
@@ -304,6 +324,7 @@ def _compiling(path: Path | None):
             folder = path.parent.parent / "locks"
             folder.mkdir(mode=0o700, exist_ok=True)
             fd = os.open(folder / f"{path.name}.lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
+            _held.add(fd)
         except OSError:
             fd = None
     try:
@@ -322,9 +343,10 @@ def _compiling(path: Path | None):
                     time.sleep(0.05)
                 except OSError:
                     break
-        yield lambda: waited
+        yield lambda: fd is not None and (waited or path.is_file())
     finally:
-        if fd is not None:
+        if fd is not None and fd in _held:
+            _held.discard(fd)
             os.close(fd)  # releases the lock
 
 
@@ -509,7 +531,7 @@ class Program:
         """The executable for ``args`` (from ``lowered``, :meth:`_lower`, where given), written to
         ``path`` where that is not None."""
         with _compiling(path) as waited:
-            exe = self._load(path) if waited() else None  # the other process's entry
+            exe = self._load(path) if waited() else None  # another process's entry
             if exe is None:
                 exe = self._compile_unlocked(args, path, lowered)
         return exe

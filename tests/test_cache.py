@@ -85,18 +85,22 @@ def test_a_program_another_process_is_compiling_is_waited_for_and_loaded(tmp_pat
     import time
 
     monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_cache, "LOCK_WAIT_S", 30.0)  # a failure below never stalls the session
     x = np.linspace(0.0, 1.0, 11)
     prog = _program("locked")
     fd, path = _hold_compile_lock(prog, x)
     loaded, compiled = _cache.compile_stats["loaded"], _cache.compile_stats["compiled"]
     out = {}
-    waiter = threading.Thread(target=lambda: out.setdefault("y", np.asarray(_program("locked")(x))))
-    waiter.start()
-    time.sleep(1.0)  # the waiter has found no entry and waits for the lock
-    assert waiter.is_alive() and not path.exists()
-    prog._compile_unlocked((x,), path, None)  # "the other process": compiles and writes the entry
-    assert _cache.compile_stats["compiled"] == compiled + 1
-    os.close(fd)  # its compile is done: the lock is released
+    waiter = threading.Thread(target=lambda: out.setdefault("y", np.asarray(_program("locked")(x))),
+                              daemon=True)
+    try:
+        waiter.start()
+        time.sleep(1.0)  # the waiter has found no entry and waits for the lock
+        assert waiter.is_alive() and not path.exists()
+        prog._compile_unlocked((x,), path, None)  # "the other process": compiles, writes the entry
+        assert _cache.compile_stats["compiled"] == compiled + 1
+    finally:
+        os.close(fd)  # its compile is done: the lock is released
     waiter.join(60)
     assert not waiter.is_alive()
     assert _cache.compile_stats["compiled"] == compiled + 1  # the waiter compiled nothing
@@ -110,11 +114,17 @@ def test_a_compile_lock_never_held_forever_blocks_a_fit(tmp_path, monkeypatch):
     monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(_cache, "LOCK_WAIT_S", 0.3)
     x = np.linspace(0.0, 1.0, 12)
+    import time
+
+    polls = []
+    real_sleep = time.sleep
+    monkeypatch.setattr(time, "sleep", lambda s: polls.append(s) or real_sleep(s))
     fd, _ = _hold_compile_lock(_program("stuck"), x)
     try:
         compiled = _cache.compile_stats["compiled"]
         np.testing.assert_array_equal(np.asarray(_program("stuck")(x)), np.cumsum(np.sin(x)) * 2.0)
         assert _cache.compile_stats["compiled"] == compiled + 1
+        assert sum(polls) >= 0.3  # it waited for the lock, LOCK_WAIT_S, before compiling
     finally:
         os.close(fd)
 

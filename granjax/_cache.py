@@ -304,6 +304,11 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_release_in_child)
 
 
+def _lock_path(entry: Path) -> Path:
+    """The compile lock of the entry ``entry``: ``<cache dir>/locks/<entry name>.lock``."""
+    return entry.parent.parent / "locks" / f"{entry.name}.lock"
+
+
 @contextlib.contextmanager
 def _compiling(path: Path | None):
     """Hold the entry's compile lock (``<cache dir>/locks/<entry>.lock``, ``fcntl.flock``) while
@@ -312,18 +317,18 @@ def _compiling(path: Path | None):
     entry and loads it, instead of compiling it too. Never an error, never a hang: without
     ``fcntl``, or where the lock cannot be made, nothing is locked; a process that dies releases
     its lock (a forked child closes its copy); after :data:`LOCK_WAIT_S` the waiter compiles
-    anyway. Yields a function that says whether the entry may have been written by another
-    process meanwhile (this one holds the lock and waited for it, or finds the entry there)."""
+    anyway. Yields whether a lock file was opened (then an entry found on disk now was written by
+    another process meanwhile)."""
     try:
         import fcntl
     except ImportError:  # not POSIX
         fcntl = None
-    fd, waited = None, False
+    fd = None
     if path is not None and fcntl is not None:
         try:
-            folder = path.parent.parent / "locks"
-            folder.mkdir(mode=0o700, exist_ok=True)
-            fd = os.open(folder / f"{path.name}.lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
+            lock = _lock_path(path)
+            lock.parent.mkdir(mode=0o700, exist_ok=True)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o600)
             _held.add(fd)
         except OSError:
             fd = None
@@ -337,13 +342,12 @@ def _compiling(path: Path | None):
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
                 except BlockingIOError:
-                    waited = True
                     if time.monotonic() > deadline:
                         break
                     time.sleep(0.05)
                 except OSError:
                     break
-        yield lambda: fd is not None and (waited or path.is_file())
+        yield fd is not None
     finally:
         if fd is not None and fd in _held:
             _held.discard(fd)
@@ -530,8 +534,8 @@ class Program:
     def _compile(self, args, path, lowered=None):
         """The executable for ``args`` (from ``lowered``, :meth:`_lower`, where given), written to
         ``path`` where that is not None."""
-        with _compiling(path) as waited:
-            exe = self._load(path) if waited() else None  # another process's entry
+        with _compiling(path) as locked:
+            exe = self._load(path) if locked and path.is_file() else None  # another process's entry
             if exe is None:
                 exe = self._compile_unlocked(args, path, lowered)
         return exe

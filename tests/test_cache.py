@@ -71,9 +71,9 @@ def _hold_compile_lock(prog, x):
     import fcntl
 
     path = prog._path(prog._id((x,)))
-    folder = path.parent.parent / "locks"
-    folder.mkdir(mode=0o700, exist_ok=True)
-    fd = os.open(folder / f"{path.name}.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    lock = _cache._lock_path(path)
+    lock.parent.mkdir(mode=0o700, exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
     fcntl.flock(fd, fcntl.LOCK_EX)
     return fd, path
 

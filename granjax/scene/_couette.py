@@ -245,6 +245,8 @@ class CouetteData:
     lam_star_hint: float
     rho_max: float | None
     rho_min: float | None
+    #: the deepest layer of the tables before their keep filters (sizes the model's grid)
+    n_extent: float = 0.0
 
 
 def profile_data(tables: dict, *, scale_errors: bool = False) -> CouetteData:
@@ -262,15 +264,19 @@ def profile_data(tables: dict, *, scale_errors: bool = False) -> CouetteData:
         sig, rule = sigmas(t, rows, scale_errors=scale_errors)
         n = t.columns["n"][rows]
         y = t.columns["v" if name == "velocity" else "rho"][rows]
-        blocks.append(Block(name, {"n": n}, y, sig, not rule["absolute_sigma"], rule, rows))
+        blocks.append(Block(name, {"n": n}, y, sig, not rule["absolute_sigma"], rule, rows,
+                            pad_to=t.extent.profile_rows if t.extent else 0))
         n_all.append(n)
+        if t.extent is not None and t.extent.n_max is not None:
+            n_all.append(np.array([t.extent.n_max]))
         if name == "velocity":
             hints = _velocity_hints(n, y, sig)
         else:
             rho_max, rho_min = float(np.max(y)), float(np.min(y))
-    n_cat = np.concatenate(n_all)
-    return CouetteData(tuple(blocks), float(np.max(n_cat)), bool(np.all(n_cat == np.round(n_cat))),
-                       hints.get("v0"), hints.get("lam", 2.0), hints.get("lam_star", 1.0), rho_max, rho_min)
+    n_data = np.concatenate([b.x["n"] for b in blocks])
+    return CouetteData(tuple(blocks), float(np.max(n_data)), bool(np.all(n_data == np.round(n_data))),
+                       hints.get("v0"), hints.get("lam", 2.0), hints.get("lam_star", 1.0), rho_max, rho_min,
+                       n_extent=float(np.max(np.concatenate(n_all))))
 
 
 def _velocity_hints(n, v, sig) -> dict:
@@ -336,7 +342,8 @@ def starts(specs: dict) -> list[dict]:
 def model_for(data_list, fidelity, options, tables, lam_link) -> CouetteModel:
     """One static configuration for every profile of a scene (grid bucketed)."""
     wall = options.get("wall_at")
-    n_max = max(d.n_max for d in data_list)
+    # sized for the tables before their keep filters: a filter does not change the program
+    n_max = max(max(d.n_max, d.n_extent) for d in data_list)
     n_grid = int(wall) if wall is not None else bucket(int(math.ceil(n_max)) + 2, 32)
     return CouetteModel(fidelity=fidelity, n_grid=n_grid, wall=None if wall is None else int(wall),
                         integer=all(d.integer for d in data_list), has_v="velocity" in tables,

@@ -141,9 +141,9 @@ def _sizes(problems) -> dict:
     sizes = {}
     for p in problems:
         for b in p.blocks:
-            sizes[b.table] = max(sizes.get(b.table, 0), b.n)
+            sizes[b.table] = max(sizes.get(b.table, 0), b.n, b.pad_to)
         if p.constraints is not None:
-            sizes["_c"] = max(sizes.get("_c", 0), len(p.constraints["h"]))
+            sizes["_c"] = max(sizes.get("_c", 0), len(p.constraints["h"]), p.constraints.get("pad_to", 0))
     return {k: bucket(v) for k, v in sizes.items()}
 
 

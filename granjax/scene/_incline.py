@@ -295,6 +295,12 @@ def mean_over_surface(table) -> float:
     return 0.6 + 0.4 * float(table.slip)
 
 
+def _extent_rows(table) -> int:
+    """The rows of ``table`` before its keep filter (0 where it dropped none): its block is
+    padded to their bucket (:class:`~granjax.scene._load.Extent`)."""
+    return table.extent.rows if table.extent is not None else 0
+
+
 def froude_conversion(theta, h, g, convention) -> np.ndarray:
     """1/sqrt(g h c(theta)): multiplies a velocity into a Froude number."""
     c = np.cos(theta) if convention == "gh_cos" else np.ones_like(theta)
@@ -344,7 +350,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
                 "units), where granular flows have Fr ~ 0.01 to 10: check units.length, units.velocity "
                 "and units.g.")
         blocks.append(Block("flow", {"theta": th, "h": h}, fr, sig_u * conv, not rule["absolute_sigma"],
-                            rule, rows))
+                            rule, rows, pad_to=_extent_rows(ft)))
         tans.append(np.tan(th))
         c_theta.append(np.radians(ft.columns["theta_deg"]))
         c_h.append(ft.columns["h"])
@@ -357,7 +363,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
             th = np.radians(tb.columns["theta_deg"])
             y = tb.columns[name]
             blocks.append(Block(name, {"theta": th}, y, sig, not rule["absolute_sigma"], rule,
-                                np.arange(tb.n_rows)))
+                                np.arange(tb.n_rows), pad_to=_extent_rows(tb)))
             (tans if name == "h_stop" else start_tans).append(np.tan(th))
             (lengths if name == "h_stop" else start_lengths).append(y)
     angles, profiles, meta, xi_hints, slip_hints = (), (), {}, {}, {}
@@ -373,7 +379,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
              "angle": np.array([a_index[angle_label(a)] for a in pt.columns["theta_deg"]], dtype=np.int32),
              "profile": np.array([p_index[p] for p in pt.profile_id], dtype=np.int32)}
         blocks.append(Block("profile", x, pt.columns["v"], sig, not rule["absolute_sigma"], rule,
-                            np.arange(pt.n_rows)))
+                            np.arange(pt.n_rows), pad_to=_extent_rows(pt)))
         for p in profiles:
             idx = pt.groups[p]
             meta[p] = (float(pt.columns["theta_deg"][idx[0]]), float(pt.columns["h"][idx[0]]), len(idx))
@@ -394,7 +400,8 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
     constraints = None
     if c_h and family_fitted:
         constraints = {"theta": cat(c_theta), "h": cat(c_h), "flowing": cat(c_flowing).astype(bool),
-                       "where": tuple(c_where)}
+                       "where": tuple(c_where),
+                       "pad_to": len(c_where) + (_extent_rows(t["flow"]) - t["flow"].n_rows if "flow" in t else 0)}
     return InclineData(tuple(blocks), constraints, angles, profiles, meta, cat(tans), cat(lengths),
                        cat(start_tans), cat(start_lengths), xi_hints, slip_hints)
 
@@ -546,7 +553,7 @@ def _problem(scene, p: InclinePlan):
     from ._driver import Problem
 
     c = p.data.constraints
-    cons = None if c is None else {"theta": c["theta"], "h": c["h"], "flowing": c["flowing"]}
+    cons = None if c is None else {"theta": c["theta"], "h": c["h"], "flowing": c["flowing"], "pad_to": c["pad_to"]}
     return Problem(scene.label, p.model, p.data.blocks, p.specs, tuple(starts(p.specs, p.model.family)),
                    grid_for(p.model, p.data), constraints=cons)
 

@@ -97,6 +97,21 @@ def natural_key(text: str):
     return tuple((0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", str(text)) if t)
 
 
+@dataclasses.dataclass(frozen=True)
+class Extent:
+    """A table's size before its ``keep`` filter dropped rows: the programs that fit it are
+    padded to the size buckets of this extent, not of the rows kept, so a scene whose filter
+    changes (or a table filtered to fewer rows) reuses the compiled programs of the whole table
+    (README, "Start-up, caching and speed")."""
+
+    #: the table's rows before the filter
+    rows: int
+    #: the most rows of one profile, before the filter
+    profile_rows: int
+    #: the deepest layer of the table's positions, before the filter (None: no positions)
+    n_max: float | None = None
+
+
 @dataclasses.dataclass
 class Table:
     """One checked data table in canonical column names and canonical row order.
@@ -125,6 +140,8 @@ class Table:
     #: the file's own columns, under the user's names and as read (strings or numbers), for the
     #: canonical rows: passed through to the output tables (:func:`granjax.scene._build.with_user_columns`)
     user: dict = dataclasses.field(default_factory=dict)
+    #: the table's size before its ``keep`` filter, where the filter dropped rows (else None)
+    extent: Extent | None = None
 
     @property
     def n_rows(self) -> int:
@@ -636,6 +653,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
     parts = []
     files = []
     notes = []
+    whole = []  # every row's numbers and profile, before the keep filter (the table's Extent)
     for raw in raws:
         label = raw.label
         fname = Path(label).name if not label.startswith("<") else label
@@ -678,7 +696,10 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             continue
         # row filter
         keep_mask = np.ones(n, bool)
+        renamed = {src: canon for canon, src in aliases.items()}  # the file's name of an aliased column
         for cname, lim in keep.items():
+            if cname not in cols and renamed.get(cname) in cols:
+                cname = renamed[cname]
             if cname not in cols:
                 probs.add(f"column {safe(cname)!r} named in data.{name}.keep is not in the file"
                           f"{did_you_mean(cname, cols)}", file=label)
@@ -724,6 +745,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             ids = np.full(n, Path(label).stem if multi_file else "all", dtype=object)
             has_ids = multi_file
         files.append(label)
+        whole.append((values, ids, bool(dropped)))
         parts.append(({c: v[keep_mask] for c, v in values.items()}, ids[keep_mask],
                       np.full(int(keep_mask.sum()), len(files) - 1), rows[keep_mask], has_ids,
                       {c: np.asarray(raw.columns[c])[keep_mask] for c in raw.names}))
@@ -757,7 +779,30 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
     table = _finish(table, units, scene_kind, probs)
     if table is None or len(probs.items) > n_before:
         return None
+    if any(w[2] for w in whole):
+        table = dataclasses.replace(table, extent=_extent(table, whole, units, scene_kind))
     return table
+
+
+def _extent(table: Table, whole: list, units, kind_name) -> Extent:
+    """The size of ``table`` before its keep filter (:class:`Extent`) from ``whole``, every
+    file's ``(numbers by column, profile ids, dropped)`` of all its rows: the most rows of one
+    profile, and the deepest layer of the rows whose numbers are all finite, through the scene
+    kind's own preparation (layers from distances y)."""
+    ids = np.concatenate([w[1] for w in whole])
+    profile_rows = int(np.unique(ids.astype(str), return_counts=True)[1].max())
+    names = [c for c in whole[0][0] if all(c in w[0] for w in whole)]
+    cols = {c: np.concatenate([w[0][c] for w in whole]) for c in names}
+    finite = np.logical_and.reduce([np.isfinite(v) for v in cols.values()]) if cols else np.zeros(0, bool)
+    n_max = None
+    if finite.any():
+        full = Table(name=table.name, kind=table.kind, columns={c: v[finite] for c, v in cols.items()},
+                     profile_id=ids[finite], files=list(table.files),
+                     file_index=np.zeros(int(finite.sum()), int), row=np.flatnonzero(finite) + 1)
+        full = scene_kind(kind_name).prepare_table(full, units, Problems("the table before its keep filter"))
+        if full is not None and "n" in full.columns:
+            n_max = float(np.max(full.columns["n"]))
+    return Extent(rows=len(ids), profile_rows=profile_rows, n_max=n_max)
 
 
 def _sort(table: Table) -> Table:

@@ -90,7 +90,9 @@ class Block:
     """One table's data in the residual vector: ``x`` the model inputs (arrays by name),
     ``y`` the measured values, ``sigma`` their one-sigma errors, ``estimated`` whether the
     errors came from the error rule (their common scale is then estimated from the scatter),
-    ``rule`` how the errors were made (for result.json), ``index`` the canonical rows used."""
+    ``rule`` how the errors were made (for result.json), ``index`` the canonical rows used,
+    ``pad_to`` the rows its table had before a ``keep`` filter (the block is padded to that
+    size's bucket, so the filter does not change the compiled program; 0: its own size)."""
 
     table: str
     x: dict
@@ -99,6 +101,7 @@ class Block:
     estimated: bool
     rule: dict
     index: np.ndarray
+    pad_to: int = 0
 
     @property
     def n(self) -> int:

@@ -230,10 +230,25 @@ def test_surface_velocities_with_a_basal_slip():
                              "options": {"base_slip": True}, "data": {"profile": {}}},
                             data={"profile": prof}, progress=False)
     assert res.options["profile_slip_fraction"] == pytest.approx((0.25 + 0.40) / 2, rel=1e-6)
-    # with a flow table of surface velocities converted without slip: a note names the profiles' slip
+    # surface velocities without a slip of their own, in a scene whose profiles fit one: the flow
+    # table is converted with the profiles' fitted slip (issue 40), which recovers beta from runs
+    # that slip like the profiles (0.325); the fit without that conversion is biased
+    s = (0.25 + 0.40) / 2
     data, _ = _chute(surface=True)
-    res = granjax.fit_scene({"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"},
-                             "options": {"base_slip": True},
-                             "data": {"flow": {"velocity": "surface"}, "h_stop": {}, "profile": {}}},
-                            data={**data, "profile": prof}, progress=False)
-    assert any("give [data.flow] slip = 0.325" in n for n in res.notes), res.notes
+    data["flow"]["u"] *= 0.6 / (0.6 + 0.4 * s)
+    scene = {"scene": "incline", "units": {"length": "d", "velocity": "sqrt(g d)"}, "options": {"base_slip": True},
+             "data": {"flow": {"velocity": "surface"}, "h_stop": {}, "profile": {}}}
+    res = granjax.fit_scene(scene, data={**data, "profile": prof}, progress=False)
+    assert res.statistics.converged
+    assert res.options["profile_slip_fraction"] == pytest.approx(s, rel=1e-6)
+    assert "slip of 0.325 u (the profiles' fitted slip fraction)" in res.options["flow_velocity"]
+    np.testing.assert_allclose(res.curves["flow"]["u_mean"], (0.6 + 0.4 * s) * res.curves["flow"]["u"], rtol=1e-6)
+    b = res.parameters["beta"]
+    assert abs(b.value - beta) < 3 * b.stderr, (b.value, b.stderr)
+    assert not any("slip" in n for n in res.notes), res.notes
+    # a slip the user gives is used as given; one far from the profiles' gets a note
+    scene["data"]["flow"] = {"velocity": "surface", "slip": 0.0}
+    res = granjax.fit_scene(scene, data={**data, "profile": prof}, progress=False)
+    assert "without slip" in res.options["flow_velocity"]
+    assert abs(res.parameters["beta"].value - beta) > 3 * res.parameters["beta"].stderr
+    assert any("give slip = 0.325" in n for n in res.notes), res.notes

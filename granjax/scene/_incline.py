@@ -292,7 +292,7 @@ def mean_over_surface(table) -> float:
     u_mean / u_s = 3/5 + (2/5) slip (3/5 without slip)."""
     if table.velocity != "surface":
         return 1.0
-    return 0.6 + 0.4 * float(table.slip)
+    return 0.6 + 0.4 * float(table.slip or 0.0)
 
 
 def _extent_rows(table) -> int:
@@ -562,15 +562,64 @@ def fit(scene, p: InclinePlan, opts, progress=None):
     from ._driver import fit_one
 
     o = fit_one(_problem(scene, p), opts)
+    if _slip_from_profiles(scene, p):
+        scene, p, o = _fit_flow_slip(scene, p, o, opts)
     return result(scene, p, o, "fit")
 
 
 def simulate(scene, p: InclinePlan):
     from ._driver import evaluate
 
-    prob = _problem(scene, p)
-    o = evaluate(prob, {k: s.value for k, s in p.specs.items()})
+    o = evaluate(_problem(scene, p), {k: s.value for k, s in p.specs.items()})
+    if _slip_from_profiles(scene, p):
+        slip = _profile_slip(p, o)
+        if slip is not None:
+            scene, p = _with_flow_slip(scene, p, slip)
+            o = evaluate(_problem(scene, p), {k: s.value for k, s in p.specs.items()})
     return result(scene, p, o, "simulate")
+
+
+#: refits at most, and the change of the profiles' slip fraction that ends them (_fit_flow_slip;
+#: the fits themselves settle it to about 1e-8)
+SLIP_ROUNDS, SLIP_TOL = 6, 1e-6
+
+
+def _slip_from_profiles(scene, p: InclinePlan) -> bool:
+    """Surface velocities without a given slip, in a scene whose profiles fit a basal slip."""
+    ft = scene.tables.get("flow")
+    return (ft is not None and ft.velocity == "surface" and ft.slip is None and p.model.base_slip
+            and "profile" in p.model.tables)
+
+
+def _with_flow_slip(scene, p: InclinePlan, slip: float) -> tuple:
+    """The scene and its plan with the flow table's surface velocities converted with ``slip``."""
+    tables = dict(scene.tables)
+    tables["flow"] = dataclasses.replace(tables["flow"], slip=float(slip), slip_fitted=True)
+    scene = dataclasses.replace(scene, tables=tables, plans={})
+    m = p.model
+    return scene, plan(scene, family=m.family, flow_rule=m.flow_rule, profile_xi=m.profile_xi,
+                       h_start_law=m.h_start_law)
+
+
+def _fit_flow_slip(scene, p: InclinePlan, o, opts) -> tuple:
+    """The scene's own profile law relates its surface velocities to the depth average
+    (docs/physics.md §2): u_mean = (3/5 + 2/5 s) u_surface with s the profiles' fitted slip
+    fraction (:func:`_profile_slip`). The flow rule and the profiles share parameters (xi tied,
+    mu(I)), so s is refitted until it settles: each round converts the flow table with the last
+    fit's s and refits from that fit's values, at most :data:`SLIP_ROUNDS` rounds, until s moves
+    by less than :data:`SLIP_TOL`. Returns ``(scene, plan, outcome)`` of the last round."""
+    from ._driver import fit_one
+
+    used = 0.0
+    for _ in range(SLIP_ROUNDS):
+        slip = _profile_slip(p, o)
+        if slip is None or abs(slip - used) <= SLIP_TOL:
+            break
+        used = slip
+        scene, p = _with_flow_slip(scene, p, slip)
+        start = {k: s.with_value(o.values[k]) for k, s in p.specs.items()}
+        o = fit_one(_problem(scene, p), opts, starts=(start,))
+    return scene, p, o
 
 
 def _depth_average(z, v, s, h):
@@ -691,10 +740,11 @@ def result(scene, p: InclinePlan, o, operation):
     if slip is not None:
         options["profile_slip_fraction"] = slip
         ft = scene.tables.get("flow")
-        if ft is not None and ft.velocity == "surface" and abs(ft.slip - slip) > SLIP_NOTE:
+        if ft is not None and ft.velocity == "surface" and abs((ft.slip or 0.0) - slip) > SLIP_NOTE:
             notes.append(f"the profiles' fitted basal slip is {slip:.3g} of their surface velocity (mean over "
                          f"{len(m.profiles)} profile(s)), the flow table's surface velocities were converted with "
-                         f"slip = {ft.slip:g}: where the flow runs slip like the profiles, give [data.flow] slip = "
+                         f"slip = {ft.slip or 0.0:g}: where the flow runs slip like the profiles, leave out "
+                         "[data.flow] slip (the profiles' fitted slip is then used) or give slip = "
                          f"{slip:.3g} (u_mean = (3/5 + 2/5 slip) u_surface)")
     stats = B.statistics(o) if operation == "fit" else None
     tables = B.table_info(scene, o)
@@ -745,8 +795,9 @@ def _flow_velocity(table) -> str:
     if table.velocity != "surface":
         return "mean (depth-averaged u)"
     if table.slip:
+        whose = " (the profiles' fitted slip fraction)" if table.slip_fitted else ""
         return (f"surface: the flow rule is fitted to the depth average u_mean = {mean_over_surface(table):.4g} u "
-                f"(Bagnold profile with a basal slip of {table.slip:g} u: 3/5 + 2/5 slip)")
+                f"(Bagnold profile with a basal slip of {table.slip:.4g} u{whose}: 3/5 + 2/5 slip)")
     return "surface: the flow rule is fitted to the depth average u_mean = 3/5 u (Bagnold profile without slip)"
 
 
@@ -980,6 +1031,8 @@ def _row(data, model, formula, o):
 def compare(scene, p: InclinePlan, opts):
     from ._driver import Problem, fit_one
 
+    if _slip_from_profiles(scene, p):  # every candidate converts the flow table as the fit does
+        scene, p, _ = _fit_flow_slip(scene, p, fit_one(_problem(scene, p), opts), opts)
     rows = []
     m = p.model
     global_tables = [t for t in m.tables if t != "profile"]

@@ -136,7 +136,10 @@ class Table:
     #: incline flow tables: what ``u`` measures, ``"mean"`` (depth average) or ``"surface"``
     velocity: str = "mean"
     #: incline flow tables of surface velocities: the basal slip over the surface velocity
-    slip: float = 0.0
+    #: (None: not given; then the profiles' fitted slip where the scene fits one, else 0)
+    slip: float | None = None
+    #: whether ``slip`` is the scene's profiles' fitted slip fraction (not the user's number)
+    slip_fitted: bool = False
     #: the file's own columns, under the user's names and as read (strings or numbers), for the
     #: canonical rows: passed through to the output tables (:func:`granjax.scene._build.with_user_columns`)
     user: dict = dataclasses.field(default_factory=dict)
@@ -769,7 +772,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
                   error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts),
                   comment_lines=sum(r.comment_lines for r in raws), velocity=spec.get("velocity", "mean"),
-                  slip=float(spec.get("slip", 0.0)))
+                  slip=float(spec["slip"]) if "slip" in spec else None)
     if "velocity" in spec and kind != "incline_flow":
         probs.add(f"[data.{name}] velocity = {safe(repr(spec['velocity']), 40)}: says what an incline flow "
                   "table's u column measures (mean or surface); this table has no u column")

@@ -17,7 +17,8 @@ import signal
 if __name__ == "__main__" and hasattr(signal, "pthread_sigmask"):
     # python -m granjax.cli: Ctrl-C and SIGTERM are held from this module's first line, so one
     # that arrives while the imports below run is received by main()'s handler (_signals.install)
-    # instead of raising KeyboardInterrupt in an import (seen under load at 0.15 s)
+    # instead of raising KeyboardInterrupt in an import (which a loaded machine makes long enough
+    # to be hit)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
 
 import os  # noqa: E402

@@ -99,8 +99,8 @@ _DEFAULT_TAIL = 128
 _NEWTON_MAX_STEPS = 16
 # Step halvings of its backtracking line search: an accepted step needed at most 2 on those
 # points (2,609 of 2,610 none); a failed search marks the solve as stalled, and under ``vmap``
-# its 30 residual evaluations per Newton step were most of a coupled batch's time (200 runs,
-# warm: 10.4 s with 30, 1.96 s with 10, the same fits bit for bit).
+# its 30 residual evaluations per Newton step were most of a coupled batch's time
+# (benchmarks/DESIGN.md, "Coupled batches").
 _NEWTON_HALVINGS = 10
 _PAD_LOG = -1.0e4  # ln r of the layers behind a wall: exp(-1e4) == 0 in every float type
 

@@ -40,7 +40,8 @@ def _split(draws):
 def _average_ranks(x):
     """The ranks 1..S of all values of ``x``, ties given the mean of their ranks (as
     ``scipy.stats.rankdata(x, method="average")``), in the shape of ``x``. Own code: importing
-    scipy.stats for it took 0.7 s of every process that summarises a posterior."""
+    scipy.stats for it would slow every process that summarises a posterior (benchmarks/DESIGN.md,
+    "Imports")."""
     flat = np.asarray(x, float).ravel()
     order = np.argsort(flat, kind="stable")
     s = flat[order]

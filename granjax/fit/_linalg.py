@@ -4,8 +4,8 @@ A fit has few parameters (p <= ~20) and many residuals. The LM step and the cova
 QR factorisation of an ``n x p`` Jacobian and the SVD of a ``p x p`` triangle.
 
 - **One fit** (no ``vmap``): one LAPACK call each (``geqrf``, ``gesdd``). On a CPU a call costs a
-  few microseconds, where the same factorisation written as vector operations runs as ~50 small
-  XLA kernels (~50 us for a 40 x 3 QR, measured with jaxlib 0.10.2).
+  few microseconds, where the same factorisation written as vector operations runs as dozens of
+  small XLA kernels (benchmarks/DESIGN.md, "Factorisations").
 - **Under ``vmap``** (``fit_batch``, profile likelihood, multi-start): Householder reflections (a
   static loop over the ``p`` columns) and a one-sided Jacobi SVD, ordinary vector operations, so
   the whole batch is factorised at once instead of one LAPACK call per member, and no call into

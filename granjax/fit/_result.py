@@ -42,8 +42,8 @@ def _static(**kw):
 
 
 # A frozen dataclass registered as a pytree, as equinox.Module would make it: JAX's own
-# registration, so that the fit engine needs no import of equinox (0.2-0.3 s of every process
-# that traces a fit: a cold ``granjax fit``, a notebook's ``import granjax.fit``).
+# registration, so that the fit engine needs no import of equinox in every process that traces
+# a fit (a cold ``granjax fit``, a notebook's ``import granjax.fit``; benchmarks/DESIGN.md, "Imports").
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True, eq=False)
 class FitResult:

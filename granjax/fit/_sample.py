@@ -3,8 +3,7 @@ r"""``sample``: posterior draws of a least-squares model by NUTS, started at the
 The sampler is blackjax's NUTS with Stan's window adaptation (step size by dual averaging, a
 diagonal mass matrix from the warmup draws). blackjax, not numpyro: both are maintained JAX
 libraries with a NUTS of the same lineage (Hoffman & Gelman 2014 with Betancourt's multinomial
-variant) and import in about the same time (~0.3 s after jax on the 2-core CPU of the
-benchmarks), but blackjax is a library of pure ``init``/``step`` functions on a log-density,
+variant) and import in about the same time (benchmarks/DESIGN.md, "Imports"), but blackjax is a library of pure ``init``/``step`` functions on a log-density,
 which is all this module needs: the chains' warmup and draws are written as ``jax.vmap`` of a
 ``lax.scan`` inside the one ``jax.jit`` of :func:`_jitted_sampler`, with no model language,
 distribution objects, global state or progress machinery (numpyro's ``MCMC`` drives its own
@@ -174,7 +173,7 @@ def _jitted_sampler(*config):
 def _program_sampler(*config):
     """The sampler as a ``granjax._cache.Program``: compiled once and kept on disk, so that a
     later process loads it instead of tracing blackjax's NUTS and its window adaptation again
-    (2 to 3 s on a 2-core CPU). Only for residuals whose ``repr`` names them (the scene layer's);
+    (seconds: benchmarks/DESIGN.md, "Imports"). Only for residuals whose ``repr`` names them (the scene layer's);
     the PRNG keys go in as their raw data (a serialised executable takes plain arrays)."""
     from .._cache import Program
 
@@ -218,7 +217,7 @@ def _sampler_fn(residuals, layout, treedef, static, priors, num_warmup, num_samp
 
     def run(keys, x_all, dynamic):
         # imported when traced, not when built: a process that loads the compiled sampler from
-        # disk does not import blackjax (0.2 to 0.6 s)
+        # disk does not import blackjax (benchmarks/DESIGN.md, "Imports")
         import blackjax
         from blackjax.adaptation.base import get_filter_adapt_info_fn
 

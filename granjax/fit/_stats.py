@@ -87,7 +87,7 @@ def tail_probabilities(chi2: float, dof: int) -> tuple[float, float]:
 
 
 # The two special functions, in plain Python: scipy.special would do, but importing it costs
-# a granjax process ~0.1-0.2 s, a tenth of its start-up budget (benchmarks/: start-up). Tested
+# a granjax process a tenth of its start-up budget (benchmarks/DESIGN.md, "Imports"). Tested
 # against scipy.special to 1e-12 (tests/test_fit.py). Numerical Recipes (3rd ed.) 6.2, 6.4.
 
 def _gammainc(a: float, x: float) -> tuple[float, float]:

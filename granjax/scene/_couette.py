@@ -519,10 +519,8 @@ def _scout(scene, p: CouettePlan, opts, progress) -> list:
     from its symmetric optimum, as ``auto``'s coupled stage does, not from the data's hint: the
     symmetric batch is cheap (a closed recursion, no inner Newton solve), and the coupled fit
     from it converges in fewer steps and almost never needs the multistart grid, whose hopeless
-    starts run a vmapped chunk to its step budget. 200 profiles of 25 points (lam 3-15,
-    lam_star 0.4-1.2, 3 % noise), warm: coupled from the hint 2.7 s plus 30 s for the grid of
-    the one profile that failed there; symmetric 0.6 s, then coupled 1.0 s with none failed,
-    the same total chi2 to 1e-3. Returns ``[symmetric outcomes]``, or ``[]`` where no scout
+    starts run a vmapped chunk to its step budget (benchmarks/DESIGN.md, "Coupled batches").
+    Returns ``[symmetric outcomes]``, or ``[]`` where no scout
     is run (a single profile fits its whole grid anyway; a joint table gets the grid at once)."""
     if not p.multi or p.candidates != ("coupled",) or len(p.tables) == 2:
         return []
@@ -541,10 +539,8 @@ def _fit_batch(probs, previous, p, fid, opts, progress):
 
     With the cheaper fidelities' fits at hand, the profiles run in the order of their cost
     there (those that ended at a bound, or took the most steps, last): a vmapped chunk runs
-    until its slowest member ends, and the slow ones then share chunks. 200 coupled-model
-    profiles of 20-30 points (lam 2-25, lam_star 0.3-2.5, 1-8 % noise; 17 run to lam's bound
-    200 in about 117 steps where the median takes 8): the coupled pass 36 s in the table's
-    order, 12 s sorted, the same fits (members of a vmapped call do not interact)."""
+    until its slowest member ends, and the slow ones then share chunks (members of a vmapped
+    call do not interact, so the fits are the same; benchmarks/DESIGN.md, "Coupled batches")."""
     from . import _driver as D
 
     joint = len(p.tables) == 2

@@ -713,8 +713,8 @@ def _run_members(prog, members, grid, host, progress=None):
 
 def _segments(n: int) -> list:
     """``(start, stop, chunk size)``: whole chunks of ``CHUNK``, then the rest in chunks of
-    ``SMALL_CHUNK``. Two sizes only: each batched fit program takes 10 to 25 s to compile on a
-    small CPU. The rest is not padded to a whole ``CHUNK``: every padded member of a vmapped fit
+    ``SMALL_CHUNK``. Two sizes only: each batched fit program is a long compile on a small CPU.
+    The rest is not padded to a whole ``CHUNK``: every padded member of a vmapped fit
     costs as much as a real one. And a vmapped loop runs until its slowest member ends, so
     small chunks keep a few slow members from holding many fast ones; smaller chunks cost more
     calls, each with its own fixed cost (benchmarks/DESIGN.md, "Chunks of a scene batch")."""

@@ -116,7 +116,7 @@ def attach_posterior(result, *, num_warmup=1000, num_samples=1000, num_chains=4,
                       _cached=True)
         # granjax's estimators, not ArviZ's: a scene's result then does not depend on whether
         # arviz is installed (they agree to 1e-10, tests/test_sample.py), and the process does
-        # not import it (2 s here)
+        # not import it (benchmarks/DESIGN.md, "Imports")
         table = post.summary(diagnostics="granjax")
         return post, {name: {c: float(v) for c, v in row.items()} for name, row in table.iterrows()}
 

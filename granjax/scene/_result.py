@@ -325,8 +325,8 @@ class Frame:
 
 
 def _csv_cells(column) -> list:
-    """One column's CSV cells, a whole column at a time (a 200-profile table's CSVs took 0.2 s
-    written cell by cell)."""
+    """One column's CSV cells, a whole column at a time (cell by cell is slow for a table of
+    hundreds of profiles)."""
     cells = column.tolist()
     if getattr(column, "dtype", None) is not None and column.dtype.kind == "f":
         return [repr(x) if math.isfinite(x) else "" for x in cells]

@@ -3,7 +3,7 @@ allocation; text with its header checked for duplicate and empty names.
 
 Nothing here imports JAX (``granjax validate`` and argument errors must start fast) or pandas for
 ordinary tables: CSV files up to :data:`SMALL_CSV_BYTES` are read with the standard library's
-``csv`` module (pandas takes ~0.5 s to import, more than reading and checking a lab table), larger
+``csv`` module (importing pandas takes longer than reading and checking a lab table), larger
 ones with pandas' C parser, Parquet with pyarrow. Every reader returns a :class:`RawTable` of
 column arrays (strings, or numbers where the format stores numbers), rows counted from 1 after
 the header.

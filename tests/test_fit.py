@@ -298,3 +298,24 @@ def test_profile_ci_uses_student_t_with_an_estimated_scale():
             q = sigma if absolute else scipy.stats.t.ppf(0.5 + scipy.stats.norm.cdf(sigma) - 0.5, 6)
             np.testing.assert_allclose(ci.intervals["b"][sigma], (b - q * s, b + q * s), rtol=1e-6)
         assert ("F(1, 6)" in ci.rule) is (not absolute)
+
+
+def test_one_rule_keeps_the_best_start():
+    """granjax.fit.better_start is the rule of multistart and of the scene fits (their driver calls
+    it): a finite chi2 only, converged before not converged, then a chi2 lower by more than 1e-12
+    relative, so of two starts at one optimum the earlier is kept."""
+    from granjax.fit import best_start, better_start
+    from granjax.scene import _driver
+
+    nan = float("nan")
+    assert best_start([5.0, 3.0, 4.0], [True, False, True]) == 2  # converged first
+    assert best_start([5.0, 3.0, 4.0], [False, False, False]) == 1  # then the lowest chi2
+    assert best_start([2.0, 2.0 * (1 - 1e-13), 1.0], [True, True, False]) == 0  # a tie keeps the first
+    assert best_start([2.0, 2.0 * (1 - 1e-11)], [True, True]) == 1
+    assert best_start([nan, 7.0, float("inf")], [True, False, True]) == 1
+    assert best_start([nan, nan], [True, True]) == 0
+    assert not better_start(nan, True) and better_start(1.0, False)
+    Start = _driver.Start
+    a = Start(values={}, stderr={}, cov=None, chi2=1.0, converged=False, steps=0, codes={}, status=0, free=())
+    b = Start(values={}, stderr={}, cov=None, chi2=9.0, converged=True, steps=0, codes={}, status=0, free=())
+    assert _driver._better(b, a) and not _driver._better(a, b) and _driver._better(a, None)

@@ -138,7 +138,8 @@ def _profile_chi2(residuals, params, name, grid, args, options):
 
 @dataclasses.dataclass(frozen=True)
 class MultistartResult:
-    """``best``: the best fit (converged fits first, then lowest chi2); ``fits``: all of them
+    """``best``: the best fit (:func:`better_start`: converged fits first, then the lowest chi2);
+    ``fits``: all of them
     (a batched FitResult); ``spread``: per varying parameter, the standard deviation of the
     converged fits' values; ``n_converged`` and ``n_at_best`` (fits within 1e-6 relative of the
     best chi2) tell how many starts agree."""
@@ -148,6 +149,36 @@ class MultistartResult:
     spread: dict
     n_converged: int
     n_at_best: int
+
+
+#: a later start replaces the best one only where its chi2 is lower by more than this (relative):
+#: of two starts at the same optimum the earlier is kept, so the choice does not turn on the last
+#: bits of the optimiser's stopping point
+TIE = 1e-12
+
+
+def better_start(chi2, converged, best_chi2=None, best_converged=False) -> bool:
+    """Whether a fit (its ``chi2``, whether it ``converged``) replaces the best one so far
+    (``best_chi2`` None: there is none yet): the rule of :func:`multistart` and of every scene
+    fit. A fit needs a finite chi2; a converged fit beats one that did not converge; otherwise a
+    chi2 lower by more than :data:`TIE` relative."""
+    if not np.isfinite(chi2):
+        return False
+    if best_chi2 is None:
+        return True
+    if bool(converged) != bool(best_converged):
+        return bool(converged)
+    return bool(chi2 < best_chi2 * (1 - TIE))
+
+
+def best_start(chi2, converged) -> int:
+    """The index of the fit that :func:`better_start` keeps among fits taken in order (0 where
+    no fit has a finite chi2)."""
+    k = None
+    for i, (c, ok) in enumerate(zip(np.asarray(chi2, float).ravel(), np.asarray(converged, bool).ravel())):
+        if better_start(c, ok, *(() if k is None else (best, best_ok))):
+            k, best, best_ok = i, c, ok
+    return 0 if k is None else k
 
 
 def multistart(residuals, params, starts, *, args=(), **options) -> MultistartResult:
@@ -175,8 +206,7 @@ def multistart(residuals, params, starts, *, args=(), **options) -> MultistartRe
     fits = _batched_core(residuals, layout, opts, x0_batch, args)
     chi2 = np.asarray(fits.chi2)
     converged = np.asarray(fits.converged)
-    rank = np.where(converged & np.isfinite(chi2), chi2, np.inf)
-    k = int(np.argmin(rank)) if np.isfinite(rank).any() else int(np.nanargmin(chi2))
+    k = best_start(chi2, converged)
     n_at_best = int(np.sum(converged & (chi2 <= chi2[k] * (1 + 1e-6) + 1e-300)))
     spread = {n: float(np.std(np.asarray(fits.values[n])[converged])) if converged.any()
               else float("nan") for n in layout.free_names}

@@ -370,14 +370,10 @@ def _member(res, i) -> dict:
 
 
 def _better(a: Start, b: Start | None) -> bool:
-    """Converged first, then the lower cost (finite only)."""
-    if b is None:
-        return np.isfinite(a.chi2)
-    if not np.isfinite(a.chi2):
-        return False
-    if a.converged != b.converged:
-        return a.converged
-    return a.chi2 < b.chi2 * (1 - 1e-12)
+    """Whether start ``a`` replaces ``b``: the fit engine's rule (:func:`granjax.fit.better_start`)."""
+    from ..fit import better_start
+
+    return better_start(a.chi2, a.converged, *(() if b is None else (b.chi2, b.converged)))
 
 
 def _preds(problem, best) -> dict:

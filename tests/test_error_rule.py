@@ -68,7 +68,7 @@ def test_wild_draws_keep_each_points_residual_and_flip_its_sign():
              "options": {"shared_lambda_bootstrap": 0}}
     res = granjax.fit_scene(scene, data={"velocity": vel, "density": den}, progress=False)
     fit = res.outcome  # the shared model's fit, here also the source of the draws' noise
-    lev = {b.table: (np.asarray(fit.quantities[f"pred/{b.table}"][1])[:b.n] / fit.sigma[b.table]) ** 2
+    lev = {b.table: (np.asarray(fit.quantities.pred[b.table][1])[:b.n] / fit.sigma[b.table]) ** 2
            for b in fit.problem.blocks}
     assert sum(h.sum() for h in lev.values()) == pytest.approx(fit.n_free, rel=1e-6)
     draw = _shared_lambda._resampled(fit.problem, fit, np.random.default_rng(0))

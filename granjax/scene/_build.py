@@ -132,10 +132,10 @@ def batch_statistics(outcomes) -> Statistics:
                           "Student-t quantiles with each profile's degrees of freedom (error scale estimated)"))
 
 
-def quantity(outcome, key, name, *, unit="", doc="", length=None) -> Quantity:
-    """``outcome.quantities[key]`` as a Quantity; ``length = (factor, unit)`` adds its value in
-    a physical length unit."""
-    v, s = outcome.quantities[key]
+def quantity(outcome, pair, name, *, unit="", doc="", length=None) -> Quantity:
+    """One of ``outcome``'s quantities, its ``(value, error)`` ``pair``, as a Quantity;
+    ``length = (factor, unit)`` adds its value in a physical length unit."""
+    v, s = pair
     v, s = _f(np.asarray(v)), _f(np.asarray(s))
     if s == 0.0 and any("at bound" in r for r in outcome.reasons.values()):
         s = None  # it depends only on parameters held at a bound: no error bar, not a zero one
@@ -185,13 +185,13 @@ def profile_rows(ids, outcomes, extra=None) -> Frame:
     for k in names:
         cols[k] = np.asarray([o.values[k] for o in outcomes], float)
         cols[k + "_err"] = np.asarray([o.stderr.get(k, math.nan) for o in outcomes], float)
-    for key in outcomes[0].quantities:
-        if key.startswith(("derived/", "obs/")):
-            name = key.split("/", 1)[1]
+    for group in ("derived", "obs"):
+        for name in getattr(outcomes[0].quantities, group):
             if name in cols:
                 continue
-            cols[name] = np.asarray([float(np.asarray(o.quantities[key][0])) for o in outcomes], float)
-            cols[name + "_err"] = np.asarray([float(np.asarray(o.quantities[key][1])) for o in outcomes], float)
+            pairs = [getattr(o.quantities, group)[name] for o in outcomes]
+            cols[name] = np.asarray([float(np.asarray(v)) for v, _ in pairs], float)
+            cols[name + "_err"] = np.asarray([float(np.asarray(s)) for _, s in pairs], float)
     for stat in ("chi2", "dof", "redchi", "aic", "bic"):
         cols[stat] = np.asarray([getattr(o, stat) for o in outcomes], float)
     # per profile: P(chi2_dof >= chi2) where its error bars are known (empty where estimated)

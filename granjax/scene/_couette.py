@@ -634,21 +634,18 @@ def _observables(scene, o):
     from ._build import quantity
 
     length = _length(scene)
-    return {k.split("/", 1)[1]: quantity(o, k, k.split("/", 1)[1], unit="layers",
-                                         doc=OBSERVABLE_DOCS[k.split("/", 1)[1]], length=length)
-            for k in o.quantities if k.startswith("obs/")}
+    return {name: quantity(o, pair, name, unit="layers", doc=OBSERVABLE_DOCS[name], length=length)
+            for name, pair in o.quantities.obs.items()}
 
 
 def _derived(scene, o):
     from ._build import quantity
 
     out = {}
-    for k in o.quantities:
-        if k.startswith("derived/"):
-            name = k.split("/", 1)[1]
-            doc, unit = DERIVED_DOCS[name]
-            out[name] = quantity(o, k, name, unit=scene.units.get("velocity", "") if unit == "velocity" else "",
-                                 doc=doc)
+    for name, pair in o.quantities.derived.items():
+        doc, unit = DERIVED_DOCS[name]
+        out[name] = quantity(o, pair, name, unit=scene.units.get("velocity", "") if unit == "velocity" else "",
+                             doc=doc)
     return out
 
 
@@ -660,7 +657,7 @@ def _curves(o, pid=None) -> dict:
     out = {}
     tag = {} if pid is None else {C.PROFILE_ID: None}
     for b in o.problem.blocks:
-        v, s = o.quantities[f"pred/{b.table}"]
+        v, s = o.quantities.pred[b.table]
         name = (C.V, C.V_ERR_USED, C.V_MODEL, C.V_MODEL_ERR) if b.table == "velocity" else \
             (C.RHO, C.RHO_ERR_USED, C.RHO_MODEL, C.RHO_MODEL_ERR)
         cols = {C.N: b.x["n"], name[0]: b.y, name[1]: o.sigma[b.table], name[2]: v, name[3]: s,
@@ -672,10 +669,9 @@ def _curves(o, pid=None) -> dict:
     n_max = max(float(np.max(b.x["n"])) for b in o.problem.blocks)
     keep = grid <= n_max + 1.0
     cols = {C.N: grid[keep]}
-    for key, col in (("curve/v_model", C.V_MODEL), ("curve/phi_model", C.PHI_MODEL),
-                     ("curve/rho_model", C.RHO_MODEL)):
-        if key in o.quantities:
-            v, s = o.quantities[key]
+    for key, col in (("v_model", C.V_MODEL), ("phi_model", C.PHI_MODEL), ("rho_model", C.RHO_MODEL)):
+        if key in o.quantities.curve:
+            v, s = o.quantities.curve[key]
             cols[col] = v[keep]
             if col != C.PHI_MODEL:
                 cols[col + "_err"] = s[keep]
@@ -703,8 +699,7 @@ def _fidelity_rows(fits, i):
         rows.append(FidelityFit(
             fidelity=f, status=o.status, chi2=o.chi2, aic=o.aic, bic=o.bic, n_steps=o.n_steps,
             parameters={k: {"value": o.values[k], "stderr": o.stderr.get(k)} for k in o.values},
-            observables={k.split("/", 1)[1]: {"value": _finite(v), "stderr": _finite(e)}
-                         for k, (v, e) in o.quantities.items() if k.startswith("obs/")}))
+            observables={k: {"value": _finite(v), "stderr": _finite(e)} for k, (v, e) in o.quantities.obs.items()}))
     return rows
 
 

@@ -71,6 +71,43 @@ class Problem:
         return tuple(k for k, s in self.specs.items() if s.vary)
 
 
+@dataclasses.dataclass(frozen=True)
+class Quantities:
+    """A fit's post-fit quantities (the post program's output at the best start), each a
+    ``(value, error)`` pair of arrays, the error by the delta method, grouped as the model
+    reports them: its ``quantities`` return one flat mapping of ``"<group>/<name>"`` keys (inside
+    the compiled program, where plain containers are what a serialised executable keeps), which
+    :meth:`from_flat` sorts into these fields once, on the host.
+
+    ``pred``: the model at each table's rows (by table); ``curve``: model curves on the scene's
+    grid; ``obs``: observables; ``derived``: derived parameters; ``profile``, ``angle``: one
+    value per profile or per angle (incline); ``constraint``: the cutoff constraints' values."""
+
+    pred: dict = dataclasses.field(default_factory=dict)
+    curve: dict = dataclasses.field(default_factory=dict)
+    obs: dict = dataclasses.field(default_factory=dict)
+    derived: dict = dataclasses.field(default_factory=dict)
+    profile: dict = dataclasses.field(default_factory=dict)
+    angle: dict = dataclasses.field(default_factory=dict)
+    constraint: dict = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def from_flat(cls, flat: dict) -> "Quantities":
+        groups = {f.name: {} for f in dataclasses.fields(cls)}
+        for key in sorted(flat):
+            group, _, name = key.partition("/")
+            if group not in groups or not name:
+                raise ValueError(f"a model quantity is named {key!r}: its name must be one of "
+                                 f"{', '.join(g + '/<name>' for g in groups)}")
+            groups[group][name] = flat[key]
+        return cls(**groups)
+
+    def map(self, fn) -> "Quantities":
+        """Every ``(value, error)`` pair through ``fn(value, error)``."""
+        return Quantities(**{f.name: {k: fn(*vs) for k, vs in getattr(self, f.name).items()}
+                             for f in dataclasses.fields(self)})
+
+
 @dataclasses.dataclass
 class Outcome:
     problem: Problem
@@ -90,7 +127,7 @@ class Outcome:
     n_points: int
     n_free: int
     m2loglike: float
-    quantities: dict
+    quantities: Quantities
     exists: bool
 
     @property
@@ -118,7 +155,7 @@ class Outcome:
         return not any(b.estimated for b in self.problem.blocks)
 
     def pred(self, table) -> np.ndarray:
-        return self.quantities[f"pred/{table}"][0]
+        return self.quantities.pred[table][0]
 
     def residuals(self, table) -> np.ndarray:
         b = next(b for b in self.problem.blocks if b.table == table)
@@ -343,7 +380,7 @@ class Start:
     codes: dict
     status: int
     free: tuple
-    q: dict | None = None
+    q: Quantities | None = None
     exists: bool | None = None
 
 
@@ -377,7 +414,7 @@ def _better(a: Start, b: Start | None) -> bool:
 
 
 def _preds(problem, best) -> dict:
-    return {b.table: np.asarray(best.q[f"pred/{b.table}"][0])[:b.n] for b in problem.blocks}
+    return {b.table: np.asarray(best.q.pred[b.table][0])[:b.n] for b in problem.blocks}
 
 
 def _chi2_blocks(problem, sigma, preds) -> dict:
@@ -471,10 +508,9 @@ def _refine(problem: Problem, best: Start, refit) -> tuple:
 
 
 def _finish(problem: Problem, best: Start, sigma: dict, scales: dict) -> Outcome:
-    q = dict(best.q)
     preds = _preds(problem, best)
-    for b in problem.blocks:
-        q[f"pred/{b.table}"] = (preds[b.table], np.asarray(q[f"pred/{b.table}"][1])[:b.n])
+    q = dataclasses.replace(best.q, pred={**best.q.pred, **{
+        b.table: (preds[b.table], np.asarray(best.q.pred[b.table][1])[:b.n]) for b in problem.blocks}})
     chi2_used = _chi2_blocks(problem, sigma, preds)
     chi2_raw = _chi2_blocks(problem, _raw_sigma(problem), preds)
     exists = best.exists
@@ -496,7 +532,7 @@ def _scaled(best: Start, factor: float) -> Start:
     """A fit with raw error bars, with every error scaled by the estimated factor."""
     return dataclasses.replace(best, cov=best.cov * factor ** 2,
                                stderr={k: v * factor for k, v in best.stderr.items()},
-                               q={k: (v, s * factor) for k, (v, s) in best.q.items()})
+                               q=best.q.map(lambda v, s: (v, s * factor)))
 
 
 def _estimate_scales(problem, best, refit):
@@ -553,7 +589,7 @@ def _posted(r: Start, out) -> Start:
         stop = start + math.prod(shape)
         q[k] = (values[start:stop].reshape(shape).copy(), sd[start:stop].reshape(shape).copy())
         start = stop
-    return dataclasses.replace(r, q=q, exists=bool(exists))
+    return dataclasses.replace(r, q=Quantities.from_flat(q), exists=bool(exists))
 
 
 def _with_post(post: Program, problem: Problem, r: Start, data: dict) -> Start:

@@ -654,16 +654,14 @@ def result(scene, p: InclinePlan, o, operation):
                                                     f"1/{length_unit}"),
             "I_0": ("mu(I) constant I_0 = 2.5 beta d / (sqrt(phi) L) (rational family, gh_cos; "
                     "docs/physics.md)", "")}
-    for k in o.quantities:
-        if k.startswith("derived/"):
-            name = k.split("/", 1)[1]
-            doc, unit = docs[name]
-            derived[name] = B.quantity(o, k, name, unit=unit, doc=doc)
+    for name, pair in o.quantities.derived.items():
+        doc, unit = docs[name]
+        derived[name] = B.quantity(o, pair, name, unit=unit, doc=doc)
     curves = {}
     rad = lambda a: np.degrees(a)  # noqa: E731
     notes = [n for t in scene.tables.values() for n in t.notes]
     for b in o.problem.blocks:
-        v, s = o.quantities[f"pred/{b.table}"]
+        v, s = o.quantities.pred[b.table]
         sig = o.sigma[b.table]
         if b.table == "flow":
             ft = scene.tables["flow"]
@@ -693,16 +691,16 @@ def result(scene, p: InclinePlan, o, operation):
     grid = o.problem.grid
     if m.has_family:
         cols = {C.THETA_DEG: rad(grid["theta"])}
-        for key, col in (("curve/h_stop_model", C.H_STOP_MODEL), ("curve/h_start_model", C.H_START_MODEL),
-                         ("curve/xi_law", C.XI_LAW)):
-            if key in o.quantities:
-                v, s = o.quantities[key]
+        for key, col in (("h_stop_model", C.H_STOP_MODEL), ("h_start_model", C.H_START_MODEL),
+                         ("xi_law", C.XI_LAW)):
+            if key in o.quantities.curve:
+                v, s = o.quantities.curve[key]
                 cols[col], cols[col + "_err"] = v, s
         curves["model"] = Frame(cols)
     profiles = None
     extra = {}
     if "profile" in m.tables:
-        v, s = o.quantities["curve/v_model"]
+        v, s = o.quantities.curve["v_model"]
         gp = grid["profile"]
         ids = np.asarray([m.profiles[i] for i in gp["profile"]], dtype=object)
         curves["profile_model"] = Frame({C.PROFILE_ID: ids, C.THETA_DEG: rad(gp["theta"]), C.H: gp["h"],
@@ -837,7 +835,7 @@ def _stopped_runs(scene, p, o) -> list:
         return []
     th = np.radians(ft.columns["theta_deg"][stopped])
     hs = np.asarray(_h_stop_np(p.model, o.values, th))
-    g = np.asarray(o.quantities["constraint/g"][0]) if "constraint/g" in o.quantities else None
+    g = np.asarray(o.quantities.constraint["g"][0]) if "g" in o.quantities.constraint else None
     out = []
     for k, i in enumerate(stopped):
         f, r = ft.where(i)
@@ -864,8 +862,8 @@ def _profile_tables(scene, p, o):
     pt = scene.tables["profile"]
     block = next(b for b in o.problem.blocks if b.table == "profile")
     sig = o.sigma["profile"]
-    pred = o.quantities["pred/profile"][0]
-    xi, xi_err = o.quantities["profile/xi"]
+    pred = o.quantities.pred["profile"][0]
+    xi, xi_err = o.quantities.profile["xi"]
     rows = {k: [] for k in (C.PROFILE_ID, C.THETA_DEG, C.H, "n_points", C.XI, C.XI_ERR, "u_mean", "u_mean_err",
                             C.FR, C.FR_ERR_USED, "chi2")}
     extra = {C.V_SLIP: [], C.V_SLIP_ERR: [], "Fr_law": [], "Fr_law_err": [], C.H_OVER_H_STOP: []}
@@ -882,12 +880,12 @@ def _profile_tables(scene, p, o):
         if m.base_slip:
             extra[C.V_SLIP].append(o.values[f"v_slip[{pid}]"])
             extra[C.V_SLIP_ERR].append(o.stderr.get(f"v_slip[{pid}]", math.nan))
-        if "profile/fr_law" in o.quantities:
-            v, s = o.quantities["profile/fr_law"]
+        if "fr_law" in o.quantities.profile:
+            v, s = o.quantities.profile["fr_law"]
             extra["Fr_law"].append(float(v[i]))
             extra["Fr_law_err"].append(float(s[i]))
-        if "profile/h_over_h_stop" in o.quantities:
-            extra[C.H_OVER_H_STOP].append(float(o.quantities["profile/h_over_h_stop"][0][i]))
+        if "h_over_h_stop" in o.quantities.profile:
+            extra[C.H_OVER_H_STOP].append(float(o.quantities.profile["h_over_h_stop"][0][i]))
     cols = {k: np.asarray(v, dtype=object if k == C.PROFILE_ID else float) for k, v in rows.items()}
     cols.update({k: np.asarray(v, float) for k, v in extra.items() if v})
     from ._build import per_run_columns
@@ -908,8 +906,8 @@ def _profile_tables(scene, p, o):
             xs[C.XI].append(float(np.mean(xi[members])))
             xs[C.XI_ERR].append(float(np.mean(xi_err[members])))
         xs[C.N_PROFILES].append(len(members))
-        if "angle/xi_law" in o.quantities:
-            v, s = o.quantities["angle/xi_law"]
+        if "xi_law" in o.quantities.angle:
+            v, s = o.quantities.angle["xi_law"]
             law[C.XI_LAW].append(float(v[j]))
             law[C.XI_LAW_ERR].append(float(s[j]))
     cols = {k: np.asarray(v, float) for k, v in xs.items()}
@@ -921,7 +919,7 @@ def _cutoff(scene, p, o):
     """The cutoff constraints at the best fit: which are active, which cannot be reconciled,
     and (a flow table without h_stop data) the scale of h_stop that the runs allow."""
     c = p.data.constraints
-    g = np.asarray(o.quantities["constraint/g"][0])[:len(c["h"])]
+    g = np.asarray(o.quantities.constraint["g"][0])[:len(c["h"])]
     active, unreconciled = [], []
     for i, (where, gi) in enumerate(zip(c["where"], g)):
         table, ref = where

@@ -159,7 +159,7 @@ def _leverage_corrected(fit, block) -> np.ndarray:
     sigma_i)^2, the delta-method band of the fit over its errors used: both carry the same
     error scale, so h_i is the diagonal of J (J^T J)^-1 J^T of the weighted Jacobian J. Capped
     at 0.99 (a point that fixes a parameter alone)."""
-    model, band = (np.asarray(a, float) for a in fit.quantities[f"pred/{block.table}"])
+    model, band = (np.asarray(a, float) for a in fit.quantities.pred[block.table])
     h = np.clip((band[:block.n] / fit.sigma[block.table]) ** 2, 0.0, 0.99)
     h = np.where(np.isfinite(h), h, 0.0)
     return (block.y - model[:block.n]) / (1.0 - h)

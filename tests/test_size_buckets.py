@@ -99,3 +99,24 @@ def test_an_incline_flow_filter_reuses_the_programs(tmp_path, monkeypatch):
     np.testing.assert_allclose(cut.statistics.chi2, alone.statistics.chi2, rtol=1e-9)
     for name, a in cut.parameters.items():
         np.testing.assert_allclose(a.value, alone.parameters[name].value, rtol=1e-9, err_msg=name)
+
+
+def test_a_dropped_outlier_does_not_size_the_grid(tmp_path, monkeypatch):
+    """A keep filter that drops a row far beyond the data (a junk layer index) sizes the programs
+    for the rows it keeps: a filtered table is sized for the whole one only where it keeps at
+    least a quarter of its depth and rows (granjax.scene._load.EXTENT_FACTOR)."""
+    from granjax.scene import load_scene
+
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", "off")
+    n = np.arange(20.0)
+    v = np.exp(np.asarray(couette.profile(n, lam=10.0, lam_star=1.5, fidelity="one_sided").log_v))
+    rows = [f"{int(a)},{float(b)!r}" for a, b in zip(n, v)] + ["999999,1e-9"]
+    (tmp_path / "v.csv").write_text("n,v\n" + "\n".join(rows) + "\n")
+    (tmp_path / "s.toml").write_text('scene = "couette"\nfidelity = "one_sided"\n[data.velocity]\n'
+                                     'path = "v.csv"\nerror_model = { relative = 0.03, floor = 1e-9 }\n'
+                                     'keep = { n = { max = 100 } }\n')
+    table = load_scene(tmp_path / "s.toml").tables["velocity"]
+    assert table.n_rows == 20 and table.extent is not None
+    assert table.extent.n_max is None and table.extent.rows == 21  # 21 rows: within a factor 4 of 20
+    res = fit_scene(tmp_path / "s.toml")
+    assert res.options["layers_computed"] == 32 and res.statistics.n_points == 20

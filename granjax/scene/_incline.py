@@ -606,19 +606,32 @@ def _fit_flow_slip(scene, p: InclinePlan, o, opts) -> tuple:
     (docs/physics.md §2): u_mean = (3/5 + 2/5 s) u_surface with s the profiles' fitted slip
     fraction (:func:`_profile_slip`). The flow rule and the profiles share parameters (xi tied,
     mu(I)), so s is refitted until it settles: each round converts the flow table with the last
-    fit's s and refits from that fit's values, at most :data:`SLIP_ROUNDS` rounds, until s moves
-    by less than :data:`SLIP_TOL`. Returns ``(scene, plan, outcome)`` of the last round."""
+    fit's s and refits from that fit's values (and from every start of the scene where that fit
+    did not converge), at most :data:`SLIP_ROUNDS` rounds, until s moves by less than
+    :data:`SLIP_TOL`. A refit without a finite chi2 ends the rounds at the last fit that had one;
+    s still moving after the last round gets a note. Returns ``(scene, plan, outcome)``."""
     from ._driver import fit_one
 
     used = 0.0
     for _ in range(SLIP_ROUNDS):
         slip = _profile_slip(p, o)
         if slip is None or abs(slip - used) <= SLIP_TOL:
-            break
-        used = slip
-        scene, p = _with_flow_slip(scene, p, slip)
-        start = {k: s.with_value(o.values[k]) for k, s in p.specs.items()}
-        o = fit_one(_problem(scene, p), opts, starts=(start,))
+            return scene, p, o
+        new_scene, new_p = _with_flow_slip(scene, p, slip)
+        start = {k: s.with_value(o.values[k]) for k, s in new_p.specs.items()}
+        problem = _problem(new_scene, new_p)
+        new_o = fit_one(problem, opts, starts=(start,) if o.converged else (start, *problem.starts))
+        if not math.isfinite(new_o.chi2):
+            return scene, p, o
+        used, (scene, p, o) = slip, (new_scene, new_p, new_o)
+    slip = _profile_slip(p, o)
+    if slip is not None and abs(slip - used) > SLIP_TOL:
+        ft = scene.tables["flow"]
+        note = (f"flow: the surface velocities were converted with the profiles' slip fraction {used:.6g} "
+                f"of the last of {SLIP_ROUNDS} refits, whose own profiles slip by {slip:.6g}: the flow rule "
+                "and the profiles pull the slip apart (give [data.flow] slip)")
+        scene = dataclasses.replace(scene, tables={**scene.tables, "flow": dataclasses.replace(
+            ft, notes=[*ft.notes, note])})
     return scene, p, o
 
 

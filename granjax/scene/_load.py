@@ -787,25 +787,42 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
     return table
 
 
+#: a filtered table is sized for the whole one only where it keeps at least 1/EXTENT_FACTOR of
+#: it (rows, rows of its largest profile, depth in layers): a filter that keeps a small window
+#: of a long table, or drops an outlier far beyond the data, is sized for what it keeps
+EXTENT_FACTOR = 4
+
+
 def _extent(table: Table, whole: list, units, kind_name) -> Extent:
     """The size of ``table`` before its keep filter (:class:`Extent`) from ``whole``, every
-    file's ``(numbers by column, profile ids, dropped)`` of all its rows: the most rows of one
-    profile, and the deepest layer of the rows whose numbers are all finite, through the scene
-    kind's own preparation (layers from distances y)."""
+    file's ``(numbers by column, profile ids, dropped)`` of all its rows: its rows, the most rows
+    of one profile, and the deepest layer of the rows whose numbers are all finite, through the
+    scene kind's own preparation (layers from distances y); each only where the kept table
+    reaches 1/:data:`EXTENT_FACTOR` of it (else the kept table's own)."""
     ids = np.concatenate([w[1] for w in whole])
     profile_rows = int(np.unique(ids.astype(str), return_counts=True)[1].max())
+    kept_profile_rows = max(len(idx) for idx in table.groups.values())
     names = [c for c in whole[0][0] if all(c in w[0] for w in whole)]
     cols = {c: np.concatenate([w[0][c] for w in whole]) for c in names}
     finite = np.logical_and.reduce([np.isfinite(v) for v in cols.values()]) if cols else np.zeros(0, bool)
     n_max = None
-    if finite.any():
+    if finite.any() and "n" in table.columns:
         full = Table(name=table.name, kind=table.kind, columns={c: v[finite] for c, v in cols.items()},
                      profile_id=ids[finite], files=list(table.files),
                      file_index=np.zeros(int(finite.sum()), int), row=np.flatnonzero(finite) + 1)
-        full = scene_kind(kind_name).prepare_table(full, units, Problems("the table before its keep filter"))
+        try:  # the extent only sizes programs: a kind that cannot prepare the dropped rows sizes none
+            full = scene_kind(kind_name).prepare_table(full, units, Problems("the table before its keep filter"))
+        except Exception:  # noqa: BLE001 (a registered kind's own code, on rows the user filtered out)
+            full = None
         if full is not None and "n" in full.columns:
-            n_max = float(np.max(full.columns["n"]))
-    return Extent(rows=len(ids), profile_rows=profile_rows, n_max=n_max)
+            deep, kept = float(np.max(full.columns["n"])), float(np.max(table.columns["n"]))
+            n_max = deep if deep <= min(EXTENT_FACTOR * (kept + 2), LIMITS.layer) else None
+
+    def within(whole_count, kept_count):
+        return whole_count if whole_count <= EXTENT_FACTOR * kept_count else kept_count
+
+    return Extent(rows=within(len(ids), table.n_rows), profile_rows=within(profile_rows, kept_profile_rows),
+                  n_max=n_max)
 
 
 def _sort(table: Table) -> Table:

@@ -45,7 +45,9 @@ def lab(tmp_path_factory):
 def engine_calls(monkeypatch):
     """Every entry point that fits (or samples) raises if called, and is counted."""
     from granjax.fit import _batch, _least_squares
-    from granjax.scene import _couette, _incline, _posterior
+    from granjax.scene import _posterior
+    from granjax.scene.kinds.couette import _model as _couette
+    from granjax.scene.kinds.incline import _model as _incline
 
     calls = []
 

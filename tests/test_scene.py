@@ -189,7 +189,7 @@ def test_crossing_depth_against_a_loop():
     """The depth where ln v falls to a level: linear interpolation of ln v between the layers,
     NaN for a level never reached or already passed at the first layer, checked against a plain
     loop (levels on a plateau and between layers included)."""
-    from granjax.scene._couette import _crossing
+    from granjax.scene.kinds.couette._model import _crossing
 
     layers = np.arange(12.0)
     log_v = -0.3 * layers - 0.02 * layers**2

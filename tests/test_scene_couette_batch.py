@@ -162,7 +162,7 @@ def test_coupled_batch_starts_where_the_coupled_closure_has_a_solution(monkeypat
     2, whose symmetric optimum has a larger lam_star), the fit continues from that optimum with a
     smaller lam_star (``_couette._continuation``) and converges to the generating values, without
     the multistart grid."""
-    from granjax.scene import _couette
+    from granjax.scene.kinds.couette import _model as _couette
 
     truth = {"p_easy": (4.0, 0.8), "p_hard": (3.2, 1.95)}
     table = _table(seed=5, truth=truth, fidelity="coupled", n=23, rel=0.03)

@@ -16,7 +16,7 @@ Entry points: :func:`fit_scene`, :func:`simulate_scene`, :func:`compare_scene`,
 :func:`validate_scene`, :func:`load_scene`; the CLI ``granjax`` wraps them. One pipeline for every
 scene kind: each kind is a :class:`SceneKind` (``_kind.py``: its tables, keys, checks, plan,
 fit, candidate models and figures) in a registry; the built-in ``couette`` and ``incline``
-(``kinds/``, with their models in ``_couette.py`` and ``_incline.py``) are fitted by one driver
+(``kinds/couette`` and ``kinds/incline``, each a package: its declaration and its ``_model``) are fitted by one driver
 (``_driver.py``) on :mod:`granjax.fit`, and a package of its own adds a kind with
 :func:`register_kind` (its fit may call :func:`granjax.fit.least_squares` and
 :func:`result_of_fit`). Results are typed (``_result.py``). Schemas of the tables, of the

@@ -545,8 +545,8 @@ def init_scene(scene_kind: str, table, out=None) -> str:
     line (:func:`read_header`, :func:`map_columns`): the tables its columns make, their aliases,
     every optional key commented out with its meaning. With ``out`` the text is also written
     there, a new file (never over an existing one), and the table's path is relative to it."""
-    from ._couette import parameter_names
-    from ._incline import LENGTH_PARAM, InclineModel
+    from .kinds.couette._model import parameter_names
+    from .kinds.incline._model import LENGTH_PARAM, InclineModel
     from ._load import kind_keys, kind_options, table_columns
 
     if scene_kind not in TABLE_KINDS:

@@ -6,7 +6,7 @@ with the error bars the fit used, estimated scales included, and, for incline fl
 cutoff rows), started at the fit's optimum, flat priors inside the parameters' bounds.
 
 The cutoff rows are the one exception to "the same residual function". In the fit they are a
-near-hard wall (``w max(0, g + delta)`` with ``w = 1e4``, :mod:`granjax.scene._incline`): the
+near-hard wall (``w max(0, g + delta)`` with ``w = 1e4``, :mod:`granjax.scene.kinds.incline._model`): the
 best fit *within* the region where the law with its cutoff describes every run. A posterior on
 that wall is one NUTS cannot integrate: where a constraint binds, every leapfrog step that
 crosses it diverges (fits/dem_chute_flows: 2,015 divergent transitions of 4,000, r_hat 1.07).

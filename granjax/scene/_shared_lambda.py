@@ -69,7 +69,7 @@ def bootstrap_draws(scene) -> int:
 
 
 def _separate_specs(specs: dict, d, tables, given):
-    from ._couette import default_parameters
+    from .kinds.couette._model import default_parameters
     from ._spec import merge_parameters
 
     defaults = default_parameters(d, tables, "separate")
@@ -250,7 +250,7 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
     chi-square), ``"chi2"``, ``"f"`` or ``"bootstrap"`` (``p_value_chi2`` and ``p_value_f`` are
     always reported)."""
     from . import _driver as D
-    from ._couette import _problems, starts
+    from .kinds.couette._model import _problems, starts
 
     shared = fits[fid][0]
     d = plan.datas[0]
@@ -369,7 +369,7 @@ def _f_type_p_value(stat: float, n: int, dof: int) -> float | None:
 def _profile(scene, sep_plan, sep, fid, opts, points):
     """-2 ln L of the separate model with lam_v at its best fit and lam_rho held on a grid."""
     from . import _driver as D
-    from ._couette import LAYER_BOUNDS
+    from .kinds.couette._model import LAYER_BOUNDS
     from ._result import Frame
 
     lo, hi = LAYER_BOUNDS
@@ -391,7 +391,7 @@ def _profile(scene, sep_plan, sep, fid, opts, points):
 
 def _profile_problem(scene, sep_plan, specs, fid):
     """The separate model with ``lam_v`` and ``lam_rho`` held at their values in ``specs``."""
-    from ._couette import _problems
+    from .kinds.couette._model import _problems
 
     held = {k: dataclasses.replace(s, vary=k not in ("lam_v", "lam_rho")) for k, s in specs.items()}
     return _problems(scene, dataclasses.replace(sep_plan, specs=(held,)), fid)[0]

@@ -1,6 +1,6 @@
 """The pieces every scene kind declares: parameters, data blocks, error model (no JAX).
 
-A scene kind is a small declarative spec (``_couette.py``, ``_incline.py``): which parameters
+A scene kind is a small declarative spec (``kinds/couette/_model.py``, ``kinds/incline/_model.py``): which parameters
 its tables constrain (:class:`ParamSpec`: start hint from the data, bounds, unit, meaning), its
 data as :class:`Block` s (one per table: inputs, values, one-sigma errors, whether their common
 scale is estimated), a pure JAX model that predicts every block, derived quantities and curves.

@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from ._spec import Block, ParamSpec, bucket, sigmas
+from ..._spec import Block, ParamSpec, bucket, sigmas
 
 FIDELITIES = ("one_sided", "symmetric", "coupled")
 COST = {"one_sided": 0, "symmetric": 1, "coupled": 2}
@@ -91,7 +91,7 @@ class CouetteModel:
         """``(log_v, phi, exists)`` on the integer layers ``0 .. n_grid - 1`` (one solve)."""
         import jax.numpy as jnp
 
-        from .. import couette
+        from .... import couette
 
         grid = jnp.arange(self.n_grid)
         prof = couette.profile(grid, lam=self._lam_v(values), lam_star=values["lam_star"],
@@ -122,7 +122,7 @@ class CouetteModel:
         return self._grid_profile(values)
 
     def _rho(self, values, prof, n):
-        from .. import couette
+        from .... import couette
         import jax.numpy as jnp
 
         if not self.has_v:
@@ -383,8 +383,8 @@ class CouettePlan:
 
 
 def _profiles(scene):
-    from .._text import safe
-    from ._load import Problems, natural_key
+    from ...._text import safe
+    from ..._load import Problems, natural_key
 
     tables = scene.tables
     with_ids = {k: t for k, t in tables.items() if t.has_ids}
@@ -410,8 +410,8 @@ def plan(scene, fidelity=None) -> CouettePlan:
 
 
 def _plan(scene, fidelity=None) -> CouettePlan:
-    from .._errors import DataError
-    from ._spec import merge_parameters
+    from ...._errors import DataError
+    from ..._spec import merge_parameters
 
     tables = tuple(t for t in ("velocity", "density") if t in scene.tables)
     lam_link = scene.setting("lam_link", "shared")
@@ -444,7 +444,7 @@ def _plan(scene, fidelity=None) -> CouettePlan:
 
 
 def _problems(scene, p: CouettePlan, fidelity, label_of=None):
-    from ._driver import Problem
+    from ..._driver import Problem
 
     model = model_for(p.datas, fidelity, scene.options, p.tables, p.lam_link)
     n_layers = scene.options.get("n_layers")
@@ -487,14 +487,14 @@ def choose(outcomes: dict) -> tuple:
 
 def _length(scene):
     """``(bead diameter, unit)`` where the scene has a physical length unit, else None."""
-    from ._build import length_of
+    from ..._build import length_of
 
     return length_of(scene.units)
 
 
 def fit(scene, p: CouettePlan, opts, progress=None):
     """Fit every candidate fidelity (each at its own optimum), choose per profile by AIC."""
-    from . import _driver as D
+    from ... import _driver as D
 
     fits: dict = {}
     problems = {fid: _problems(scene, p, fid) for fid in p.candidates}
@@ -541,7 +541,7 @@ def _fit_batch(probs, previous, p, fid, opts, progress):
     there (those that ended at a bound, or took the most steps, last): a vmapped chunk runs
     until its slowest member ends, and the slow ones then share chunks (members of a vmapped
     call do not interact, so the fits are the same; benchmarks/DESIGN.md, "Coupled batches")."""
-    from . import _driver as D
+    from ... import _driver as D
 
     joint = len(p.tables) == 2
     if previous:  # the richest cheaper fit's optimum (a joint table: every cheaper optimum)
@@ -609,7 +609,7 @@ def _continuation(probs, previous, outs, opts, progress, fid) -> None:
     solution at the symmetric optimum; all 23 converged from these starts, where the
     multistart grid, whose hopeless starts run vmapped chunks to their step budget, had not
     finished after 5 minutes."""
-    from . import _driver as D
+    from ... import _driver as D
 
     base = [next((o[i] for o in reversed(previous) if all(np.isfinite(o[i].values[k]) for k in probs[i].specs)),
                  None) for i in range(len(probs))]
@@ -631,7 +631,7 @@ def _continuation(probs, previous, outs, opts, progress, fid) -> None:
 
 
 def _observables(scene, o):
-    from ._build import quantity
+    from ..._build import quantity
 
     length = _length(scene)
     return {name: quantity(o, pair, name, unit="layers", doc=OBSERVABLE_DOCS[name], length=length)
@@ -639,7 +639,7 @@ def _observables(scene, o):
 
 
 def _derived(scene, o):
-    from ._build import quantity
+    from ..._build import quantity
 
     out = {}
     for name, pair in o.quantities.derived.items():
@@ -651,8 +651,8 @@ def _derived(scene, o):
 
 def _curves(o, pid=None) -> dict:
     """velocity.csv, density.csv (data with model, band and residual) and model.csv (grid)."""
-    from . import _columns as C
-    from ._result import Frame
+    from ... import _columns as C
+    from ..._result import Frame
 
     out = {}
     tag = {} if pid is None else {C.PROFILE_ID: None}
@@ -684,14 +684,14 @@ def _curves(o, pid=None) -> dict:
 def _user_curves(scene, curves: dict) -> dict:
     """velocity.csv and density.csv with the user's own columns of each row beside granjax's
     (their position column in their unit, run ids, per-run columns; checked row by row on n)."""
-    from ._build import with_user_columns
+    from ..._build import with_user_columns
 
     return {k: with_user_columns(f, scene.tables[k], check="n") if k in ("velocity", "density") else f
             for k, f in curves.items()}
 
 
 def _fidelity_rows(fits, i):
-    from ._result import FidelityFit
+    from ..._result import FidelityFit
 
     rows = []
     for f, outs in fits.items():
@@ -746,8 +746,8 @@ def _model_text(p, fid):
 
 
 def result(scene, p: CouettePlan, fits, choices, opts):
-    from . import _build as B
-    from ._result import Frame, SceneResult
+    from ... import _build as B
+    from ..._result import Frame, SceneResult
 
     notes = [n for t in scene.tables.values() for n in t.notes]
     common = {"fidelity_requested": p.requested, "lam_link": p.lam_link, "loss": opts.loss,
@@ -761,7 +761,7 @@ def result(scene, p: CouettePlan, fits, choices, opts):
         o = fits[fid][0]
         curves, tests = _user_curves(scene, _curves(o)), {}
         if p.tables == ("velocity", "density") and p.lam_link == "shared" and o.converged:
-            from ._shared_lambda import bootstrap_draws, shared_lambda_test
+            from ..._shared_lambda import bootstrap_draws, shared_lambda_test
 
             tests["shared_lambda"], curves["shared_lambda_profile"] = shared_lambda_test(
                 scene, p, fits, fid, opts, n_bootstrap=bootstrap_draws(scene))
@@ -809,9 +809,9 @@ def result(scene, p: CouettePlan, fits, choices, opts):
 
 
 def simulate(scene, p: CouettePlan, fidelity=None):
-    from . import _build as B
-    from ._driver import evaluate
-    from ._result import SceneResult
+    from ... import _build as B
+    from ..._driver import evaluate
+    from ..._result import SceneResult
 
     fid = fidelity or (p.requested if p.requested != "auto" else "one_sided")
     fid = fid if "velocity" in p.tables else "one_sided"
@@ -867,10 +867,10 @@ FORMULAS = {"one_sided": "ln v = ln v0 - n/lam_star - n(n+1)/(2 lam) (velsol)",
 
 
 def compare(scene, p: CouettePlan, opts):
-    from . import _driver as D
+    from ... import _driver as D
 
     if "velocity" not in p.tables:
-        from .._errors import DataError
+        from ...._errors import DataError
 
         raise DataError(f"Invalid input in scene {scene.label}: `compare` ranks velocity-profile models "
                         "(fidelities, exponential, Gaussian) and needs a velocity table.")
@@ -884,7 +884,7 @@ def compare(scene, p: CouettePlan, opts):
                                                 if k == "lam_v" else s for k, s in sp.items()} for sp in vel.specs))
     rows = []
     if p.tables == ("velocity", "density") and not p.multi:
-        from ._shared_lambda import bootstrap_draws, shared_lambda_test
+        from ..._shared_lambda import bootstrap_draws, shared_lambda_test
 
         shared_plan = dataclasses.replace(p, lam_link="shared")
         fits, choices = fit(scene, shared_plan, opts)
@@ -893,7 +893,7 @@ def compare(scene, p: CouettePlan, opts):
         o = fits[fid][0]
         note = (f"2 ln(L_sep/L_shared) = {test['statistic']:.4g}, p = {test['p_value']:.3g} ({test['method']}"
                 + (f", {test['n_bootstrap']} draws" if test["n_bootstrap"] else "") + ")")
-        from ._kind import Candidate
+        from ..._kind import Candidate
 
         rows.append(dataclasses.replace(_compare_row("velocity+density", f"lam shared ({fid})",
                                                      "one lam for both profiles", [o]), parameters=note))
@@ -925,7 +925,7 @@ def _compare_row(data, model, formula, outs):
     status = max((o.status for o in outs), key=lambda s: ("converged", "at_bound", "not_converged",
                                                             "no_solution").index(s))
     params = "; ".join(", ".join(f"{k}={o.values[k]:.4g}" for k in o.free) for o in outs[:3])
-    from ._kind import Candidate
+    from ..._kind import Candidate
 
     return Candidate(data=data, model=model, formula=formula, k=sum(o.n_free for o in outs),
                      n=sum(o.n_points for o in outs), chi2=float(sum(o.chi2 for o in outs)),

@@ -1,13 +1,13 @@
 """The incline scene kind: flows down a rough inclined plane, the flow rule, h_stop and h_start
 curves and velocity profiles (docs/physics.md §2). Model, plan and result:
-:mod:`granjax.scene._incline`."""
+:mod:`granjax.scene.kinds.incline._model`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..._text import safe
-from .._kind import SceneKind, TableSpec
+from ...._text import safe
+from ..._kind import SceneKind, TableSpec
 
 #: steady dense flows down a rough incline: angles between these (degrees) are plausible; the
 #: Pouliquen flow rule and h_stop law are measured between about 18 and 35 degrees (glass beads,
@@ -24,7 +24,7 @@ THICKNESS_GRAINS = (0.5, 1000.0)
 
 def _units(units, tables, probs) -> dict:
     """g in the data's own units, so that Fr = u / sqrt(g_eff h [cos theta])."""
-    from .._load import LENGTH_UNITS_M, VELOCITY_UNITS_MS
+    from ..._load import LENGTH_UNITS_M, VELOCITY_UNITS_MS
 
     length = units.get("length", "d")
     units["length"] = length
@@ -126,7 +126,7 @@ class Incline(SceneKind):
         return table
 
     def check_table(self, table, units, probs):
-        from .._load import _profiles, no_flow
+        from ..._load import _profiles, no_flow
 
         if table.kind == "profile":
             label = ", ".join(safe(f, 160) for f in table.files)
@@ -140,27 +140,27 @@ class Incline(SceneKind):
         _geometry(table, units, probs)
 
     def plan(self, scene, fidelity=None):
-        from .. import _incline
+        from . import _model as _incline
 
         return _incline.plan(scene)
 
     def fit(self, scene, plan, *, options, progress):
-        from .. import _incline
+        from . import _model as _incline
 
         return _incline.fit(scene, plan, options, progress)
 
     def simulate(self, scene, plan, fidelity=None):
-        from .. import _incline
+        from . import _model as _incline
 
         return _incline.simulate(scene, plan)
 
     def compare(self, scene, plan, *, options):
-        from .. import _incline
+        from . import _model as _incline
 
         return _incline.compare(scene, plan, options)
 
     def figures(self, result, curves):
-        from ...plot import _scene
+        from ....plot import _scene
 
         return _scene._incline_figures(result, curves)
 

@@ -1,12 +1,12 @@
 """The Couette scene kind: velocity and density profiles of a shear cell across grain layers
-(docs/physics.md §1). Model, plan and result: :mod:`granjax.scene._couette`."""
+(docs/physics.md §1). Model, plan and result: :mod:`granjax.scene.kinds.couette._model`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..._text import safe
-from .._kind import SceneKind, TableSpec
+from ...._text import safe
+from ..._kind import SceneKind, TableSpec
 
 #: a Couette profile deeper than this many layers (positions / bead_diameter) is refused: the
 #: bead diameter is surely in another unit than the positions
@@ -90,7 +90,7 @@ class Couette(SceneKind):
 
     def check_table(self, table, units, probs):
         """A velocity profile must decay away from the moving wall at n = 0."""
-        from .._load import _profiles, no_flow
+        from ..._load import _profiles, no_flow
 
         if table.kind != "couette_velocity":
             return
@@ -110,12 +110,12 @@ class Couette(SceneKind):
                 no_flow(table, pid, v, "v", probs)
 
     def plan(self, scene, fidelity=None):
-        from .. import _couette
+        from . import _model as _couette
 
         return _couette.plan(scene, fidelity)
 
     def check_posterior(self, scene, plan):
-        from ..._errors import DataError
+        from ...._errors import DataError
 
         if plan.multi:
             raise DataError(f"fit_scene: posterior samples one fit, but the Couette scene {scene.label} is a "
@@ -123,23 +123,23 @@ class Couette(SceneKind):
                             "per scene).")
 
     def fit(self, scene, plan, *, options, progress):
-        from .. import _couette
+        from . import _model as _couette
 
         fits, choices = _couette.fit(scene, plan, options, progress)
         return _couette.result(scene, plan, fits, choices, options)
 
     def simulate(self, scene, plan, fidelity=None):
-        from .. import _couette
+        from . import _model as _couette
 
         return _couette.simulate(scene, plan, fidelity)
 
     def compare(self, scene, plan, *, options):
-        from .. import _couette
+        from . import _model as _couette
 
         return _couette.compare(scene, plan, options)
 
     def figures(self, result, curves):
-        from ...plot import _scene
+        from ....plot import _scene
 
         if result.profiles is None:
             return _scene._couette_figures(result, curves)

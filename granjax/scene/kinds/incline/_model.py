@@ -35,9 +35,9 @@ import math
 
 import numpy as np
 
-from .._errors import DataError
-from .._text import safe
-from ._spec import Block, ParamSpec, sigmas
+from ...._errors import DataError
+from ...._text import safe
+from ..._spec import Block, ParamSpec, sigmas
 
 FAMILIES = ("rational", "exponential", "power")
 LENGTH_PARAM = {"rational": "L", "exponential": "A", "power": "xi_0"}
@@ -107,14 +107,14 @@ class InclineModel:
         return {k: values[k + suffix] for k in family_names(self.family)}
 
     def h_stop(self, values, theta):
-        from .. import incline
+        from .... import incline
 
         return incline.h_stop(theta, family=self.family, **self._fam(values))
 
     def h_start(self, values, theta):
         """The onset branch: its own parameters (free), or tied to h_stop by mu_3
         (:func:`granjax.incline.h_start_tied`, Pouliquen & Forterre 2002)."""
-        from .. import incline
+        from .... import incline
 
         if self.h_start_law == "tied":
             return incline.h_start_tied(theta, family=self.family, mu_3=values["mu_3"], **self._fam(values))
@@ -133,7 +133,7 @@ class InclineModel:
         :func:`granjax.incline.collapse`), and h_stop there."""
         import jax.numpy as jnp
 
-        from .. import incline
+        from .... import incline
 
         line = incline.collapse(theta, h, jnp.zeros_like(h), family=self.family, g=1.0,
                                 convention=self.convention, beta=values["beta"], Gamma=self._gamma(values),
@@ -142,7 +142,7 @@ class InclineModel:
 
     def froude(self, values, theta, h):
         """The flow rule with its cutoff, :func:`granjax.incline.froude`: 0 where h <= h_stop."""
-        from .. import incline
+        from .... import incline
 
         return incline.froude(h, theta, beta=values["beta"], family=self.family, Gamma=self._gamma(values),
                               **self._fam(values))
@@ -150,7 +150,7 @@ class InclineModel:
     def _factor(self, theta):
         import jax.numpy as jnp
 
-        from .. import incline
+        from .... import incline
 
         s = jnp.sin(theta)
         return incline.ANGLE_FACTORS[self.angle_factor](jnp.where(s > 0, s, 1.0))
@@ -167,7 +167,7 @@ class InclineModel:
     def profile_xi_at(self, values, x):
         import jax.numpy as jnp
 
-        from .. import incline
+        from .... import incline
 
         if self.profile_xi == "tied":
             return incline.tied_xi(x["h"], x["theta"], beta=values["beta"], family=self.family,
@@ -181,7 +181,7 @@ class InclineModel:
         the profile whose depth average is the flow rule's Froude number (no free amplitude)."""
         import jax.numpy as jnp
 
-        from .. import incline
+        from .... import incline
 
         if self.profile_xi == "tied":
             v = incline.tied_velocity(x["z"], h=x["h"], theta=x["theta"], beta=values["beta"], family=self.family,
@@ -248,7 +248,7 @@ class InclineModel:
             out[f"derived/beta_over_{lp}"] = values["beta"] / values[lp]
             if (self.family == "rational" and self.convention == "gh_cos" and self.flow_rule == "proportional"
                     and self.bead_diameter is not None):
-                from .. import incline
+                from .... import incline
 
                 out["derived/I_0"] = incline.i0_from_flow_rule(values["beta"], values["L"], d=self.bead_diameter,
                                                                solid_fraction=self.solid_fraction)
@@ -508,7 +508,7 @@ def plan(scene, *, family=None, flow_rule=None, profile_xi=None, h_start_law=Non
 
 
 def _plan(scene, *, family=None, flow_rule=None, profile_xi=None, h_start_law=None) -> InclinePlan:
-    from ._spec import merge_parameters
+    from ..._spec import merge_parameters
 
     family = family or scene.setting("xi_family", "rational")
     convention = scene.setting("froude", "gh")
@@ -550,7 +550,7 @@ def _plan(scene, *, family=None, flow_rule=None, profile_xi=None, h_start_law=No
 
 
 def _problem(scene, p: InclinePlan):
-    from ._driver import Problem
+    from ..._driver import Problem
 
     c = p.data.constraints
     cons = None if c is None else {"theta": c["theta"], "h": c["h"], "flowing": c["flowing"], "pad_to": c["pad_to"]}
@@ -559,7 +559,7 @@ def _problem(scene, p: InclinePlan):
 
 
 def fit(scene, p: InclinePlan, opts, progress=None):
-    from ._driver import fit_one
+    from ..._driver import fit_one
 
     o = fit_one(_problem(scene, p), opts)
     if _slip_from_profiles(scene, p):
@@ -568,7 +568,7 @@ def fit(scene, p: InclinePlan, opts, progress=None):
 
 
 def simulate(scene, p: InclinePlan):
-    from ._driver import evaluate
+    from ..._driver import evaluate
 
     o = evaluate(_problem(scene, p), {k: s.value for k, s in p.specs.items()})
     if _slip_from_profiles(scene, p):
@@ -610,7 +610,7 @@ def _fit_flow_slip(scene, p: InclinePlan, o, opts) -> tuple:
     did not converge), at most :data:`SLIP_ROUNDS` rounds, until s moves by less than
     :data:`SLIP_TOL`. A refit without a finite chi2 ends the rounds at the last fit that had one;
     s still moving after the last round gets a note. Returns ``(scene, plan, outcome)``."""
-    from ._driver import fit_one
+    from ..._driver import fit_one
 
     used = 0.0
     for _ in range(SLIP_ROUNDS):
@@ -652,9 +652,9 @@ def _unit(scene, kind):
 
 
 def result(scene, p: InclinePlan, o, operation):
-    from . import _build as B
-    from . import _columns as C
-    from ._result import Frame, SceneResult
+    from ... import _build as B
+    from ... import _columns as C
+    from ..._result import Frame, SceneResult
 
     m = p.model
     length_unit = _unit(scene, "length")
@@ -697,7 +697,7 @@ def result(scene, p: InclinePlan, o, operation):
             curves["profile"] = Frame({C.PROFILE_ID: pt.profile_id, C.THETA_DEG: pt.columns["theta_deg"],
                                        C.H: pt.columns["h"], C.Z: b.x["z"], C.V: b.y, C.V_ERR_USED: sig,
                                        C.V_MODEL: v, C.V_MODEL_ERR: s, C.RESIDUAL: (b.y - v) / sig})
-    from ._build import with_user_columns
+    from ..._build import with_user_columns
 
     for b in o.problem.blocks:  # the user's own columns of each row beside granjax's
         curves[b.table] = with_user_columns(curves[b.table], scene.tables[b.table], b.index)
@@ -815,8 +815,8 @@ def _flow_velocity(table) -> str:
 def _master_curve(o, flow, profiles):
     """The flow rule Fr = beta x (- Gamma) on x = h/h_stop over the data's range, with its
     1-sigma band from the covariance of (beta, Gamma)."""
-    from . import _columns as C
-    from ._result import Frame
+    from ... import _columns as C
+    from ..._result import Frame
 
     xs = [1.0]
     for fr in (flow, profiles):
@@ -861,15 +861,15 @@ def _stopped_runs(scene, p, o) -> list:
 
 
 def _h_stop_np(model, values, theta):
-    from .. import incline
+    from .... import incline
 
     return incline.h_stop(np.asarray(theta), family=model.family,
                           **{k: values[k] for k in family_names(model.family)})
 
 
 def _profile_tables(scene, p, o):
-    from . import _columns as C
-    from ._result import Frame
+    from ... import _columns as C
+    from ..._result import Frame
 
     m = p.model
     pt = scene.tables["profile"]
@@ -901,7 +901,7 @@ def _profile_tables(scene, p, o):
             extra[C.H_OVER_H_STOP].append(float(o.quantities.profile["h_over_h_stop"][0][i]))
     cols = {k: np.asarray(v, dtype=object if k == C.PROFILE_ID else float) for k, v in rows.items()}
     cols.update({k: np.asarray(v, float) for k, v in extra.items() if v})
-    from ._build import per_run_columns
+    from ..._build import per_run_columns
 
     cols.update(per_run_columns(m.profiles, [pt], cols))
     profiles = Frame(cols)
@@ -950,7 +950,7 @@ def _cutoff(scene, p, o):
             unreconciled.append(entry)
         elif gi > -10 * PENALTY_MARGIN:
             active.append(entry)
-    from ._result import Cutoff
+    from ..._result import Cutoff
 
     bracket = None
     m = p.model
@@ -1031,7 +1031,7 @@ def _variant(scene, **changes):
 
 
 def _row(data, model, formula, o):
-    from ._kind import Candidate
+    from ..._kind import Candidate
 
     return Candidate(data=data, model=model, formula=formula, k=o.n_free, n=o.n_points, chi2=o.chi2,
                      aic=o.aic, bic=o.bic, status=o.status, converged=o.converged,
@@ -1040,7 +1040,7 @@ def _row(data, model, formula, o):
 
 
 def compare(scene, p: InclinePlan, opts):
-    from ._driver import Problem, fit_one
+    from ..._driver import Problem, fit_one
 
     if _slip_from_profiles(scene, p):  # every candidate converts the flow table as the fit does
         scene, p, _ = _fit_flow_slip(scene, p, fit_one(_problem(scene, p), opts), opts)

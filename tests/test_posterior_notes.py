@@ -101,7 +101,8 @@ def test_divergences_at_an_active_cutoff_wall_are_explained(monkeypatch):
     from pathlib import Path
 
     import granjax.fit
-    from granjax.scene import _driver, _incline, _posterior, fit_scene
+    from granjax.scene import _driver, _posterior, fit_scene
+    from granjax.scene.kinds.incline import _model as _incline
 
     scene = Path(__file__).resolve().parents[1] / "fits" / "dem_chute_flows" / "scene.toml"
     res = fit_scene(scene)

@@ -66,7 +66,8 @@ def test_shared_data_bootstrap_matches_chi2_and_the_size_is_nominal():
     bootstrap's p-value agrees with the chi-square one (both apply here: no parameter near a
     bound), and over 400 draws from the shared model the chi-square test rejects at the rate of
     its level, within binomial error; the bootstrap statistic's quantiles are chi2(1)'s."""
-    from granjax.scene import _api, _couette
+    from granjax.scene import _api
+    from granjax.scene.kinds.couette import _model as _couette
     from granjax.scene._load import load_scene
     from granjax.scene._shared_lambda import shared_lambda_test
 

@@ -154,8 +154,8 @@ def _leverage_corrected(fit, block) -> np.ndarray:
     the jackknife's; MacKinnon and White 1985): a fitted point's residual is smaller than its
     noise, most where a few points fix a parameter. HC3, not HC2's sqrt(1 - h_i): with HC2 the
     test rejected a true shared lambda 10.0 +/- 1.5 % of the time at 5 % (400 simulated
-    scenes, 39 draws each), with HC3 1.8 +/- 0.7 % (and 3.7 +/- 1.1 % with 99 draws,
-    docs/validation.md §1): conservative, where too many rejections are the error that matters. h_i = (sd of the model at i /
+    scenes, 39 draws each), with HC3 1.8 +/- 0.7 % (and 3.2 +/- 0.5 % with 99 draws, whose
+    attainable level is 4 %, docs/validation.md §1): conservative, where too many rejections are the error that matters. h_i = (sd of the model at i /
     sigma_i)^2, the delta-method band of the fit over its errors used: both carry the same
     error scale, so h_i is the diagonal of J (J^T J)^-1 J^T of the weighted Jacobian J. Capped
     at 0.99 (a point that fixes a parameter alone)."""

@@ -268,7 +268,7 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
     post = _posterior_options(posterior)
     sc = load_scene(scene, data, base_dir=base_dir)
     if scale_errors is not None:
-        sc = dataclasses.replace(sc, options={**sc.options, "scale_errors": scale_errors}, plans={})
+        sc = dataclasses.replace(sc, options={**sc.options, "scale_errors": scale_errors})
     opts = _options(sc)
     kind = _kind(sc, "fit_scene", fidelity)
     p = kind.plan(sc, fidelity)

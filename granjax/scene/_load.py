@@ -201,7 +201,7 @@ class Table:
                              "_file": [self.files[i] for i in self.file_index], "_row": self.row})
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Scene:
     kind: str
     path: Path | None
@@ -212,8 +212,6 @@ class Scene:
     options: dict
     parameters: dict
     title: str | None = None
-    #: checked plans of the scene's kind, by their settings (a fit after ``validate`` reuses them)
-    plans: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def label(self) -> str:

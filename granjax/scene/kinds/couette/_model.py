@@ -403,13 +403,6 @@ def _profiles(scene):
 
 
 def plan(scene, fidelity=None) -> CouettePlan:
-    key = ("couette", fidelity)
-    if key not in scene.plans:
-        scene.plans[key] = _plan(scene, fidelity)
-    return scene.plans[key]
-
-
-def _plan(scene, fidelity=None) -> CouettePlan:
     from ...._errors import DataError
     from ..._spec import merge_parameters
 

@@ -500,14 +500,6 @@ class InclinePlan:
 
 def plan(scene, *, family=None, flow_rule=None, profile_xi=None, h_start_law=None) -> InclinePlan:
     """Everything an incline fit needs, checked (the data are read; no JAX)."""
-    key = ("incline", family, flow_rule, profile_xi, h_start_law)
-    if key not in scene.plans:
-        scene.plans[key] = _plan(scene, family=family, flow_rule=flow_rule, profile_xi=profile_xi,
-                                 h_start_law=h_start_law)
-    return scene.plans[key]
-
-
-def _plan(scene, *, family=None, flow_rule=None, profile_xi=None, h_start_law=None) -> InclinePlan:
     from ..._spec import merge_parameters
 
     family = family or scene.setting("xi_family", "rational")
@@ -595,7 +587,7 @@ def _with_flow_slip(scene, p: InclinePlan, slip: float) -> tuple:
     """The scene and its plan with the flow table's surface velocities converted with ``slip``."""
     tables = dict(scene.tables)
     tables["flow"] = dataclasses.replace(tables["flow"], slip=float(slip), slip_fitted=True)
-    scene = dataclasses.replace(scene, tables=tables, plans={})
+    scene = dataclasses.replace(scene, tables=tables)
     m = p.model
     return scene, plan(scene, family=m.family, flow_rule=m.flow_rule, profile_xi=m.profile_xi,
                        h_start_law=m.h_start_law)
@@ -1027,7 +1019,7 @@ def _variant(scene, **changes):
             params[LENGTH_PARAM[fam]] = {"value": 1.0, "vary": False}
     if changes.get("flow_rule") == "proportional":
         params.pop("Gamma", None)
-    return dataclasses.replace(scene, raw=raw, parameters=params, plans={})
+    return dataclasses.replace(scene, raw=raw, parameters=params)
 
 
 def _row(data, model, formula, o):
@@ -1048,7 +1040,7 @@ def compare(scene, p: InclinePlan, opts):
     m = p.model
     global_tables = [t for t in m.tables if t != "profile"]
     if global_tables:
-        sub = dataclasses.replace(scene, tables={k: t for k, t in scene.tables.items() if k != "profile"}, plans={},
+        sub = dataclasses.replace(scene, tables={k: t for k, t in scene.tables.items() if k != "profile"},
                                   parameters={k: v for k, v in scene.parameters.items()
                                               if not k.startswith(("xi[", "v_slip["))})
         data = "+".join(global_tables)

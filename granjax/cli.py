@@ -249,7 +249,8 @@ def _run(args) -> int:
         sc = _api.validate_scene(args.scene)
         tables = ", ".join(f"{k} ({t.n_rows} rows" + (f", {t.n_profiles} profiles" if t.multi else "") + ")"
                            for k, t in sc.tables.items())
-        _say(args, f"{safe(args.scene, 400)}: valid {sc.kind} scene; tables: {tables}")
+        _say(args, f"{safe(args.scene, 400)}: valid {sc.kind} scene; tables: {tables}"
+             + "".join(f"\n  note: {n}" for n in sc.notes))  # the notes a fit's report gives
         return EXIT_OK
     from ._errors import DataError, OutputError, ParameterError
 

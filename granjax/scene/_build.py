@@ -8,6 +8,7 @@ import numpy as np
 
 from ..fit._stats import goodness_of_fit, interval_rule, quantile, sigma_level
 from .._status import Status
+from ._load import per_profile
 from ._result import Estimate, Frame, Quantity, Statistics
 
 __all__ = ["estimates", "correlation", "statistics", "result_of_fit", "gof_notes", "batch_statistics", "quantity", "table_info",
@@ -246,23 +247,12 @@ def per_run_columns(ids, tables, taken) -> dict:
     for t in tables:
         if not t.has_ids or not t.user:
             continue
-        groups = t.groups
         for name, values in t.user.items():
             values = np.asarray(values)
             col = name + USER_SUFFIX if name in taken else name
             if col in out:
                 continue
-            per = []
-            for pid in ids:
-                idx = groups.get(pid)
-                if idx is None or len(idx) == 0:
-                    per = None
-                    break
-                first = values[idx[0]]
-                if not bool(np.all(values[idx] == first)):
-                    per = None
-                    break
-                per.append(first)
+            per, _ = per_profile(t, name, ids)
             if per is not None:
                 out[col] = np.asarray(per, dtype=object if values.dtype == object else values.dtype)
     return out
@@ -304,5 +294,5 @@ def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, note
                        observables=dict(observables or {}),
                        correlation=correlation_of(fit.covariance, fit.param_names), statistics=stats,
                        options={"units": dict(scene.units)}, tables=tables,
-                       notes=[*notes, *(n for t in scene.tables.values() for n in t.notes), *([note] if note else [])],
+                       notes=[*notes, *scene.notes, *([note] if note else [])],
                        curves=dict(curves or {}))

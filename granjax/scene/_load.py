@@ -217,6 +217,13 @@ class Scene:
     def label(self) -> str:
         return safe(self.path, 200) if self.path is not None else "<scene dict>"
 
+    @property
+    def notes(self) -> list:
+        """The tables' notes (unusual but possible input: a profile 600 layers deep, angles
+        beyond 60 degrees), made while loading: ``granjax validate`` prints them, a result
+        carries them."""
+        return [n for t in self.tables.values() for n in t.notes]
+
     def setting(self, key, default=None):
         """A scene-level key (``fidelity``, ``xi_family``, ...) or its default."""
         return self.raw.get(key, default)
@@ -427,12 +434,7 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
     probs.raise_if_any()
     x = raw.get("plot", {}).get("x")
     if x is not None:
-        users = list(dict.fromkeys(c for t in tables.values() if t.has_ids for c in t.user))
-        if x not in users:
-            probs.add(f"key plot.x: {safe(x)!r} is not a column of a table with a profile_id"
-                      f"{did_you_mean(x, users)} (" + (f"columns: {', '.join(safe(c) for c in users[:20])}"
-                                                      if users else "no table of this scene has several profiles")
-                      + "); plot.x names the per-run column to plot the profiles' parameters against")
+        _plot_x(x, tables, probs)
         probs.raise_if_any()
     return Scene(kind=kind, path=path, base_dir=base, raw=raw, tables=tables, units=units,
                  options=options, parameters=dict(raw.get("parameters", {})),
@@ -874,6 +876,51 @@ def _finish(table: Table, units, kind_name, probs) -> Table | None:
                       "are needed", file=f)
     kind.check_table(table, units, probs)
     return table
+
+
+def per_profile(table: Table, column: str, ids) -> tuple[list | None, object]:
+    """The user's column ``column`` of ``table`` as one value per profile of ``ids`` (the
+    value of its first row), and None; or None and the first profile where the column holds
+    more than one value (None and None where a profile has no rows)."""
+    values = np.asarray(table.user[column])
+    groups = table.groups
+    per = []
+    for pid in ids:
+        idx = groups.get(pid)
+        if idx is None or len(idx) == 0:
+            return None, None
+        first = values[idx[0]]
+        if not bool(np.all(values[idx] == first)):
+            return None, pid
+        per.append(first)
+    return per, None
+
+
+def _plot_x(x, tables, probs) -> None:
+    """``[plot] x``: a column of a table with a profile_id holding one value per profile."""
+    with_ids = [t for t in tables.values() if t.has_ids]
+    users = list(dict.fromkeys(c for t in with_ids for c in t.user))
+    if x not in users:
+        probs.add(f"key plot.x: {safe(x)!r} is not a column of a table with a profile_id"
+                  f"{did_you_mean(x, users)} (" + (f"columns: {', '.join(safe(c) for c in users[:20])}"
+                                                  if users else "no table of this scene has several profiles")
+                  + "); plot.x names the per-run column to plot the profiles' parameters against")
+        return
+    for t in with_ids:
+        if x not in t.user:
+            continue
+        per, varies = per_profile(t, x, t.ids)
+        if varies is None:
+            continue
+        idx = t.groups[varies]
+        vals = list(dict.fromkeys(str(v) for v in np.asarray(t.user[x])[idx]))
+        runs = [c for c in t.user if c != x and per_profile(t, c, t.ids)[0] is not None]
+        probs.add(f"key plot.x: column {safe(x)!r} of table {t.name!r} varies within profile {safe(varies)!r} "
+                  f"({len(vals)} values: {', '.join(safe(v, 40) for v in vals[:4])}"
+                  f"{', ...' if len(vals) > 4 else ''}); the profiles' summary plots one value per profile "
+                  "against it: name a column with one value per profile"
+                  + (f" ({', '.join(safe(c) for c in runs[:8])})" if runs else ""))
+        return
 
 
 def _profiles(table: Table):

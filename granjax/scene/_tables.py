@@ -137,6 +137,17 @@ def _wrong_format_hint(text: str, names) -> str:
     return ""
 
 
+def _title_above(names, cells) -> bool:
+    """Whether the first line (read as the header, ``names``) looks like a title above the
+    real header, the next line (``cells``): one field, or fewer fields than the next line and
+    text (a name with a space, "PIV run 12, camera A", or a next line of no numbers: a header)."""
+    if len(names) == 1:
+        return True
+    if len(cells) <= len(names):
+        return False
+    return any(" " in n for n in names) or not any(_NUMBER.fullmatch(c.strip()) for c in cells)
+
+
 def _check_header(names, label, probs) -> bool:
     ok = True
     if len(names) > LIMITS.columns:
@@ -221,9 +232,11 @@ def _read_csv_small(path: Path, label: str, probs, delimiter: str = ",") -> RawT
                 bad += 1
                 if bad <= 3:
                     hint = _wrong_format_hint(text, names) if len(names) == 1 else ""
-                    if not hint and not rows and len(names) == 1:
-                        hint = ("; the first line has one field: is it a title above the header? "
-                                "Remove it, or start it with '#' (a comment line before the header)")
+                    if not hint and not rows and _title_above(names, cells):
+                        hint = ("; the first line has " + ("one field" if len(names) == 1 else
+                                                           f"{len(names)} fields and the next {len(cells)}")
+                                + ": is it a title above the header? Remove it, or start it with '#' "
+                                "(a comment line before the header)")
                     probs.add(f"has {len(cells)} field(s) where the header has {len(names)}{hint}",
                               file=label, row=len(rows) + 1)
                 rows.append(None)

@@ -742,7 +742,7 @@ def result(scene, p: CouettePlan, fits, choices, opts):
     from ... import _build as B
     from ..._result import Frame, SceneResult
 
-    notes = [n for t in scene.tables.values() for n in t.notes]
+    notes = list(scene.notes)
     common = {"fidelity_requested": p.requested, "lam_link": p.lam_link, "loss": opts.loss,
               "units": {k: v for k, v in scene.units.items() if k != "g_eff"},
               "residuals": "linear space: (value - model) / sigma", "aic_threshold": AIC_THRESHOLD}

@@ -664,7 +664,7 @@ def result(scene, p: InclinePlan, o, operation):
         derived[name] = B.quantity(o, pair, name, unit=unit, doc=doc)
     curves = {}
     rad = lambda a: np.degrees(a)  # noqa: E731
-    notes = [n for t in scene.tables.values() for n in t.notes]
+    notes = list(scene.notes)
     for b in o.problem.blocks:
         v, s = o.quantities.pred[b.table]
         sig = o.sigma[b.table]

@@ -1,6 +1,9 @@
-"""Input checks of issue 40: a plot.x that varies within a run, a title line with a comma, and
-validate printing the notes a fit gives."""
+"""Geometry checks with physics behind them, and messages in the file's own terms (issue 40):
+too few layers, the rising-profile advice that loads, the
+file's column names in every per-cell message, the radians threshold, a plot.x that varies
+within a run, a title line with a comma, and validate printing the notes a fit gives."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +11,8 @@ import pytest
 
 from granjax.cli import main
 from granjax.scene._load import load_scene
+from granjax.scene.kinds.couette import LAYERS_TOO_FEW
+from granjax.scene.kinds.incline import ANGLE_RADIANS
 
 ROOT = Path(__file__).resolve().parents[1]
 COUETTE = ('scene = "couette"\n[units]\nlength = "mm"\nvelocity = "mm/s"\nbead_diameter = {bd}\n'
@@ -32,6 +37,131 @@ def _piv(folder: Path, *, pos="depth_mm", rising=False, bd=2.0, rows=20, step=2.
     return folder / "scene.toml"
 
 
+@pytest.mark.parametrize("bd, refused", [(20.0, True), (38.0 / (LAYERS_TOO_FEW - 0.1), True),
+                                         (38.0 / LAYERS_TOO_FEW, False), (2.0, False)])
+def test_too_few_layers_is_refused(bd, refused, tmp_path, capsys):
+    """A 38 mm profile read with a 20 mm bead spans 1.9 layers: exit 2 naming
+    units.bead_diameter, its value and unit and the extent in layers; from 3 layers on it loads."""
+    rc, err, _ = _run(["validate", _piv(tmp_path, bd=bd)], capsys)
+    assert rc == (2 if refused else 0), err
+    if refused:
+        span = 38.0 / bd
+        assert f"units.bead_diameter = {bd:g} mm" in err and f"span {span:.3g} layer(s)" in err
+        assert "depth_mm from 0 to 38 mm" in err and f"at least {LAYERS_TOO_FEW:g} layers" in err
+
+
+def test_no_bundled_scene_spans_too_few_layers():
+    """The threshold trips no bundled fit: every fits/ scene loads (the scan of a checkout found
+    the smallest Couette extent there far above LAYERS_TOO_FEW)."""
+    for scene in sorted((ROOT / "fits").glob("*/scene.toml")):
+        sc = load_scene(scene)
+        for t in sc.tables.values():
+            if "n" in t.columns and sc.kind == "couette":
+                assert np.ptp(t["n"]) >= LAYERS_TOO_FEW, scene
+
+
+H_STOP = "theta_deg,h_stop_mm\n21,8.9\n22,4.2\n24,2.6\n26,1.7\n28,1.1\n30,0.7\n"
+RUNS = [(23.0, 5.0, 0.12), (25.0, 4.0, 0.15), (27.0, 3.0, 0.18), (29.0, 2.5, 0.21)]
+
+
+def _incline(folder: Path, runs, scale=1.0):
+    (folder / "h_stop.csv").write_text(H_STOP)
+    (folder / "flow.csv").write_text("theta_deg,h_mm,u_m_s\n" + "".join(
+        f"{t},{h * scale:g},{u}\n" for t, h, u in runs))
+    (folder / "scene.toml").write_text(
+        'scene = "incline"\nxi_family = "rational"\n[units]\nlength = "mm"\nvelocity = "m/s"\n'
+        '[data.flow]\npath = "flow.csv"\ncolumns = { h = "h_mm", u = "u_m_s" }\n'
+        '[data.h_stop]\npath = "h_stop.csv"\ncolumns = { h_stop = "h_stop_mm" }\n')
+    return folder / "scene.toml"
+
+
+def _suggested(err: str) -> dict:
+    """The ``data.velocity.<key> = { ... }`` assignments a message suggests, as TOML lines."""
+    return dict(re.findall(r"data\.velocity\.(columns|y) = (\{[^{}]*\})", err))
+
+
+def _with(scene: Path, keys: dict):
+    text = scene.read_text()
+    if "columns" in keys:
+        text = re.sub(r"columns = \{[^{}]*\}\n", "", text)
+    text = re.sub(r"\ny = \{[^{}]*\}", "", text)
+    scene.write_text(text + "".join(f"{k} = {v}\n" for k, v in keys.items()))
+    return scene
+
+
+def test_rising_profile_advice_names_the_file_and_loads(tmp_path, capsys):
+    scene = _piv(tmp_path, pos="z_mm", rising=True)
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "piv.csv, column 'z_mm'" in err and "}}" not in err
+    assert "column 'v'" not in err and "median u_mm_s" in err
+    fix = _suggested(err)
+    assert fix == {"y": '{ column = "z_mm", wall_at = 40 }'}
+    # the advice loads as given (beside the y alias), and the profile then decays from n = 0
+    sc = load_scene(_with(scene, fix))
+    t = sc.tables["velocity"]
+    assert t["n"].min() == 0 and np.all(np.diff(t["v"][np.argsort(t["n"])]) < 0)
+    # the transform given with the wrong end: the message says so, and names the other end
+    _with(scene, {"y": '{ column = "z_mm", wall_at = 0 }'})
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "counts the layers from z_mm = 0 (wall_at), which looks like the stationary" in err
+    assert "give wall_at = 40" in err and "Are the positions" not in err
+
+
+@pytest.mark.parametrize("units", ["", '[units]\nlength = "mm"\nbead_diameter = 2.0\n'])
+def test_rising_table_of_layers_gets_advice_that_loads(units, tmp_path, capsys):
+    n = np.arange(20)
+    v = 40.0 * np.exp(-(19 - n) / 1.5) + 0.01
+    (tmp_path / "n.csv").write_text("n,v,v_err\n" + "".join(f"{a},{b:.6g},0.05\n" for a, b in zip(n, v)))
+    scene = tmp_path / "scene.toml"
+    scene.write_text('scene = "couette"\n' + units + '[data.velocity]\npath = "n.csv"\n')
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "n.csv, column 'n'" in err and "}}" not in err
+    fix = _suggested(err)
+    assert fix["columns"] == '{ y = "n" }' and fix["y"].startswith('{ column = "n", wall_at = 19')
+    sc = load_scene(_with(scene, fix))
+    np.testing.assert_array_equal(np.sort(sc.tables["velocity"]["n"]), n)  # the same layers, reversed
+    # y = { column = "n" } alone is refused, and the message says what loads
+    scene.write_text('scene = "couette"\n' + units + '[data.velocity]\npath = "n.csv"\n'
+                     'y = { column = "n", wall_at = 19 }\n')
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "drop one of the two" in err and 'data.velocity.columns = { y = "n" } with this y' in err
+
+
+def test_messages_name_the_files_own_column(tmp_path, capsys):
+    scene = _piv(tmp_path)
+    text = (tmp_path / "piv.csv").read_text().splitlines()
+    cells = text[4].split(",")
+    text[4] = ",".join([cells[0], "abc", cells[2]])
+    (tmp_path / "piv.csv").write_text("\n".join(text) + "\n")
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "row 4, column 'u_mm_s' (read as 'v'): value 'abc' is not a number" in err
+    # an error bar out of range, and a duplicate position (layers from depth_mm)
+    text[4] = ",".join(cells[:2] + ["-1"])
+    (tmp_path / "piv.csv").write_text("\n".join(text) + "\n")
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "row 4, column 'u_err' (read as 'v_err'): error bar -1 must be > 0" in err
+    text[4] = ",".join(text[3].split(",")[:1] + cells[1:])
+    (tmp_path / "piv.csv").write_text("\n".join(text) + "\n")
+    rc, err, _ = _run(["validate", scene], capsys)
+    assert rc == 2 and "column 'depth_mm' (read as 'n')" in err and "duplicate layer" in err
+    # an incline table: the thin-layer check names h_mm
+    (tmp_path / "scene.toml").write_text(_incline(tmp_path, RUNS).read_text().replace(
+        'velocity = "m/s"\n', 'velocity = "m/s"\nbead_diameter = 2.0\n'))
+    (tmp_path / "flow.csv").write_text((tmp_path / "flow.csv").read_text() + "30,0.6,0.1\n")
+    rc, err, _ = _run(["validate", tmp_path / "scene.toml"], capsys)
+    assert rc == 2 and "row 5, column 'h_mm' (read as 'h'): thickness 0.6 mm" in err
+
+
+def test_radians_threshold_is_one_number(tmp_path, capsys):
+    """Code, message and README give the same threshold, ANGLE_RADIANS (1.6: pi/2 = 1.571)."""
+    runs = [(np.radians(t), h, u) for t, h, u in RUNS]
+    rc, err, _ = _run(["validate", _incline(tmp_path, runs)], capsys)
+    assert rc == 2 and f"every angle is below {ANGLE_RADIANS:g}" in err and "degrees (largest" not in err
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert "below 2 degrees" not in readme
+    assert readme.count(f"all below {ANGLE_RADIANS:g}") == 2  # the Units paragraph and the geometry checks
+
+
 def test_plot_x_that_varies_within_a_run_is_refused(tmp_path, capsys):
     rows = ["run,depth_mm,u_mm_s,wall_speed_mm_s,frame"]
     for k, run in enumerate(["R01", "R02", "R03"]):
@@ -48,7 +178,7 @@ def test_plot_x_that_varies_within_a_run_is_refused(tmp_path, capsys):
     rc, err, _ = _run(["fit", scene, "--out", out], capsys)
     assert rc == 2 and not out.exists()
     assert "key plot.x: column 'frame' of table 'velocity' varies within profile 'R01'" in err
-    assert "wall_speed_mm_s" in err  # the per-run column that would do
+    assert "(wall_speed_mm_s)" in err  # the per-run column that would do
 
 
 @pytest.mark.parametrize("title", ["PIV run 12, camera A", "PIV run 12"])

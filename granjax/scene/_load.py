@@ -61,14 +61,18 @@ class Problems:
         self.context = context
         self.items: list[str] = []
 
-    def add(self, message: str, *, file=None, row: int | None = None, column: str | None = None) -> None:
+    def add(self, message: str, *, file=None, row: int | None = None, column: str | None = None,
+            canonical: str | None = None) -> None:
+        """``column``: the file's own name of the column; ``canonical``: granjax's name of it,
+        added in parentheses where the two differ (``column 'h_mm' (read as 'h')``)."""
         where = []
         if file is not None:
             where.append(safe(file, 160))
         if row is not None:
             where.append(f"row {row}")
         if column is not None:
-            where.append(f"column {safe(column)!r}")
+            where.append(f"column {safe(column)!r}" + (f" (read as {safe(canonical)!r})"
+                                                        if canonical is not None and canonical != column else ""))
         self.items.append((", ".join(where) + ": " if where else "") + message)
 
     def __bool__(self) -> bool:
@@ -90,6 +94,12 @@ class Problems:
 def did_you_mean(name: str, known) -> str:
     close = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def named(sources: dict, column: str) -> dict:
+    """``column=`` and ``canonical=`` of :meth:`Problems.add` for granjax's column ``column``:
+    the file's own name of it (``sources``: canonical -> the file's name, where they differ)."""
+    return {"column": sources.get(column, column), "canonical": column}
 
 
 def natural_key(text: str):
@@ -145,6 +155,12 @@ class Table:
     user: dict = dataclasses.field(default_factory=dict)
     #: the table's size before its ``keep`` filter, where the filter dropped rows (else None)
     extent: Extent | None = None
+    #: canonical column -> the file's own name of the column it was read from, where the two
+    #: differ (an alias, the column of a ``y`` transform, layers computed from distances): the
+    #: name the messages give
+    sources: dict = dataclasses.field(default_factory=dict)
+    #: the ``data.<name>.y`` transform that computed the positions y (None: read as they are)
+    y_from: dict | None = None
 
     @property
     def n_rows(self) -> int:
@@ -167,6 +183,10 @@ class Table:
 
     def __contains__(self, column: str) -> bool:
         return column in self.columns
+
+    def named(self, column: str) -> dict:
+        """``column=`` and ``canonical=`` of :meth:`Problems.add`: the file's name of ``column``."""
+        return named(self.sources, column)
 
     def where(self, i: int) -> tuple[str, int]:
         """``(file, row)`` of canonical row ``i``."""
@@ -585,7 +605,7 @@ def _missing_required(kind, cols, name, label, probs) -> bool:
     return True
 
 
-def _check_values(kind, name, label, values, keep_mask, rows, probs) -> None:
+def _check_values(kind, label, values, keep_mask, rows, sources, probs) -> None:
     """Range rules of the row schema, vectorised (minimum, exclusive bounds, integers)."""
     props = row_schema(kind)["properties"]
     for col, v in values.items():
@@ -602,16 +622,18 @@ def _check_values(kind, name, label, values, keep_mask, rows, probs) -> None:
                     for i in np.flatnonzero(hit)[:5]:
                         msg = (f"error bar {v[i]:g} must be > 0" if col.endswith("_err")
                                else f"value {v[i]:g} {text.format(rule[key])}")
-                        probs.add(msg, file=label, row=int(rows[i]), column=col)
+                        probs.add(msg, file=label, row=int(rows[i]), **named(sources, col))
                     bad |= hit
                     what.append(key)
         if rule.get("multipleOf") == 1:
             hit = (v != np.round(v)) & keep_mask
             for i in np.flatnonzero(hit)[:5]:
-                probs.add(f"layer index {v[i]:g} is not an integer", file=label, row=int(rows[i]), column=col)
+                probs.add(f"layer index {v[i]:g} is not an integer", file=label, row=int(rows[i]),
+                          **named(sources, col))
             bad |= hit
         if bad.sum() > 5:
-            probs.add(f"{int(bad.sum())} rows in all break the rules of column {col!r}", file=label)
+            probs.add(f"{int(bad.sum())} rows in all break the rules of column {safe(sources.get(col, col))!r}",
+                      file=label)
 
 
 def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Table | None:
@@ -652,6 +674,11 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   f"{name} table has the columns {', '.join(known)})")
     if len(probs.items) > n_before:
         return None
+    renamed = {src: canon for canon, src in aliases.items()}  # the file's name of an aliased column
+    sources = {canon: src for canon, src in aliases.items() if canon != src}
+    if ytr is not None:  # the transform's column by the file's name, or by the name it is read as
+        src = renamed.get(ytr["column"], ytr["column"])
+        sources["y"] = sources.get(src, src)
     multi_file = len(raws) > 1
     parts = []
     files = []
@@ -669,25 +696,32 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
         n = raw.n_rows
         rows = np.arange(1, n + 1)
         if ytr is not None:
-            src = ytr["column"]
+            src = renamed.get(ytr["column"], ytr["column"])
             if src not in cols:
-                probs.add(f"column {safe(src)!r} named in data.{name}.y is not in the file"
-                          f"{did_you_mean(src, cols)} (columns found: {', '.join(safe(c) for c in cols)})",
-                          file=label)
+                probs.add(f"column {safe(ytr['column'])!r} named in data.{name}.y is not in the file"
+                          f"{did_you_mean(ytr['column'], raw.names)} (columns found: "
+                          f"{', '.join(safe(c) for c in raw.names)})", file=label)
                 continue
             vals, bad, missing = to_float(cols[src])
             for i in np.flatnonzero(bad | missing)[:5]:
-                probs.add(f"value {safe(cols[src][i])!r} is not a number", file=label, row=i + 1, column=src)
+                probs.add(f"value {safe(cols[src][i])!r} is not a number", file=label, row=i + 1,
+                          **named(sources, src))
             if (bad | missing).any():
                 continue
             if "y" in cols and src != "y":
-                probs.add(f"data.{name}.y computes column 'y' from {safe(src)!r}, but the file has "
-                          "a column 'y' too", file=label)
+                probs.add(f"data.{name}.y computes column 'y' from {safe(ytr['column'])!r}, but the file has "
+                          f"a column {safe(aliases.get('y', 'y'))!r} read as 'y' too", file=label)
                 continue
             if "n" in cols:
-                probs.add(f"data.{name}.y computes the positions from {safe(src)!r}, but the table "
-                          "has a column 'n' (layers), which would be used instead: drop one of the two",
-                          file=label)
+                fix = ""
+                layers = safe(sources.get("n", "n"))
+                if src == "n":  # what is accepted: the layers read as positions, counted from wall_at
+                    fix = (f" (to count the layers from the other end, read the column as positions: "
+                           f"data.{name}.columns = {{ y = \"{layers}\" }} with this y"
+                           + (", and scale = bead_diameter" if units.get("length", "d") != "d" else "") + ")")
+                probs.add(f"data.{name}.y computes the positions from {safe(ytr['column'])!r}, but the table "
+                          f"has a column {layers!r}" + (" (read as 'n')" if layers != "n" else "")
+                          + f" of layers, which would be used instead: drop one of the two{fix}", file=label)
                 continue
             cols["y"] = float(ytr.get("scale", 1.0)) * np.abs(float(ytr.get("wall_at", 0.0)) - vals)
         for cname, value in constants.items():
@@ -699,7 +733,6 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             continue
         # row filter
         keep_mask = np.ones(n, bool)
-        renamed = {src: canon for canon, src in aliases.items()}  # the file's name of an aliased column
         for cname, lim in keep.items():
             if cname not in cols and renamed.get(cname) in cols:
                 cname = renamed[cname]
@@ -709,7 +742,8 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                 continue
             vals, bad, missing = to_float(cols[cname])
             for i in np.flatnonzero(bad)[:5]:
-                probs.add(f"value {safe(cols[cname][i])!r} is not a number", file=label, row=i + 1, column=cname)
+                probs.add(f"value {safe(cols[cname][i])!r} is not a number", file=label, row=i + 1,
+                          **named(sources, cname))
             with np.errstate(invalid="ignore"):
                 keep_mask &= (vals >= lim.get("min", -math.inf)) & (vals <= lim.get("max", math.inf))
         # numbers of the canonical columns
@@ -723,16 +757,18 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             hits = np.flatnonzero((bad | missing) & keep_mask)
             for i in hits[:5]:
                 if bad[i]:
-                    probs.add(f"value {safe(cols[c][i])!r} is not a number", file=label, row=i + 1, column=c)
+                    probs.add(f"value {safe(cols[c][i])!r} is not a number", file=label, row=i + 1,
+                              **named(sources, c))
                 else:
-                    probs.add("value is missing, NaN or infinite", file=label, row=i + 1, column=c)
+                    probs.add("value is missing, NaN or infinite", file=label, row=i + 1, **named(sources, c))
             if len(hits) > 5:
-                probs.add(f"{len(hits)} values in all are missing or not numbers", file=label, column=c)
+                probs.add(f"{len(hits)} values in all are missing or not numbers", file=label,
+                          **named(sources, c))
             failed |= bool(len(hits))
             values[c] = vals
         if failed:
             continue
-        _check_values(kind, name, label, values, keep_mask, rows, probs)
+        _check_values(kind, label, values, keep_mask, rows, sources, probs)
         dropped = int((~keep_mask).sum())
         if dropped == n:
             rng = "; ".join(f"{safe(c)} spans {np.nanmin(to_float(cols[c])[0]):g}..{np.nanmax(to_float(cols[c])[0]):g}"
@@ -759,7 +795,8 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
     names = sorted(set().union(*(p[0].keys() for p in parts)), key=lambda c: known.index(c))
     for c in names:
         if not all(c in p[0] for p in parts):
-            probs.add(f"column {c!r} is in some of the files of table {name!r} but not in all")
+            probs.add(f"column {safe(sources.get(c, c))!r} is in some of the files of table {name!r} but not "
+                      "in all")
     if len(probs.items) > n_before:
         return None
     columns = {c: np.concatenate([p[0][c] for p in parts]) for c in names}
@@ -772,7 +809,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   row=np.concatenate([p[3] for p in parts]).astype(int), notes=notes,
                   error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts),
                   comment_lines=sum(r.comment_lines for r in raws), velocity=spec.get("velocity", "mean"),
-                  slip=float(spec["slip"]) if "slip" in spec else None)
+                  slip=float(spec["slip"]) if "slip" in spec else None, sources=sources, y_from=ytr)
     if "velocity" in spec and kind != "incline_flow":
         probs.add(f"[data.{name}] velocity = {safe(repr(spec['velocity']), 40)}: says what an incline flow "
                   "table's u column measures (mean or surface); this table has no u column")
@@ -851,7 +888,7 @@ def _finish(table: Table, units, kind_name, probs) -> Table | None:
         for i in big[:5]:
             f, r = table.where(i)
             probs.add(f"layer index {table.columns['n'][i]:g} is beyond the largest layer read "
-                      f"({LIMITS.layer}); is the column in layers?", file=f, row=r, column="n")
+                      f"({LIMITS.layer}); is the column in layers?", file=f, row=r, **table.named("n"))
         if len(big):
             return None
     table = _sort(table)
@@ -869,7 +906,7 @@ def _finish(table: Table, units, kind_name, probs) -> Table | None:
             for k in same[:5]:
                 (_, r1), (f2, r2) = table.where(idx[k]), table.where(idx[k + 1])
                 probs.add(f"duplicate {'layer' if c == 'n' else c} {c} = {vals[k]:g}{where} "
-                          f"(rows {min(r1, r2)}, {max(r1, r2)})", file=f2, row=max(r1, r2), column=c)
+                          f"(rows {min(r1, r2)}, {max(r1, r2)})", file=f2, row=max(r1, r2), **table.named(c))
         if len(idx) < min_rows:
             f = table.files[int(table.file_index[idx[0]])] if len(idx) else label
             probs.add(f"table {name!r}{where} has {len(idx)} usable row(s); at least {min_rows} "
@@ -914,7 +951,8 @@ def _plot_x(x, tables, probs) -> None:
             continue
         idx = t.groups[varies]
         vals = list(dict.fromkeys(str(v) for v in np.asarray(t.user[x])[idx]))
-        runs = [c for c in t.user if c != x and per_profile(t, c, t.ids)[0] is not None]
+        runs = [c for c in t.user if c not in (x, t.sources.get("profile_id"))
+                and per_profile(t, c, t.ids)[0] is not None]
         probs.add(f"key plot.x: column {safe(x)!r} of table {t.name!r} varies within profile {safe(varies)!r} "
                   f"({len(vals)} values: {', '.join(safe(v, 40) for v in vals[:4])}"
                   f"{', ...' if len(vals) > 4 else ''}); the profiles' summary plots one value per profile "
@@ -930,11 +968,13 @@ def _profiles(table: Table):
 
 
 def no_flow(table: Table, pid, v, column: str, probs) -> None:
-    """A velocity profile with no positive velocity at all: no flow a model could describe."""
+    """A velocity profile with no positive velocity at all: no flow a model could describe
+    (``column``: granjax's name of the velocity column; the message gives the file's)."""
     if len(v) and not np.any(v > 0):
         where = f" profile {safe(pid)!r}" if pid != "all" else ""
         what = "zero" if np.all(v == 0) else "zero or negative"
         idx = table.groups.get(pid, ())
         files = ", ".join(safe(table.files[i], 160) for i in sorted(set(table.file_index[idx])))
         probs.add(f"table {table.name!r}{where}: every velocity is {what}; the model describes "
-                  "a flowing layer (v > 0 next to the moving wall or at the surface)", file=files, column=column)
+                  "a flowing layer (v > 0 next to the moving wall or at the surface)", file=files,
+                  **table.named(column))

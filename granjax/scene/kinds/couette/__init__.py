@@ -13,6 +13,12 @@ from ..._kind import SceneKind, TableSpec
 LAYERS_IMPLAUSIBLE = 2_000
 #: deeper than this, a note
 LAYERS_SUSPICIOUS = 500
+#: a Couette table whose positions span fewer layers than this (y / bead_diameter, deepest minus
+#: shallowest) is refused: the model is a recursion over layers with three parameters per table
+#: (velocity: log_v0, lam, lam_star; density: rho_cp, a, lam), and fewer than three layers of
+#: decay cannot fix lam (1.9 layers fitted lam = 0.04 layers): the bead diameter is surely in
+#: another unit than the positions
+LAYERS_TOO_FEW = 3.0
 #: a Couette profile whose far half's median velocity is this many times its near half's is
 #: measured from the wrong wall (exit 2)
 RISE_FACTOR = 2.0
@@ -34,6 +40,42 @@ def _rises_away_from_the_wall(n, v) -> tuple[float, float, float] | None:
     a, b = float(np.median(near)), float(np.median(far))
     rising = b > 0 and b > RISE_FACTOR * max(a, 0.0) and np.max(far) >= np.max(near)
     return (a, b, split) if rising else None
+
+
+def _other_wall(table, idx, units) -> tuple[str, str]:
+    """The advice of a profile that rises away from the moving wall (rows ``idx``), in the
+    file's own column and numbers, and granjax's name of the positions' column (``y`` or ``n``):
+    count the positions from the other end of the data (the position of its deepest layer), with
+    a ``y`` transform that the loader accepts for this table."""
+    from ..._tables import to_float
+
+    name, length = table.name, units.get("length", "d")
+    layers = "y" not in table.columns  # positions read as layers n, not distances y
+    canon = "n" if layers else "y"
+    column = safe(table.sources.get(canon, canon))
+    if layers:
+        raw = table.columns["n"][idx]
+    elif table.y_from is not None:
+        raw = to_float(np.asarray(table.user[table.sources.get("y", "y")])[idx])[0]
+    else:
+        raw = table.columns["y"][idx]
+    far = float(raw[int(np.argmax(table.columns["n"][idx]))])
+    per_bead = " / bead_diameter" if length != "d" and not layers else ""
+    if table.y_from is not None:
+        wall = float(table.y_from.get("wall_at", 0.0))
+        return (f"data.{name}.y counts the layers from {column} = {wall:g} (wall_at), which looks like the "
+                f"stationary wall's end: the velocity is largest toward the other end of the data, "
+                f"{column} = {far:g}; give wall_at = {far:g} there", canon)
+    if layers:
+        scale = (f", scale = {float(units['bead_diameter']):g}" if length != "d" and "bead_diameter" in units
+                 else "")
+        return (f"Are the layers counted from the other wall? Then read them as positions counted from "
+                f"the other end of the data: data.{name}.columns = {{ y = \"{column}\" }} and "
+                f"data.{name}.y = {{ column = \"{column}\", wall_at = {far:g}{scale} }} (n = |wall_at - "
+                f"{column}|)", canon)
+    return (f"Are the positions measured from the other wall? Then give data.{name}.y = {{ column = "
+            f"\"{column}\", wall_at = {far:g} }} (the other end of the data; n = |wall_at - {column}|"
+            f"{per_bead})", canon)
 
 
 class Couette(SceneKind):
@@ -62,12 +104,18 @@ class Couette(SceneKind):
             return None
         bd = 1.0 if units["length"] == "d" else float(units["bead_diameter"])
         y = table.columns["y"]
-        if units["length"] != "d" and np.max(y) < bd:
-            probs.add(f"the bead diameter {bd:g} {units['length']} is larger than the whole profile "
-                      f"(y reaches {np.max(y):g} {units['length']}): check units.bead_diameter and "
-                      "units.length", file=label)
-            return None
         n = y / bd
+        table.sources["n"] = table.sources.get("y", "y")  # the layers' column in the file
+        span = float(np.max(n) - np.min(n)) if len(n) else 0.0
+        if units["length"] != "d" and span < LAYERS_TOO_FEW:
+            unit = units["length"]
+            probs.add(f"units.bead_diameter = {bd:g} {unit} makes the table span {span:.3g} layer(s) "
+                      f"({safe(table.sources['n'])} from {np.min(y):g} to {np.max(y):g} {unit})"
+                      + (", the bead diameter larger than the whole profile" if np.max(y) < bd else "")
+                      + f": the model is a recursion over layers and a profile needs at least "
+                      f"{LAYERS_TOO_FEW:g} layers to fix lam; check units.bead_diameter and units.length "
+                      f"(is bead_diameter in {unit}?)", file=label)
+            return None
         deep = float(np.max(n)) if len(n) else 0.0
         if units["length"] != "d" and deep > LAYERS_IMPLAUSIBLE:
             probs.add(f"with units.bead_diameter = {bd:g} {units['length']} the profile is "
@@ -100,12 +148,11 @@ class Couette(SceneKind):
             files = ", ".join(safe(table.files[i], 160) for i in sorted(set(table.file_index[idx])))
             rise = _rises_away_from_the_wall(table.columns["n"][idx], v) if np.any(v > 0) else None
             if rise is not None:
+                fix, position = _other_wall(table, idx, units)
                 probs.add(f"table {table.name!r}{where}: the velocity rises away from the moving wall "
-                          f"(median v {rise[0]:.4g} at layers n <= {rise[2]:g}, {rise[1]:.4g} beyond): "
-                          "the model's n = 0 is the layer at the moving wall. Are the positions "
-                          f"measured from the other wall? Then give data.{table.name}.y = {{ column = "
-                          "\"<your column>\", wall_at = <the moving wall's position> }} (n = |wall_at - "
-                          "y| / bead_diameter)", file=files, column="v")
+                          f"(median {safe(table.sources.get('v', 'v'))} {rise[0]:.4g} at layers n <= "
+                          f"{rise[2]:g}, {rise[1]:.4g} beyond): the model's n = 0 is the layer at the "
+                          f"moving wall. {fix}", file=files, **table.named(position))
             else:
                 no_flow(table, pid, v, "v", probs)
 

@@ -14,7 +14,7 @@ from ..._kind import SceneKind, TableSpec
 #: sand), steady flow needs tan(theta) between mu_1 and mu_2, and beyond ~60 degrees no granular
 #: material flows steadily (it accelerates)
 ANGLE_PLAUSIBLE = (5.0, 60.0)
-#: every angle below this (in a theta_deg column) reads as radians (pi/2 = 1.571)
+#: every angle below this (in a theta_deg column) reads as radians (pi/2 = 1.571): exit 2
 ANGLE_RADIANS = 1.6
 #: thickness in grain diameters: a flowing layer h below the first is thinner than half a grain
 #: (surely a unit mistake, exit 2; h_stop and h_start are not checked there, as h_stop -> 0 where
@@ -53,20 +53,14 @@ def _geometry(table, units, probs) -> None:
     """Plausibility of an incline table's angles and thicknesses in the scene's units: exit 2
     where the numbers are surely in another unit (angles that are all radians, layers thinner
     than half a grain), a note where they are only unusual (see the constants above)."""
-    label = ", ".join(safe(f, 160) for f in table.files)
     th = table.columns.get("theta_deg")
-    if th is not None and len(th):
-        if np.max(th) < ANGLE_RADIANS:
-            probs.add(f"table {table.name!r}: every angle in theta_deg is below {ANGLE_RADIANS:g} "
-                      f"(largest {np.max(th):g}): these read as radians; give degrees (theta_deg = "
-                      "degrees(theta))", file=label, column="theta_deg")
-            return
+    if th is not None and len(th):  # (angles all below ANGLE_RADIANS: refused in prepare_table)
         lo, hi = ANGLE_PLAUSIBLE
         odd = (th < lo) | (th > hi)
         if odd.any():
             table.notes.append(f"{table.name}: {int(odd.sum())} row(s) with an angle outside {lo:g}-{hi:g} "
                                f"degrees (from {np.min(th):g} to {np.max(th):g}), where steady dense flow is "
-                               "unusual: check theta_deg")
+                               f"unusual: check {safe(table.sources.get('theta_deg', 'theta_deg'))}")
     bd = 1.0 if units.get("length", "d") == "d" else units.get("bead_diameter")
     if bd is None:
         return
@@ -82,11 +76,12 @@ def _geometry(table, units, probs) -> None:
             f, r = table.where(i)
             probs.add(f"thickness {h[i]:g} {unit} is {grains[i]:.3g} grain diameters (bead_diameter = {bd:g} "
                       f"{unit}), thinner than half a grain: check units.length and units.bead_diameter",
-                      file=f, row=r, column=col)
+                      file=f, row=r, **table.named(col))
         elif np.max(grains) > thick:
-            table.notes.append(f"{table.name}: column {col} reaches {np.max(grains):,.0f} grain diameters "
-                               f"(bead_diameter = {bd:g} {unit}); dense-flow layers are rarely more than "
-                               f"{thick:,.0f}: check units.length and units.bead_diameter")
+            table.notes.append(f"{table.name}: column {safe(table.sources.get(col, col))} reaches "
+                               f"{np.max(grains):,.0f} grain diameters (bead_diameter = {bd:g} {unit}); "
+                               f"dense-flow layers are rarely more than {thick:,.0f}: check units.length and "
+                               "units.bead_diameter")
 
 
 class Incline(SceneKind):
@@ -108,9 +103,10 @@ class Incline(SceneKind):
         """Angles in degrees, and profile rows inside the flowing layer 0 <= z <= h."""
         label = ", ".join(safe(f, 160) for f in table.files)
         th = table.columns.get("theta_deg")
-        if th is not None and len(th) and np.all(np.abs(th) < 2.0):
-            probs.add(f"every angle in column 'theta_deg' is below 2 degrees (largest {np.max(th):g}): "
-                      "are they in radians? The column is in degrees", file=label, column="theta_deg")
+        if th is not None and len(th) and np.all(np.abs(th) < ANGLE_RADIANS):
+            probs.add(f"every angle is below {ANGLE_RADIANS:g} (largest {np.max(th):g}): these read as "
+                      "radians (pi/2 = 1.571); the column is in degrees (theta_deg = degrees(theta))",
+                      file=label, **table.named("theta_deg"))
             return None
         if table.kind != "profile":
             return table
@@ -133,9 +129,9 @@ class Incline(SceneKind):
             for pid, idx in _profiles(table):
                 for c in ("theta_deg", "h"):
                     if len(np.unique(table.columns[c][idx])) > 1:
-                        probs.add(f"profile {safe(pid)!r}: column {c!r} must be constant within a profile "
+                        probs.add(f"profile {safe(pid)!r}: the column must be constant within a profile "
                                   f"(found {len(np.unique(table.columns[c][idx]))} values); give each "
-                                  "profile its own profile_id", file=label, column=c)
+                                  "profile its own profile_id", file=label, **table.named(c))
                 no_flow(table, pid, table.columns["v"][idx], "v", probs)
         _geometry(table, units, probs)
 

@@ -1,5 +1,5 @@
 """Geometry checks with physics behind them, and messages in the file's own terms (issue 40):
-too few layers, the rising-profile advice that loads, the
+too few layers, flowing thicknesses against h_stop, the rising-profile advice that loads, the
 file's column names in every per-cell message, the radians threshold, a plot.x that varies
 within a run, a title line with a comma, and validate printing the notes a fit gives."""
 
@@ -12,7 +12,7 @@ import pytest
 from granjax.cli import main
 from granjax.scene._load import load_scene
 from granjax.scene.kinds.couette import LAYERS_TOO_FEW
-from granjax.scene.kinds.incline import ANGLE_RADIANS
+from granjax.scene.kinds.incline import ANGLE_RADIANS, THICKNESS_VS_STOP
 
 ROOT = Path(__file__).resolve().parents[1]
 COUETTE = ('scene = "couette"\n[units]\nlength = "mm"\nvelocity = "mm/s"\nbead_diameter = {bd}\n'
@@ -73,6 +73,26 @@ def _incline(folder: Path, runs, scale=1.0):
         '[data.flow]\npath = "flow.csv"\ncolumns = { h = "h_mm", u = "u_m_s" }\n'
         '[data.h_stop]\npath = "h_stop.csv"\ncolumns = { h_stop = "h_stop_mm" }\n')
     return folder / "scene.toml"
+
+
+def test_flowing_thickness_against_h_stop(tmp_path, capsys):
+    """h in mm divided by 1000 beside an h_stop table in mm, no bead_diameter: exit 2 naming the
+    file's column; runs thinner than the h_stop at a steeper angle: a note that validate prints."""
+    rc, err, out = _run(["validate", _incline(tmp_path, RUNS)], capsys)
+    assert rc == 0 and "note" not in out, out
+    rc, err, _ = _run(["validate", _incline(tmp_path, RUNS, scale=1e-3)], capsys)
+    assert rc == 2 and "flow.csv, column 'h_mm' (read as 'h')" in err
+    assert f"more than {THICKNESS_VS_STOP[0]:g} times thinner than the h_stop" in err
+    assert "h_mm 0.0025-0.005 mm; h_stop_mm 0.7-8.9 mm" in err
+    # just above the factor: loads, with a note (validate prints it, exit 0)
+    rc, err, out = _run(["validate", _incline(tmp_path, RUNS, scale=1.01 / THICKNESS_VS_STOP[0])], capsys)
+    assert rc == 0 and "note: flow: 4 row(s) thinner than the h_stop" in " ".join(out.split()), out
+    # one run at 23 degrees thinner than h_stop at 24 degrees (2.6 mm): a note on that run only
+    rc, err, out = _run(["validate", _incline(tmp_path, [(23.0, 2.0, 0.1)] + RUNS[1:])], capsys)
+    assert rc == 0 and "1 row(s) thinner" in out and "down to 0.769 h_stop" in out
+    # runs steeper than every h_stop angle have no bound: nothing to say
+    rc, err, out = _run(["validate", _incline(tmp_path, [(31.0, 0.001, 0.2), (32.0, 0.002, 0.2)])], capsys)
+    assert rc == 0 and "note" not in out
 
 
 def _suggested(err: str) -> dict:

@@ -113,6 +113,10 @@ class SceneKind:
         """Checks of a sorted, de-duplicated table that need the kind's physics (data that its
         model cannot describe, implausible geometry): problems to ``probs``, notes to ``table.notes``."""
 
+    def check_tables(self, tables: Mapping, units, probs) -> None:
+        """Checks across the scene's checked tables (``tables``: name -> table; incline: the
+        flowing thicknesses against h_stop): problems to ``probs``, notes to a table's ``notes``."""
+
     # -- fitting --------------------------------------------------------------------------------
     def plan(self, scene, fidelity=None):
         """A checked plan of the scene (``validate`` runs it: every input error before a fit)."""

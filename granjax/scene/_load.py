@@ -452,6 +452,8 @@ def load_scene(scene, data: dict | None = None, *, base_dir=None) -> Scene:
         if t is not None:
             tables[name] = t
     probs.raise_if_any()
+    scene_kind(kind).check_tables(tables, units, probs)
+    probs.raise_if_any()
     x = raw.get("plot", {}).get("x")
     if x is not None:
         _plot_x(x, tables, probs)

@@ -20,6 +20,13 @@ ANGLE_RADIANS = 1.6
 #: (surely a unit mistake, exit 2; h_stop and h_start are not checked there, as h_stop -> 0 where
 #: tan(theta) -> mu_2); any thickness above the second gets a note (dense flows run 2-100 d)
 THICKNESS_GRAINS = (0.5, 1000.0)
+#: flowing thicknesses h (flow and profile tables) against the h_stop table: h_stop falls with
+#: the angle, so an h_stop measured at an angle as steep as a run's or steeper is at most the
+#: run's own h_stop, and a layer thinner than its h_stop does not flow. Every run more than the
+#: first factor thinner than that h_stop is refused (exit 2: the tables' thicknesses are in
+#: different units); runs thinner than it get a note, and so does a table whose every run is
+#: more than the second factor thicker (dense flows run 1-30 h_stop)
+THICKNESS_VS_STOP = (10.0, 1000.0)
 
 
 def _units(units, tables, probs) -> dict:
@@ -84,6 +91,54 @@ def _geometry(table, units, probs) -> None:
                                "units.bead_diameter")
 
 
+def _stop_below(stop, theta) -> np.ndarray:
+    """For every angle in ``theta``: the median h_stop of the ``stop`` table at its nearest
+    angle at or above it (NaN where the table has no angle that steep): at most the h_stop at
+    that angle, as h_stop falls with the angle."""
+    ts, hs = stop.columns["theta_deg"], stop.columns["h_stop"]
+    angles = np.unique(ts)
+    at = np.searchsorted(angles, theta, side="left")
+    medians = np.array([np.median(hs[ts == a]) for a in angles] + [np.nan])
+    return medians[at]
+
+
+def _thickness_vs_stop(tables, units, probs) -> None:
+    """Flowing thicknesses against the h_stop table (:data:`THICKNESS_VS_STOP`)."""
+    stop = tables.get("h_stop")
+    if stop is None or not stop.n_rows:
+        return
+    thin, thick = THICKNESS_VS_STOP
+    unit = units.get("length", "d")
+    stop_col = safe(stop.sources.get("h_stop", "h_stop"))
+    for name in ("flow", "profile"):
+        t = tables.get(name)
+        if t is None or not t.n_rows:
+            continue
+        bound = _stop_below(stop, t.columns["theta_deg"])
+        has = np.isfinite(bound)
+        if not has.any():
+            continue
+        h, ratio = t.columns["h"][has], t.columns["h"][has] / bound[has]
+        col = safe(t.sources.get("h", "h"))
+        label = ", ".join(safe(f, 160) for f in t.files)
+        hs = stop.columns["h_stop"]
+        span = (f"{col} {np.min(h):.4g}-{np.max(h):.4g} {unit}; {stop_col} {np.min(hs):.4g}-"
+                f"{np.max(hs):.4g} {unit}")
+        if np.all(ratio < 1.0 / thin):
+            probs.add(f"every flowing thickness of table {name!r} is more than {thin:g} times thinner than "
+                      f"the h_stop measured at an angle as steep or steeper ({span}): a layer thinner than "
+                      "h_stop does not flow, so the two tables' thicknesses are surely in different units: "
+                      "check both columns' units (units.length is for both)", file=label, **t.named("h"))
+        elif np.any(ratio < 1.0):
+            t.notes.append(f"{name}: {int(np.sum(ratio < 1.0))} row(s) thinner than the h_stop measured at an "
+                           f"angle as steep or steeper (down to {np.min(ratio):.3g} h_stop; {span}), where a "
+                           "layer would stop: check the two tables' units")
+        elif np.all(ratio > thick):
+            t.notes.append(f"{name}: every row is more than {thick:g} times thicker than the h_stop measured at "
+                           f"an angle as steep or steeper ({span}); dense flows run 1-30 h_stop: check the "
+                           "two tables' units")
+
+
 class Incline(SceneKind):
     name = "incline"
     description = "an inclined plane: flow rule, h_stop and h_start curves, velocity profiles"
@@ -134,6 +189,9 @@ class Incline(SceneKind):
                                   "profile its own profile_id", file=label, **table.named(c))
                 no_flow(table, pid, table.columns["v"][idx], "v", probs)
         _geometry(table, units, probs)
+
+    def check_tables(self, tables, units, probs):
+        _thickness_vs_stop(tables, units, probs)
 
     def plan(self, scene, fidelity=None):
         from . import _model as _incline

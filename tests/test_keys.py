@@ -174,14 +174,16 @@ def test_init_couette_from_a_european_csv_with_a_bom(tmp_path, capsys):
     assert 'columns = { y = "depth", v = "u (mm/s)", v_err = "u_err" }' in text
     assert 'format = "csv;"' in text and 'path = "piv.csv"' in text
     assert "#   T: not used (not recognised" in text
-    assert '# The column names suggest velocity = "mm/s".' in text
+    assert '# The column names suggest velocity = "mm/s" (written below' in text
+    assert '\nvelocity = "mm/s"\n' in text  # the unit the header names, written
     # every optional key of a Couette scene is there, commented out; no incline-only key
-    for key in ("title", "fidelity", "lam_link", "length", "velocity", "bead_diameter", "wall_at",
+    for key in ("title", "fidelity", "lam_link", "length", "bead_diameter", "wall_at",
                 "n_layers", "max_steps", "loss", "scale_errors", "shared_lambda_bootstrap", "constants",
                 "keep", "y", "error_model"):
         assert f"\n# {key} = " in text, key
-    for key in ("xi_family", "froude", "base_slip", "solid_fraction", "g"):
+    for key in ("xi_family", "froude", "base_slip", "solid_fraction", "g", "slip", "velocity"):
         assert f"# {key} = " not in text, key
+    assert "theta_deg" not in text  # no incline column in an example (constants)
     assert "these tables bring: log_v0, lam, lam_star" in text
     capsys.readouterr()
     assert main(["validate", str(out)]) == 0, capsys.readouterr().err
@@ -248,7 +250,7 @@ def test_init_never_overwrites(tmp_path, capsys):
     out = tmp_path / "scene.toml"
     out.write_text("mine\n")
     assert main(["init", "couette", str(table), "--out", str(out)]) == 2
-    err = capsys.readouterr().err
+    err = " ".join(capsys.readouterr().err.split())  # (wrapped where the path's length puts it)
     assert "exists" in err and "never overwrites" in err and out.read_text() == "mine\n"
 
 
@@ -304,3 +306,78 @@ def test_keys_and_init_import_no_heavy_module(argv, tmp_path):
             "sys.stderr.write('HEAVY=' + ','.join(bad) + '\\n')\n")
     r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
     assert "HEAVY=\n" in r.stderr, r.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# issue 40: parameters and units out of place, init for surface velocities, per-run columns
+
+
+@pytest.mark.parametrize("scene, expected", [
+    ({"data": {"velocity": {"path": "v.csv", "lam": 3.0}}},
+     "key 'data.velocity.lam' belongs in [parameters], not in [data.velocity]: write `lam = 3.0` below the "
+     "`[parameters]` line"),
+    ({"lam_star": {"value": 1.0, "min": 0.1}},
+     "key 'lam_star' belongs in [parameters], not at the top level: write `lam_star = { value = 1.0, min = 0.1 }`"),
+    ({"options": {"xi[26]": 2.0}}, "key 'options.xi[26]' belongs in [parameters], not in [options]"),
+    ({"parameters": {"lam_star": {"value": 1.0, "bead_diameter": 2.0}}},
+     "key 'parameters.lam_star.bead_diameter' belongs in [units], not in [parameters.lam_star]: write "
+     "`bead_diameter = 2.0` below the `[units]` line"),
+])
+def test_a_parameter_or_unit_out_of_place_names_its_section(scene, expected):
+    text = " ".join(_problem(scene).split())
+    assert expected in text, text
+    assert "unknown key" not in text and "a parameter is a number or a table" not in text
+
+
+def test_a_bad_parameter_beside_a_misplaced_key_is_still_named():
+    text = " ".join(_problem({"parameters": {"lam": {"value": "x", "bead_diameter": 2.0}}}).split())
+    assert "key 'parameters.lam.bead_diameter' belongs in [units]" in text
+    assert "key parameters.lam: a parameter is a number or a table" in text
+
+
+def _flow_rows(n=8):
+    return [(f"C{i:03d}", 22 + 2 * (i % 4), 4.0 + i, 0.05 * (1 + i), 0.002) for i in range(n)]
+
+
+@pytest.mark.parametrize("u, velocity", [("u_surf", "surface"), ("u_m_s", None), ("u_surface (m/s)", "surface")])
+def test_init_incline_flow_of_surface_velocities_and_no_profile_id(u, velocity, tmp_path, capsys):
+    table = tmp_path / "flows.csv"
+    err = u.replace(" (m/s)", "") + "_err"
+    table.write_text(f"run_id,theta_deg,h_mm,{u},{err}\n" + "".join(f"{r},{a},{h},{v},{e}\n"
+                                                               for r, a, h, v, e in _flow_rows()))
+    out = tmp_path / "flows.toml"
+    assert main(["init", "incline", str(table), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert f'columns = {{ h = "h_mm", u = "{u}", u_err = "{err}" }}' in text  # no profile_id = "run_id"
+    assert "#   run_id: not used (read as profile_id, which the tables below do not take)" in text
+    assert ('\nvelocity = "surface"\n' in text) == (velocity == "surface")
+    assert '\nlength = "mm"\n' in text
+    capsys.readouterr()
+    assert main(["validate", str(out)]) == 0, capsys.readouterr().err
+    assert "tables: flow (8 rows)\n" in capsys.readouterr().out  # one profile per row no more
+
+
+def test_init_couette_in_mm_writes_the_unit_and_asks_for_the_bead_diameter(tmp_path, capsys):
+    table = tmp_path / "campaign.csv"
+    rows = [(f"R{r}", 2.0 * i, 10.0 * r * math.exp(-i / 2.0), 0.05, 5 * r, 100 + r)
+            for r in (1, 2, 3) for i in range(8)]
+    table.write_text("run,depth_mm,u_mm_s,u_err,wall_speed_mm_s,frame\n"
+                     + "".join(",".join(map(str, row)) + "\n" for row in rows))
+    out = tmp_path / "campaign.toml"
+    assert main(["init", "couette", str(table), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert '\nlength = "mm"\n' in text and '\nvelocity = "mm/s"\n' in text
+    assert "# REQUIRED: the positions y are in mm: give the bead diameter in mm" in " ".join(text.split("\n#  "))
+    for key in ("slip", "velocity = \"mean\"", "theta_deg", "h = 10.0"):  # incline keys and columns
+        assert key not in text, key
+    assert "\n# [plot]\n" in text and '\n# x = "wall_speed_mm_s"\n' in text
+    assert "not used above: wall_speed_mm_s, frame." in " ".join(text.replace("#   ", "").split())
+    capsys.readouterr()
+    assert main(["validate", str(out)]) == 2  # length = mm without the bead diameter: refused
+    err = " ".join(capsys.readouterr().err.split())
+    assert "distances y are in 'mm': give units.bead_diameter" in err and "campaign.csv" in err
+    filled = (text.replace("# bead_diameter = <the bead diameter>", "bead_diameter = 2.0")
+              .replace("# [plot]", "[plot]").replace('# x = "wall_speed_mm_s"', 'x = "wall_speed_mm_s"'))
+    out.write_text(filled)
+    assert main(["validate", str(out)]) == 0, capsys.readouterr().err
+    assert "tables: velocity (24 rows, 3 profiles)" in capsys.readouterr().out

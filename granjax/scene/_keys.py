@@ -345,6 +345,37 @@ def _valid(value, node: dict) -> bool:
     return jsonschema.Draft202012Validator({**node, "$defs": schema("scene")["$defs"]}).is_valid(value)
 
 
+@functools.lru_cache(maxsize=None)
+def _parameter_names() -> frozenset:
+    """The parameter names of the built-in kinds, every option's (``xi[<angle>]`` for the
+    indexed ones): what :func:`is_parameter` knows."""
+    from .kinds.couette._model import parameter_names
+    from .kinds.incline._model import InclineModel
+
+    names = set()
+    for link in ("shared", "separate"):
+        names |= set(parameter_names(("velocity", "density"), link)) | set(parameter_names(("density",), link))
+    for family in ("rational", "exponential", "power"):
+        for law in ("free", "tied"):
+            names |= set(InclineModel(family=family, convention="gh", g=1.0, angle_factor="sqrt_sin",
+                                      tables=tuple(TABLE_KINDS["incline"]), flow_rule="offset",
+                                      h_start_law=law, angles=("<angle>",), profiles=("<profile>",),
+                                      base_slip=True).names)
+    return frozenset(names)
+
+
+def is_parameter(key: str) -> bool:
+    """Whether ``key`` is a model parameter of a built-in kind (``lam``, ``beta``, ``xi[26]``)."""
+    names = _parameter_names()
+    indexed = {n.split("[", 1)[0] for n in names if "[" in n}
+    return key in names or (key.endswith("]") and key.split("[", 1)[0] in indexed)
+
+
+def _parameter_node() -> dict:
+    """The schema of one ``[parameters]`` entry (a number, or a table { value, min, max, vary })."""
+    return next(k.node for s in sections() if s.path == ("parameters",) for k in s.keys)
+
+
 def misplaced(key, value, where) -> str | None:
     """The message for an unknown ``key`` (given ``value``) at ``where`` (the path of the table
     it is in, ``()`` the top level) when it is a key of another section: which section, and the
@@ -354,6 +385,8 @@ def misplaced(key, value, where) -> str | None:
     { path = ... }`` at the top level is a table of [data], not the unit of [units])."""
     where = tuple(str(w) for w in where)
     homes = [(c, n) for c, n in _places().get(str(key), ()) if not _matches(c, where)]
+    if not homes and where[:1] != ("parameters",) and is_parameter(str(key)):
+        homes = [(("parameters",), _parameter_node())]
     if not homes:
         return None
     fitting = [(c, n) for c, n in homes if _valid(value, n)]
@@ -429,6 +462,10 @@ def read_header(path) -> tuple[list, str]:
 
 #: other names of the canonical columns (after :func:`_norm`), per scene kind
 _IDS = ("profile", "run", "run_id", "id", "series")
+#: names of an incline flow table's u column that say it is the surface velocity (the template
+#: then says ``velocity = "surface"``)
+_SURFACE = ("u_surf", "u_surface", "surface_u", "surf_u", "u_top", "u_fs", "surface_velocity", "v_surf",
+            "v_surface", "surface_speed")
 _SYNONYMS = {
     "couette": {"n": ("layer", "layers", "layer_index", "layer_n"),
                 "y": ("depth", "distance", "dist", "position", "pos"),
@@ -437,7 +474,7 @@ _SYNONYMS = {
                 "profile_id": _IDS},
     "incline": {"theta_deg": ("angle", "slope", "inclination", "incline", "theta_degrees"),
                 "h": ("thickness", "depth", "layer_thickness"),
-                "u": ("u_mean", "mean_u", "u_avg", "u_bar", "ubar", "mean_velocity"),
+                "u": ("u_mean", "mean_u", "u_avg", "u_bar", "ubar", "mean_velocity") + _SURFACE,
                 "z": ("height", "elevation"),
                 "v": ("vx", "v_x", "velocity", "vel", "speed"),
                 "h_stop": ("hstop",), "h_start": ("hstart",),
@@ -476,6 +513,7 @@ def map_columns(scene_kind: str, names) -> tuple[dict, list]:
     mapped: dict = {}
 
     def canonical(n):
+        n = _UNIT_TAIL.sub("", n) or n  # u_m_s_err: the value column u_m_s
         c = by_norm.get(n) or synonyms.get(n)
         return c if c in known else None
 
@@ -508,22 +546,25 @@ _LENGTH_COLUMNS = ("y", "h", "z", "h_stop", "h_start")
 _VELOCITY_COLUMNS = ("v", "u", "v_err", "u_err")
 
 
-def _unit_hint(mapped: dict) -> str:
-    """The units that the file's column names carry (``depth_mm``, ``u (mm/s)``), as TOML, or
-    "" (a hint in a comment: the units stay the reader's choice)."""
+def surface_velocity(mapped: dict) -> bool:
+    """Whether the file's column taken as an incline flow table's ``u`` names a surface
+    velocity (``u_surf``, ``u_surface (m/s)``)."""
+    return "u" in mapped and _norm(mapped["u"]) in _SURFACE
+
+
+def _unit_hints(mapped: dict) -> dict:
+    """The units that the file's column names carry (``depth_mm``, ``u (mm/s)``): ``{"length":
+    "mm", "velocity": "mm/s"}`` (the template writes them, saying where they come from)."""
     found = {}
     for canon, name in mapped.items():
         low = name.lower()
-        m = re.search(r"(?<![a-z])(um|mm|cm|m)(?:[ _]?(?:/|per[ _]?)s)(?![a-z])", low)
+        m = re.search(r"(?<![a-z])(um|mm|cm|m)(?:[ _]?(?:/|per[ _]?)s|_s)(?![a-z])", low)
         if canon in _VELOCITY_COLUMNS and m:
             found.setdefault("velocity", f"{m.group(1)}/s")
         m = re.search(r"(?<![a-z])(um|mm|cm|m)(?![a-z/])", low)
         if canon in _LENGTH_COLUMNS and m:
             found.setdefault("length", m.group(1))
-    text = ", ".join(f"{k} = {toml_string(v)}" for k, v in sorted(found.items()))
-    if "length" in found and "y" in mapped:
-        text += " (then give bead_diameter, in that unit: n = y / bead_diameter)"
-    return text
+    return dict(sorted(found.items()))
 
 
 def _comment(text: str, width: int = 98) -> list:
@@ -547,7 +588,8 @@ def init_scene(scene_kind: str, table, out=None) -> str:
     there, a new file (never over an existing one), and the table's path is relative to it."""
     from .kinds.couette._model import parameter_names
     from .kinds.incline._model import LENGTH_PARAM, InclineModel
-    from ._load import kind_keys, kind_options, table_columns
+    from ._kind import scene_kind as kind_of
+    from ._load import TABLE_KEY_KINDS, kind_keys, kind_options
 
     if scene_kind not in TABLE_KINDS:
         raise DataError(f"init: unknown scene kind {safe(scene_kind)!r}; the kinds are "
@@ -578,14 +620,23 @@ def init_scene(scene_kind: str, table, out=None) -> str:
              "# Optional keys are commented out with their meaning; the value shown is the default",
              "# (or an example where a key has none). Paths are relative to this file's folder.",
              "#", f"# Columns of {safe(table.name)}:"]
+    def columns_of(t):  # the canonical columns of table t, profile_id where it takes one
+        return tuple(schema(TABLE_KINDS[scene_kind][t])["properties"])
+
+    unused = []
     for name in names:
         canon = next((c for c, n in mapped.items() if n == name), None)
-        used = canon is not None and any(canon in table_columns(TABLE_KINDS[scene_kind][t]) + ("profile_id",)
-                                         for t in tables)
+        used = canon is not None and any(canon in columns_of(t) for t in tables)
+        unused += [] if used else [name]
         lines.append(f"#   {safe(name)} -> {canon}" if used else
-                     f"#   {safe(name)}: not used ({'not a column of the tables below' if canon else 'not recognised'};"
-                     f" if it is one, map it with columns = {{ <canonical> = {toml_string(safe(name))} }})")
+                     f"#   {safe(name)}: not used (read as {canon}, which the tables below do not take)" if canon else
+                     f"#   {safe(name)}: not used (not recognised; if it is one, map it with columns = "
+                     f"{{ <canonical> = {toml_string(safe(name))} }})")
     lines.append("")
+    hints = _unit_hints(mapped)
+    # Couette positions in a length unit become layers only with the bead diameter
+    needs_bead = (scene_kind == "couette" and hints.get("length", "d") != "d" and "y" in mapped
+                  and "n" not in mapped)
     secs = {s.path: s for s in sections()}
     for key in secs[()].keys:
         if key.name == "scene":
@@ -594,18 +645,30 @@ def init_scene(scene_kind: str, table, out=None) -> str:
             lines += _commented_key(key)
     for name in ("units", "options"):
         lines += ["", f"[{name}]"] + _comment(_sentence(secs[(name,)].description))
-        if name == "units":
-            hint = _unit_hint(mapped)
-            lines += _comment(f"The column names suggest {hint}.") if hint else []
+        if name == "units" and hints:
+            lines += _comment("The column names suggest " + ", ".join(f"{k} = {toml_string(v)}" for k, v in
+                                                                      hints.items()) + " (written below; change "
+                              "them if the columns are in other units).")
         for key in secs[(name,)].keys:
-            if key.name not in other and key.name not in skip:
+            if key.name in other or key.name in skip:
+                continue
+            if name == "units" and key.name in hints:
+                lines += _comment(key_text(key, example=False)) + [f"{key.name} = {toml_string(hints[key.name])}"]
+            elif name == "units" and key.name == "bead_diameter" and needs_bead:
+                lines += _comment(key_text(key, example=False))
+                lines += _comment(f"REQUIRED: the positions y are in {hints['length']}: give the bead diameter "
+                                  f"in {hints['length']} (n = y / bead_diameter; granjax validate refuses the "
+                                  "scene without it).")
+                lines.append("# bead_diameter = <the bead diameter>")
+            else:
                 lines += _commented_key(key)
     table_keys = [k for k in secs[("data", "<table>")].keys if len(k.path) == 1 and k.name not in skip]
     for t in tables:
         lines.append("")
         kind = TABLE_KINDS[scene_kind][t]
-        cols = table_columns(kind) + ("profile_id",)
+        cols = columns_of(t)
         aliases = {c: n for c, n in mapped.items() if c in cols and c != n}
+        surface = kind in TABLE_KEY_KINDS["velocity"] and surface_velocity(mapped)
         s = schema(kind)
         lines += [f"[data.{t}]"] + _comment(f"{s['title']}: columns {_columns_text(kind).replace('`', '')}.")
         either = s.get("x-one-of-columns", ())
@@ -618,14 +681,32 @@ def init_scene(scene_kind: str, table, out=None) -> str:
                    f"map it with columns, or give its one value with constants = {{ {c} = <value> }}")
             lines += _comment(f"REQUIRED: no column of {safe(table.name)} was recognised as {c}: {how}.")
         for key in table_keys:
+            if kind not in TABLE_KEY_KINDS.get(key.name, (kind,)):
+                continue
             if key.name == "path":
                 lines += _comment(key_text(key)) + [f"path = {toml_string(rel)}"]
             elif key.name == "format" and fmt != by_ending:
                 lines += _comment(key_text(key)) + [f"format = {toml_string(fmt)}"]
             elif key.name == "columns" and aliases:
                 lines += _comment(key_text(key)) + [f"columns = {toml_value(aliases)}"]
+            elif key.name == "velocity" and surface:
+                lines += _comment(key_text(key, example=False))
+                lines += _comment(f"The column {safe(mapped['u'])} names a surface velocity:")
+                lines.append('velocity = "surface"')
+            elif key.name == "constants":
+                example = {c: v for c, v in (key.node.get("examples") or [{}])[0].items() if c in cols}
+                example = example or {kind_of(scene_kind).tables[t].error: 0.01}
+                lines += _comment(key_text(key, example=False)) + [f"# constants = {toml_value(example)}"]
             else:
                 lines += _commented_key(key)
+    profiles = "profile_id" in mapped and any("profile_id" in columns_of(t) for t in tables)
+    per_run = [n for n in unused if profiles and mapped["profile_id"] != n]
+    if per_run:
+        x_key = next(k for k in secs[("plot",)].keys if k.name == "x")
+        lines += ["", "# [plot]"] + _comment(_sentence(secs[("plot",)].description))
+        lines += _comment(key_text(x_key, example=False) + " Columns of "
+                          f"{safe(table.name)} not used above: {', '.join(safe(n) for n in per_run)}.")
+        lines.append(f"# x = {toml_string(safe(per_run[0]))}")
     lines.append("")
     if scene_kind == "couette":
         params = parameter_names(tables)

@@ -49,6 +49,11 @@ def kind_options() -> dict:
     return {name: tuple(k.options) for name, k in kinds().items()}
 
 
+#: the [data.<table>] keys that only some table kinds take (the loader refuses them elsewhere;
+#: ``granjax init`` shows them only there)
+TABLE_KEY_KINDS = {"velocity": ("incline_flow",), "slip": ("incline_flow",)}
+
+
 def table_columns(kind: str) -> tuple[str, ...]:
     """Canonical columns of a table kind (its row schema's properties, without profile_id)."""
     return tuple(k for k in row_schema(kind)["properties"] if k != "profile_id")
@@ -345,6 +350,19 @@ def _schema_problems(raw: dict, label: str) -> Problems:
             hints = [f"{safe(k)!r}{did_you_mean(k, known)}" for k in extra]
             msg = f"unknown key(s) {', '.join(hints)}; known keys: {', '.join(known)}"
         elif err.validator == "oneOf" and key.startswith("parameters."):
+            # a key of another section inside a parameter's table (bead_diameter in
+            # [parameters.lam_star]): name that section; the rest is checked as a parameter
+            from ._keys import misplaced
+
+            inst = err.instance if isinstance(err.instance, dict) else {}
+            branch = next((b for b in err.validator_value if "properties" in b), {})
+            moved = [m for m in (misplaced(k, v, err.absolute_path) for k, v in inst.items()
+                                 if k not in branch.get("properties", {})) if m]
+            for m in moved:
+                probs.add(m)
+            rest = {k: v for k, v in inst.items() if k in branch.get("properties", {})}
+            if moved and validator("scene").evolve(schema=err.schema).is_valid(rest):
+                continue
             msg = ("a parameter is a number or a table { value = ..., min = ..., max = ..., "
                    f"vary = true|false }}, got {safe(err.instance)!r}")
         elif err.validator == "type":
@@ -771,10 +789,10 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
                   error_model=dict(spec.get("error_model") or {}), has_ids=any(p[4] for p in parts),
                   comment_lines=sum(r.comment_lines for r in raws), velocity=spec.get("velocity", "mean"),
                   slip=float(spec["slip"]) if "slip" in spec else None)
-    if "velocity" in spec and kind != "incline_flow":
+    if "velocity" in spec and kind not in TABLE_KEY_KINDS["velocity"]:
         probs.add(f"[data.{name}] velocity = {safe(repr(spec['velocity']), 40)}: says what an incline flow "
                   "table's u column measures (mean or surface); this table has no u column")
-    if "slip" in spec and (kind != "incline_flow" or spec.get("velocity") != "surface"):
+    if "slip" in spec and (kind not in TABLE_KEY_KINDS["slip"] or spec.get("velocity") != "surface"):
         probs.add(f"[data.{name}] slip = {safe(repr(spec['slip']), 40)}: the basal slip relates surface "
                   "velocities to the depth average; it needs an incline flow table with velocity = \"surface\"")
     table = _finish(table, units, scene_kind, probs)

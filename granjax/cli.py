@@ -36,8 +36,8 @@ A scene file (TOML) names the scene kind, the data tables, their units, the mode
 the parameters. Couette scenes take tables `velocity` (n or y, v, optional v_err) and `density`
 (n or y, rho, optional rho_err); incline scenes take `flow` (theta_deg, h, u, optional u_err),
 `h_stop` (theta_deg, h_stop), `h_start` (theta_deg, h_start) and `profile` (theta_deg, h, z, v;
-many profiles with a profile_id column or several files). Tables are CSV or Parquet. The order
-of the rows never matters.
+many profiles with a profile_id column or several files). Tables are CSV (',' or ';'), TSV or
+Parquet. The order of the rows never matters.
 
 Example scene (couette):
 
@@ -77,8 +77,7 @@ Example scene (incline):
     path = "profile.csv"
     constants = { theta_deg = 26.0, h = 10.0 }          # columns with one value
 
-Table options: path (file, list or glob), format (csv|parquet), columns (aliases), constants,
-keep (row filter), y (Couette: y = scale*|wall_at - column|), error_model (relative, floor).
+{table_options}
 The tables present decide the parameters; a parameter no table constrains is an error.
 Without an error column the errors follow a documented rule (see result.json: tables.*.errors).
 Limits: 2,000,000 rows and 256 MiB per table file, layer indices up to 10^6; only regular files are read.
@@ -98,6 +97,26 @@ Compiled programs are cached in $GRANJAX_CACHE_DIR (default $XDG_CACHE_HOME/gran
 Exit codes: 0 ok, 2 bad input, 1 fit failed (not converged or no model solution; the result is
 written), 3 internal error, 130 interrupted.
 """
+
+
+def _table_options() -> str:
+    """The [data.<table>] keys for --help, from the scene schema (so that the help cannot drift
+    from what the loader takes): each key with its values, or the first words of its meaning.
+    Read as JSON here: --help imports nothing heavy."""
+    import json
+    import textwrap
+    from importlib import resources
+
+    scene = json.loads(resources.files("granjax").joinpath("schemas", "scene.json").read_text("utf-8"))
+    parts = []
+    for key, node in scene["$defs"]["table"]["properties"].items():
+        what = node.get("description", "").split(":")[0].split(";")[0].split(", ")[0]
+        what = what if len(what) <= 48 else what.split(" (")[0]
+        if "enum" in node:
+            what = "|".join(node["enum"]) + (f": {what}" if what else "")
+        parts.append(f"{key} ({what})" if what else key)
+    text = "Table options (keys of [data.<table>]): " + ", ".join(parts) + "."
+    return "\n".join(textwrap.wrap(text, 96, break_long_words=False, break_on_hyphens=False))
 
 
 def _temperatures(text):
@@ -134,7 +153,7 @@ def _parser():
 
     from . import __version__
 
-    p = argparse.ArgumentParser(prog="granjax", description=DESCRIPTION,
+    p = argparse.ArgumentParser(prog="granjax", description=DESCRIPTION.replace("{table_options}", _table_options()),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"granjax {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")

@@ -97,6 +97,20 @@ def test_help_names_keys_and_init(capsys):
     assert "granjax keys" in out and "docs/keys.md" in out and "granjax init couette|incline TABLE" in out
 
 
+def test_help_lists_every_table_key_of_the_schema(capsys):
+    """--help's table options are generated from the schema: every key of [data.<table>], every
+    value of an enum key (issue 40: it said format (csv|parquet) and had neither velocity nor slip)."""
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    line = out[out.index("Table options"):out.index("The tables present decide")]
+    for key, node in schema("scene")["$defs"]["table"]["properties"].items():
+        assert f" {key} (" in line, key
+        if "enum" in node:
+            assert f"{key} ({'|'.join(node['enum'])}" in line, key
+    assert "format (csv|csv;|tsv|parquet" in line and "velocity (mean|surface" in line and " slip (" in line
+
+
 def test_regenerating_script_checks_the_doc():
     from granjax.scene._keys import main as keys_main
 

@@ -39,3 +39,23 @@ def test_readme_python_examples_run(capsys, monkeypatch, tmp_path):
     assert "tau" in out and "r_hat" in out.lower().replace("-", "_")
     assert "Couette velocity" in out and "lam_star" in out
     assert (tmp_path / "out" / "result.json").is_file()
+
+
+def test_readme_jupyter_commands_come_with_the_extras():
+    """Every `jupyter <command>` the README gives to run is a console script of a package that the
+    `notebooks` and `test` extras install (issue 40: `jupyter nbconvert` was not one of them)."""
+    import tomllib
+    from importlib.metadata import entry_points
+
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    commands = set(re.findall(r"`\.venv/bin/jupyter ([a-z]+)", text))
+    assert commands == {"execute"}
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["optional-dependencies"]
+    scripts = {e.name: e.dist.name for e in entry_points(group="console_scripts")}
+    for command in commands:
+        dist = scripts.get(f"jupyter-{command}")
+        if dist is None:
+            pytest.skip(f"jupyter-{command} is not installed here")
+        for extra in ("notebooks", "test"):
+            names = {re.split(r"[<>=\[ ;]", req, maxsplit=1)[0].lower() for req in extras[extra]}
+            assert dist.lower() in names, (command, dist, extra)

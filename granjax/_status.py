@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import enum
 
-__all__ = ["Status", "of_fit", "SOLVER_MESSAGES", "STDERR_REASONS", "reason_text"]
+__all__ = ["Status", "of_fit", "SOLVER_MESSAGES", "STDERR_REASONS", "reason_text", "steps_text"]
 
 # The fit engine's solver codes and what they mean.
 STATUS_CONVERGED, STATUS_MAX_STEPS, STATUS_NONFINITE, STATUS_FAILED = 0, 1, 2, 3
@@ -20,6 +20,18 @@ SOLVER_MESSAGES = {
     STATUS_NONFINITE: "non-finite residuals or parameters",
     STATUS_FAILED: "the solver failed (singular or divergent steps)",
 }
+
+
+
+def steps_text(n_steps, max_steps_reached: bool) -> str:
+    """The solver's step count in words. Levenberg-Marquardt retries a first run that stopped
+    short of its tolerances once, from the start, each run at most ``max_steps`` steps, and its
+    count is of both runs: a fit stopped at ``max_steps`` took both (``max_steps = 2``: 4 steps)."""
+    if max_steps_reached:
+        return (f"{int(n_steps)} steps over 2 runs: the first and a retry from the start, each at most "
+                "max_steps")
+    return f"{int(n_steps)} steps"
+
 
 # Bit flags: why an error bar is missing or unreliable.
 AT_BOUND, SINGULAR, ILL_CONDITIONED, NOT_CONVERGED, NO_DOF, FIXED = 1, 2, 4, 8, 16, 32

@@ -344,6 +344,10 @@ def _compare_text(table) -> str:
     widths = [max(len(c), *(len(r[j]) for r in rows)) if rows else len(c) for j, c in enumerate(cols)]
     lines = ["  ".join(c.rjust(w) for c, w in zip(cols, widths))]
     lines += ["  ".join(x.rjust(w) for x, w in zip(r, widths)) for r in rows]
+    from .fit._stats import aic_convention
+
+    lines.append(f"({aic_convention()}; plus 2 sum ln sigma of the tables whose weights are refined from "
+                 "the fit; chi2 is with the estimated error scale where one is)")
     lines.append("\nparameters:")
     lines += [f"  {table['data'][i]} / {table['model'][i]}: {table['parameters'][i]}" for i in range(len(table))]
     return "\n".join(lines)

@@ -2,6 +2,7 @@
 their data, start-up without JAX."""
 
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -117,6 +118,9 @@ def test_compare_ranks(couette_scene, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "exponential" in text and "gaussian" in text and "granjax one_sided" in text
     assert (out / "compare.csv").exists()
+    flat = " ".join(text.split())  # the AIC convention, stated under the table (issue 40)
+    assert ("(AIC = -2 ln L + 2k, BIC = -2 ln L + k ln n, with -2 ln L = chi2 where the error bars are given, "
+            "n ln(raw chi2/n) per table whose error scale is estimated") in flat
 
 
 def test_failed_fit_exits_1_and_says_why(tmp_path, capsys):
@@ -264,3 +268,45 @@ def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
     for chain in {r["series"] for r in rows}:
         y = np.array([float(r["y"]) for r in rows if r["series"] == chain])
         assert y.size == 1000 and 0.02 < (y > 2).mean() < 0.5, (chain, (y > 2).mean())
+
+
+# --------------------------------------------------------------------------------------------
+# issue 40: the report says which chi2 it prints, its AIC convention, and what its steps count
+
+
+def _piv_scene(tmp_path, extra=""):
+    rows = [(2.0 * i, 40.0 * math.exp(-i / 1.8) * (1 + 0.06 * math.sin(3.7 * i))) for i in range(20)]
+    (tmp_path / "piv.csv").write_text("depth_mm,u_mm_s\n" + "".join(f"{y},{v:.6f}\n" for y, v in rows))
+    scene = tmp_path / "scene.toml"
+    scene.write_text('scene = "couette"\nfidelity = "one_sided"\n[units]\nlength = "mm"\nbead_diameter = 2.0\n'
+                     '[data.velocity]\npath = "piv.csv"\ncolumns = { y = "depth_mm", v = "u_mm_s" }\n'
+                     'error_model = { relative = 0.05, floor = 0.05 }\n' + extra)
+    return scene
+
+
+def test_report_with_an_estimated_scale_says_which_chi2_and_the_aic_convention(tmp_path, capsys):
+    scene = _piv_scene(tmp_path)
+    assert main(["fit", str(scene), "--out", str(tmp_path / "out"), "--no-plots", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    st, s = res["statistics"], res["tables"]["velocity"]["errors"]["scale"]
+    assert st["absolute_sigma"] is False and st["chi2"] == pytest.approx(st["dof"])  # scaled: chi2 = dof
+    assert st["chi2_raw"] == pytest.approx(st["chi2"] * s ** 2, rel=1e-9)
+    assert (f"chi2 = {st['chi2']:.6g} (with the estimated error scale s = {s:.4g}; raw chi2 = "
+            f"{st['chi2_raw']:.6g}), dof = {st['dof']}") in text
+    # the convention printed is the one computed: n ln(raw chi2 / n) + 2k (no refined weights here)
+    n, k = st["n_points"], st["n_free"]
+    assert st["aic"] == pytest.approx(n * math.log(st["chi2_raw"] / n) + 2 * k, rel=1e-9)
+    assert ("(AIC = -2 ln L + 2k, BIC = -2 ln L + k ln n, with -2 ln L = n ln(chi2/n) with the raw chi2 "
+            "(error scale estimated), without the Gaussian normalisation constant)") in text
+
+
+def test_report_steps_over_the_solvers_two_runs(tmp_path, capsys):
+    """max_steps = 2 gave "4 steps": the count is of the first run and its retry from the start."""
+    scene = _piv_scene(tmp_path, "[options]\nmax_steps = 2\n")
+    assert main(["fit", str(scene), "--out", str(tmp_path / "out"), "--no-plots", "--no-progress"]) == 1
+    cap = capsys.readouterr()
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert res["statistics"]["n_steps"] == 4
+    assert "4 steps over 2 runs: the first and a retry from the start, each at most max_steps" in cap.out
+    assert "after 4 steps over 2 runs" in " ".join(cap.err.split())

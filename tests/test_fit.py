@@ -319,3 +319,23 @@ def test_one_rule_keeps_the_best_start():
     a = Start(values={}, stderr={}, cov=None, chi2=1.0, converged=False, steps=0, codes={}, status=0, free=())
     b = Start(values={}, stderr={}, cov=None, chi2=9.0, converged=True, steps=0, codes={}, status=0, free=())
     assert _driver._better(b, a) and not _driver._better(a, b) and _driver._better(a, None)
+
+
+@pytest.mark.parametrize("absolute_sigma, rule", [(True, "-2 ln L = chi2 (error bars given)"),
+                                                  (False, "-2 ln L = n ln(chi2/n) with the raw chi2")])
+def test_report_states_the_aic_convention_it_computes(absolute_sigma, rule):
+    fit = least_squares(residuals, PARAMS, args=(X, Y), absolute_sigma=absolute_sigma)
+    text = fit.report()
+    assert "AIC/BIC convention:   AIC = -2 ln L + 2k, BIC = -2 ln L + k ln n, with " + rule in text
+    chi2, n = float(fit.chi2), X.size
+    m2ll = chi2 if absolute_sigma else n * np.log(chi2 / n)
+    assert float(fit.aic) == pytest.approx(m2ll + 2 * 2) and f"{float(fit.aic):.8g}"[:6] in text
+    assert "steps:                " + f"{int(fit.n_steps)} steps\n" in text
+
+
+def test_report_steps_count_both_runs_at_max_steps():
+    """Levenberg-Marquardt retries a first run that stopped at max_steps once from the start:
+    n_steps counts both runs (max_steps = 2: 4), and the report says so (issue 40)."""
+    fit = least_squares(residuals, PARAMS, args=(X, Y), max_steps=2)
+    assert not bool(fit.converged) and int(fit.n_steps) == 4
+    assert "steps:                4 steps over 2 runs: the first and a retry from the start" in fit.report()

@@ -819,7 +819,9 @@ def least_squares(
     ``"adam"`` or ``"lbfgs"`` (optax). ``loss``: ``"linear"``, ``"soft_l1"``, ``"huber"`` or
     ``"cauchy"`` with scale ``f_scale`` (scipy's conventions). ``absolute_sigma=False`` scales the
     covariance by the reduced chi-square (curve_fit's convention). ``max_steps`` bounds the
-    solver's steps (default 1000 for lm, 2000 lbfgs, 20000 adam); ``rtol``/``atol`` its
+    solver's steps (default 1000 for lm, 2000 lbfgs, 20000 adam; lm's in each of its runs: a
+    first run that stops short is retried once from the start, and ``n_steps`` counts both);
+    ``rtol``/``atol`` its
     tolerances (defaults follow the working precision). Works under ``jax.jit`` and ``jax.vmap``
     over ``args``.
 

@@ -14,6 +14,8 @@ __all__ = ["FitResult"]
 
 from .._status import reason_text
 from .._status import SOLVER_MESSAGES as _MESSAGES
+from .._status import STATUS_MAX_STEPS, steps_text
+from ._stats import aic_convention
 
 
 def _elementwise(fn, array):
@@ -212,13 +214,14 @@ class FitResult:
         return [
             ("fitting method", f"{self.method} (loss {self.loss})"),
             ("converged", f"{bool(self.converged)} ({self.message})"),
-            ("steps", str(int(self.n_steps))),
+            ("steps", steps_text(self.n_steps, self.method == "lm" and int(self.status) == STATUS_MAX_STEPS)),
             ("data points", str(int(self.ndata))),
             ("variables", str(self.nfree)),
             ("chi-square", _fmt(float(self.chi2))),
             ("reduced chi-square", _fmt(float(self.redchi))),
             ("Akaike info crit", _fmt(float(self.aic))),
             ("Bayesian info crit", _fmt(float(self.bic))),
+            ("AIC/BIC convention", aic_convention(bool(self.absolute_sigma))),
             ("error bars", "absolute sigma" if self.absolute_sigma else "scaled by reduced chi2"),
             ("goodness of fit", self._gof_text()),
             ("95% intervals", self._interval_text()),

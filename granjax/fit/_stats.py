@@ -24,7 +24,7 @@ import math
 from statistics import NormalDist
 
 __all__ = ["quantile", "sigma_level", "tail_probabilities", "goodness_of_fit", "GOF_LEVEL",
-           "interval_rule"]
+           "interval_rule", "aic_convention"]
 
 #: a tail probability of chi2 below this (either side) is an implausible fit
 GOF_LEVEL = 1e-3
@@ -74,6 +74,18 @@ def interval_rule(absolute_sigma: bool, dof) -> str:
     if absolute_sigma:
         return "normal quantiles (error bars given)"
     return f"Student-t quantiles with {int(dof)} degrees of freedom (error scale estimated)"
+
+
+def aic_convention(absolute_sigma: bool | None = None) -> str:
+    """granjax's one AIC/BIC convention in words (least_squares' and fit_scene's reports and
+    compare print it): ``absolute_sigma`` True (error bars given), False (their scale estimated)
+    or None (both kinds of fit, as in a compare table)."""
+    like = {True: "chi2 (error bars given)",
+            False: "n ln(chi2/n) with the raw chi2 (error scale estimated)",
+            None: "chi2 where the error bars are given, n ln(raw chi2/n) per table whose error scale is "
+                  "estimated"}[absolute_sigma]
+    return (f"AIC = -2 ln L + 2k, BIC = -2 ln L + k ln n, with -2 ln L = {like}, without the "
+            "Gaussian normalisation constant")
 
 
 def tail_probabilities(chi2: float, dof: int) -> tuple[float, float]:

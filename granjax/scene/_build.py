@@ -109,7 +109,8 @@ def statistics(outcome) -> Statistics:
                       message=outcome.message, n_steps=int(outcome.n_steps),
                       absolute_sigma=outcome.absolute_sigma, gof_p_value=p, gof=verdict,
                       intervals="ci68/ci95 = value +- q stderr, " + interval_rule(outcome.absolute_sigma,
-                                                                                   outcome.dof))
+                                                                                   outcome.dof),
+                      chi2_raw=_f(outcome.chi2_raw))
 
 
 def batch_statistics(outcomes) -> Statistics:
@@ -129,7 +130,8 @@ def batch_statistics(outcomes) -> Statistics:
                       gof=(verdict + " (all profiles together)") if p is not None else verdict,
                       intervals="profiles.csv: value +- q *_err, " + (
                           interval_rule(True, 0) if absolute else
-                          "Student-t quantiles with each profile's degrees of freedom (error scale estimated)"))
+                          "Student-t quantiles with each profile's degrees of freedom (error scale estimated)"),
+                      chi2_raw=_f(sum(o.chi2_raw for o in outcomes)))
 
 
 def quantity(outcome, pair, name, *, unit="", doc="", length=None) -> Quantity:
@@ -297,7 +299,7 @@ def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, note
                        aic=_f(fit.aic), bic=_f(fit.bic), converged=status.ok, status=status.value,
                        message=str(fit.message), n_steps=int(fit.n_steps), absolute_sigma=absolute,
                        gof_p_value=p, gof=verdict, intervals="ci68/ci95 = value +- q stderr, "
-                       + interval_rule(absolute, dof))
+                       + interval_rule(absolute, dof), chi2_raw=chi2)
     tables = {name: _table_entry(t) for name, t in scene.tables.items()}
     return SceneResult(scene=scene.kind, scene_file=None if scene.path is None else str(scene.path),
                        title=scene.title, operation="fit", model=model, parameters=params, derived={},

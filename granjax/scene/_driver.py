@@ -129,6 +129,8 @@ class Outcome:
     m2loglike: float
     quantities: Quantities
     exists: bool
+    #: chi2 with the errors before their estimated scale (``chi2`` where none is estimated)
+    chi2_raw: float = math.nan
 
     @property
     def dof(self) -> int:
@@ -525,7 +527,8 @@ def _finish(problem: Problem, best: Start, sigma: dict, scales: dict) -> Outcome
                    status=status, message=message, n_steps=best.steps, sigma=sigma, scales=scales,
                    chi2_blocks=chi2_used, chi2=float(sum(chi2_used.values())),
                    n_points=sum(b.n for b in problem.blocks), n_free=len(best.free),
-                   m2loglike=_m2loglike(problem, chi2_raw, chi2_used), quantities=q, exists=exists)
+                   m2loglike=_m2loglike(problem, chi2_raw, chi2_used), quantities=q, exists=exists,
+                   chi2_raw=float(sum(chi2_raw.values())))
 
 
 def _scaled(best: Start, factor: float) -> Start:

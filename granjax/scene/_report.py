@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 
+from .._status import steps_text
 from .._text import safe
+from ..fit._stats import aic_convention
 
 __all__ = ["report"]
 
@@ -18,6 +20,19 @@ def _pm(value, err, unit="") -> str:
     return f"{value:.6g} +/- {err:.2g}{u}"
 
 
+def _scaled(r) -> str:
+    """What the printed chi2 is where an error scale is estimated: with the scale (s per table),
+    beside the raw chi2 (with the errors before it, least_squares' chi-square)."""
+    st = r.statistics
+    if st.absolute_sigma or st.chi2_raw is None:
+        return ""
+    scales = {k: t["errors"]["scale"] for k, t in (r.tables or {}).items()
+              if isinstance((t.get("errors") or {}).get("scale"), (int, float))}
+    s = ", ".join(f"{v:.4g}" + (f" ({k})" if len(scales) > 1 else "") for k, v in scales.items())
+    return (f" (with the estimated error scale{'s' if len(scales) > 1 else ''}" + (f" s = {s}" if s else "")
+            + f"; raw chi2 = {st.chi2_raw:.6g})")
+
+
 def report(r) -> str:
     lines = [f"{r.scene} scene {r.scene_file or ''}: {r.model}".replace("  ", " ")]
     if r.title:
@@ -26,11 +41,15 @@ def report(r) -> str:
     if st is not None:
         verdict = {"converged": "converged", "at_bound": "converged, with a parameter at a bound",
                    "not_converged": "DID NOT CONVERGE", "no_solution": "NO MODEL SOLUTION"}[st.status]
-        lines.append(f"  status: {verdict} ({st.message}; {st.n_steps} steps)")
+        lines.append(f"  status: {verdict} ({st.message}; {steps_text(st.n_steps, st.max_steps_reached)})")
         if st.chi2 is not None:
             red = f"{st.redchi:.4g}" if st.redchi is not None else "n/a"
-            lines.append(f"  chi2 = {st.chi2:.6g}, dof = {st.dof}, chi2/dof = {red}, AIC = {st.aic:.6g}, "
-                         f"BIC = {st.bic:.6g}" + ("" if st.absolute_sigma else "  (error scale estimated)"))
+            lines.append(f"  chi2 = {st.chi2:.6g}{_scaled(r)}, dof = {st.dof}, chi2/dof = {red}, "
+                         f"AIC = {st.aic:.6g}, BIC = {st.bic:.6g}")
+            refined = any((t.get("errors") or {}).get("refine") for t in (r.tables or {}).values())
+            lines.append(f"  ({aic_convention(st.absolute_sigma)}"
+                         + ("; plus 2 sum ln sigma of the tables whose weights are refined from the fit)"
+                            if refined else ")"))
         if st.gof:
             lines.append(f"  goodness of fit: {st.gof}")
     opts = r.options

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._status import SOLVER_MESSAGES, STATUS_MAX_STEPS, steps_text
 from ._output import RESULT_FORMAT, write_output_dir
 
 __all__ = ["Estimate", "Quantity", "Statistics", "Frame", "SceneResult", "FORMAT", "versions"]
@@ -160,6 +161,15 @@ class Statistics:
     gof: str = ""
     #: how the parameters' ci68/ci95 are formed (normal or Student-t quantiles)
     intervals: str = ""
+    #: chi2 with the errors before their estimated scale (``chi2`` is with it, equal to dof for
+    #: one table; the same as ``chi2`` where the error bars are given)
+    chi2_raw: float | None = None
+
+    @property
+    def max_steps_reached(self) -> bool:
+        """Whether the solver stopped at options.max_steps (after its first run and the retry:
+        :func:`granjax._status.steps_text`)."""
+        return self.message == SOLVER_MESSAGES[STATUS_MAX_STEPS]
 
     def to_dict(self) -> dict:
         return jsonable(dataclasses.asdict(self))
@@ -411,7 +421,7 @@ class SceneResult:
         if st.status == "no_solution":
             return (f"the {self.options.get('fidelity') or ''} model has no solution for these data at "
                     "the best parameters found (every residual at the no-solution value)").replace("  ", " ")
-        return f"the fit did not converge: {st.message} after {st.n_steps} steps"
+        return f"the fit did not converge: {st.message} after {steps_text(st.n_steps, st.max_steps_reached)}"
 
     # -- serialisation ----------------------------------------------------------------------
     def curve_files(self) -> dict:

@@ -11,7 +11,8 @@ from .._status import Status
 from ._result import Estimate, Frame, Quantity, Statistics
 
 __all__ = ["estimates", "correlation", "statistics", "result_of_fit", "gof_notes", "batch_statistics", "quantity", "table_info",
-           "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns", "length_of"]
+           "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns", "length_of",
+           "physical_length"]
 
 STATUS_RANK = {s.value: s.rank for s in Status}
 
@@ -51,15 +52,32 @@ def estimates(outcome, length=None) -> dict:
 def length_of(units: dict):
     """``(bead diameter, unit)`` where ``units`` (a scene's, or a result's ``options.units``) name
     a physical length unit and the bead diameter, else None (lengths in layers only)."""
-    if units.get("length", "d") not in ("d", None) and units.get("bead_diameter"):
-        return float(units["bead_diameter"]), units["length"]
+    length = physical_length(units)
+    return length if length is not None and length[0] is not None else None
+
+
+def physical_length(units: dict):
+    """``(bead diameter or None, unit)`` where ``units`` name a physical length unit (``mm``, not
+    ``d``), else None: what :func:`estimates` and :func:`profile_rows` need to give every
+    length-like value in that unit (a value in layers times the bead diameter, one already in
+    the unit as it is)."""
+    if units.get("length", "d") not in ("d", None):
+        bd = units.get("bead_diameter")
+        return (float(bd) if bd else None), units["length"]
     return None
 
 
 def _in_length(value, err, unit, length) -> dict:
-    if length is None or unit != "layers":
+    """``value_length``, ``stderr_length`` and ``length_unit`` of a value in ``unit``, where it
+    is a length and ``length = (bead diameter or None, unit)`` names the scene's length unit: in
+    layers times the bead diameter, already in that unit as it is; else nothing."""
+    if length is None:
         return {}
     factor, lunit = length
+    if unit == lunit:
+        factor = 1.0
+    elif unit != "layers" or factor is None:
+        return {}
     return {"value_length": value * factor, "stderr_length": _f(err * factor) if math.isfinite(err) else None,
             "length_unit": lunit}
 
@@ -173,25 +191,36 @@ def _table_entry(t) -> dict:
             "comment_lines": t.comment_lines, "notes": list(t.notes)}
 
 
-def profile_rows(ids, outcomes, extra=None) -> Frame:
+def profile_rows(ids, outcomes, extra=None, *, length=None, units=None) -> Frame:
     """One row per profile: status, values and errors of every parameter, derived quantity and
-    observable, and the statistics."""
+    observable, and the statistics. With ``length`` (:func:`physical_length` of the scene's
+    units), a length-like column ``X`` (a parameter whose unit is layers or the scene's length
+    unit; a quantity whose unit in ``units``, name -> unit, is) is followed by ``X_length`` and
+    ``X_length_err`` in the scene's length unit, as a single profile's ``value_length`` and
+    ``stderr_length`` in result.json."""
     cols: dict = {"profile_id": np.asarray([str(i) for i in ids], dtype=object)}
     if extra:
         cols.update(extra)
     cols["status"] = np.asarray([o.status for o in outcomes], dtype=object)
     cols["n_points"] = np.asarray([o.n_points for o in outcomes])
-    names = list(outcomes[0].problem.specs)
-    for k in names:
-        cols[k] = np.asarray([o.values[k] for o in outcomes], float)
-        cols[k + "_err"] = np.asarray([o.stderr.get(k, math.nan) for o in outcomes], float)
+
+    def put(name, unit, values, errs):
+        cols[name], cols[name + "_err"] = np.asarray(values, float), np.asarray(errs, float)
+        conv = [_in_length(v, e, unit, length) for v, e in zip(cols[name], cols[name + "_err"])]
+        if conv and conv[0]:
+            cols[name + "_length"] = np.asarray([c["value_length"] for c in conv], float)
+            cols[name + "_length_err"] = np.asarray([math.nan if c["stderr_length"] is None else c["stderr_length"]
+                                                     for c in conv], float)
+
+    for k, spec in outcomes[0].problem.specs.items():
+        put(k, spec.unit, [o.values[k] for o in outcomes], [o.stderr.get(k, math.nan) for o in outcomes])
     for group in ("derived", "obs"):
         for name in getattr(outcomes[0].quantities, group):
             if name in cols:
                 continue
             pairs = [getattr(o.quantities, group)[name] for o in outcomes]
-            cols[name] = np.asarray([float(np.asarray(v)) for v, _ in pairs], float)
-            cols[name + "_err"] = np.asarray([float(np.asarray(s)) for _, s in pairs], float)
+            put(name, (units or {}).get(name, ""), [float(np.asarray(v)) for v, _ in pairs],
+                [float(np.asarray(s)) for _, s in pairs])
     for stat in ("chi2", "dof", "redchi", "aic", "bic"):
         cols[stat] = np.asarray([getattr(o, stat) for o in outcomes], float)
     # per profile: P(chi2_dof >= chi2) where its error bars are known (empty where estimated)
@@ -264,8 +293,25 @@ def per_run_columns(ids, tables, taken) -> dict:
                     break
                 per.append(first)
             if per is not None:
-                out[col] = np.asarray(per, dtype=object if values.dtype == object else values.dtype)
+                out[col] = _numeric(np.asarray(per, dtype=object if values.dtype == object else values.dtype))
     return out
+
+
+def _numeric(values: np.ndarray) -> np.ndarray:
+    """A per-run column as numbers where every entry is one (``"10"`` read from a CSV file: 10
+    in profiles.csv and result.json, not the string ``"10"``), integers where every entry is
+    written as one; else as read (a date, a label, or run numbers with leading zeros, ``007``)."""
+    if values.dtype != object:
+        return values
+    from ._tables import to_float
+
+    vals, bad, missing = to_float(values)
+    texts = [str(v).strip().lstrip("+-") for v in values]
+    if bad.any() or missing.any() or any(len(t) > 1 and t[0] == "0" and t[1].isdigit() for t in texts):
+        return values
+    if all(t.isdigit() and abs(v) < 2 ** 53 for t, v in zip(texts, vals)):
+        return vals.astype(np.int64)
+    return vals
 
 
 def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, notes=()) :

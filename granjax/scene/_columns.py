@@ -12,8 +12,9 @@ RESIDUAL = "residual"
 STATUS = "status"
 FIDELITY = "fidelity"
 
-# Couette
-N = "n"
+# Couette (``y``: model.csv's distance from the moving wall in the scene's length unit, ``n`` times the
+# bead diameter, where the scene has one)
+N, Y = "n", "y"
 V, V_ERR_USED, V_MODEL, V_MODEL_ERR = "v", "v_err_used", "v_model", "v_model_err"
 RHO, RHO_ERR_USED, RHO_MODEL, RHO_MODEL_ERR = "rho", "rho_err_used", "rho_model", "rho_model_err"
 PHI_MODEL = "phi_model"

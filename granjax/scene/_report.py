@@ -18,6 +18,14 @@ def _pm(value, err, unit="") -> str:
     return f"{value:.6g} +/- {err:.2g}{u}"
 
 
+def _in_length(q) -> str:
+    """``"  = value in the scene's length unit"`` of a parameter or quantity given in layers (""
+    where it has none, or is in that unit already)."""
+    if q.length_unit is None or q.value_length is None or q.length_unit == q.unit:
+        return ""
+    return f"  = {_pm(q.value_length, q.stderr_length, q.length_unit)}"
+
+
 def report(r) -> str:
     lines = [f"{r.scene} scene {r.scene_file or ''}: {r.model}".replace("  ", " ")]
     if r.title:
@@ -49,18 +57,13 @@ def report(r) -> str:
             tag = "" if p.vary else "  (fixed)"
             why = f"  [{p.reason}]" if p.reason and p.vary else ""
             ci = f"  95%: [{p.ci95[0]:.6g}, {p.ci95[1]:.6g}]" if p.ci95 is not None else ""
-            mm = (f"  = {_pm(p.value_length, p.stderr_length, p.length_unit)}"
-                  if p.length_unit is not None and p.value_length is not None else "")
-            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{mm}{ci}{tag}{why}")
+            lines.append(f"    {k:>{w}} = {_pm(p.value, p.stderr, p.unit)}{_in_length(p)}{ci}{tag}{why}")
     for title, group in (("derived", r.derived), ("observables", r.observables)):
         if group:
             lines.append(f"  [[{title}]]")
             w = max(len(k) for k in group)
             for k, q in group.items():
-                extra = ""
-                if q.length_unit is not None and q.value_length is not None:
-                    extra = f"  = {_pm(q.value_length, q.stderr_length, q.length_unit)}"
-                lines.append(f"    {k:>{w}} = {_pm(q.value, q.stderr, q.unit)}{extra}")
+                lines.append(f"    {k:>{w}} = {_pm(q.value, q.stderr, q.unit)}{_in_length(q)}")
     if r.fidelities and r.profiles is None:
         lines.append("  [[fidelities]] (each at its own optimum)")
         for f in r.fidelities:

@@ -85,7 +85,8 @@ class Estimate:
     #: says which quantiles), None where there is no error bar
     ci68: tuple | None = None
     ci95: tuple | None = None
-    #: a parameter in layers, in the scene's physical length unit (``length_unit``) as well
+    #: a length-like parameter (in layers, or already in the scene's physical length unit) in
+    #: that unit (``length_unit``) as well
     value_length: float | None = None
     stderr_length: float | None = None
     length_unit: str | None = None
@@ -112,7 +113,8 @@ class Estimate:
 @dataclasses.dataclass(frozen=True)
 class Quantity:
     """A derived quantity or observable with its delta-method error; ``value_length`` and
-    ``stderr_length`` in ``length_unit`` where the scene has a physical length unit."""
+    ``stderr_length`` in ``length_unit`` where it is a length and the scene has a physical
+    length unit."""
 
     name: str
     value: float | None

@@ -642,8 +642,9 @@ def _derived(scene, o):
     return out
 
 
-def _curves(o, pid=None) -> dict:
-    """velocity.csv, density.csv (data with model, band and residual) and model.csv (grid)."""
+def _curves(o, pid=None, length=None) -> dict:
+    """velocity.csv, density.csv (data with model, band and residual) and model.csv (grid; with
+    ``length = (bead diameter, unit)`` its distance from the moving wall ``y`` in that unit too)."""
     from ... import _columns as C
     from ..._result import Frame
 
@@ -662,6 +663,8 @@ def _curves(o, pid=None) -> dict:
     n_max = max(float(np.max(b.x["n"])) for b in o.problem.blocks)
     keep = grid <= n_max + 1.0
     cols = {C.N: grid[keep]}
+    if length is not None:
+        cols[C.Y] = grid[keep] * length[0]
     for key, col in (("v_model", C.V_MODEL), ("phi_model", C.PHI_MODEL), ("rho_model", C.RHO_MODEL)):
         if key in o.quantities.curve:
             v, s = o.quantities.curve[key]
@@ -752,7 +755,7 @@ def result(scene, p: CouettePlan, fits, choices, opts):
     if not p.multi:
         fid, reason = choices[0]
         o = fits[fid][0]
-        curves, tests = _user_curves(scene, _curves(o)), {}
+        curves, tests = _user_curves(scene, _curves(o, length=_length(scene))), {}
         if p.tables == ("velocity", "density") and p.lam_link == "shared" and o.converged:
             from ..._shared_lambda import bootstrap_draws, shared_lambda_test
 
@@ -770,10 +773,11 @@ def result(scene, p: CouettePlan, fits, choices, opts):
             fidelities=rows, tests=tests, outcome=o)
     outs = [fits[f][i] for i, (f, _) in enumerate(choices)]
     chosen = np.asarray([f for f, _ in choices], dtype=object)
-    prof = B.profile_rows(p.ids, outs, {"fidelity": chosen})
+    prof = B.profile_rows(p.ids, outs, {"fidelity": chosen}, length=_length(scene),
+                          units=dict.fromkeys(OBSERVABLE_DOCS, "layers"))
     curves: dict = {}
     for pid, o in zip(p.ids, outs):
-        for name, frame in _curves(o, pid).items():
+        for name, frame in _curves(o, pid, _length(scene)).items():
             curves.setdefault(name, []).append(frame)
     curves = {k: Frame({c: np.concatenate([f[c] for f in v]) for c in v[0].names}) for k, v in curves.items()}
     curves = _user_curves(scene, curves)
@@ -817,7 +821,7 @@ def simulate(scene, p: CouettePlan, fidelity=None):
         observables=_observables(scene, o), correlation=None, statistics=None,
         options={"fidelity_requested": fid, "fidelity": fid, "fidelity_reason": "simulate",
                  "units": {k: v for k, v in scene.units.items() if k != "g_eff"}},
-        tables=B.table_info(scene, o), notes=notes, curves=_curves(o))
+        tables=B.table_info(scene, o), notes=notes, curves=_curves(o, length=_length(scene)))
 
 
 # --------------------------------------------------------------------------------------------

@@ -664,6 +664,10 @@ def result(scene, p: InclinePlan, o, operation):
         derived[name] = B.quantity(o, pair, name, unit=unit, doc=doc)
     curves = {}
     rad = lambda a: np.degrees(a)  # noqa: E731
+
+    def angle(b):  # the table's own angles (degrees(radians(24)) is 24.000000000000004)
+        t = scene.tables[b.table]
+        return t.columns[C.THETA_DEG][b.index] if C.THETA_DEG in t.columns else rad(b.x["theta"])
     notes = [n for t in scene.tables.values() for n in t.notes]
     for b in o.problem.blocks:
         v, s = o.quantities.pred[b.table]
@@ -675,14 +679,14 @@ def result(scene, p: InclinePlan, o, operation):
             conv = froude_conversion(b.x["theta"], b.x["h"], m.g, m.convention) * to_mean
             hs = np.asarray(_h_stop_np(m, o.values, b.x["theta"]))
             mean = {"u_mean": ft.columns["u"][rows] * to_mean} if ft.velocity == "surface" else {}
-            curves["flow"] = Frame({C.THETA_DEG: rad(b.x["theta"]), C.H: b.x["h"], C.U: ft.columns["u"][rows],
+            curves["flow"] = Frame({C.THETA_DEG: angle(b), C.H: b.x["h"], C.U: ft.columns["u"][rows],
                                     **mean, C.U_ERR_USED: sig / conv, C.FR: b.y, C.FR_ERR_USED: sig,
                                     C.H_STOP_AT_RUN: hs, C.H_OVER_H_STOP: b.x["h"] / hs, C.FR_MODEL: v,
                                     C.FR_MODEL + "_err": s, C.RESIDUAL: (b.y - v) / sig})
         elif b.table in ("h_stop", "h_start"):
             names = ((C.H_STOP, C.H_STOP_ERR_USED, C.H_STOP_MODEL) if b.table == "h_stop" else
                      (C.H_START, C.H_START_ERR_USED, C.H_START_MODEL))
-            curves[b.table] = Frame({C.THETA_DEG: rad(b.x["theta"]), names[0]: b.y, names[1]: sig, names[2]: v,
+            curves[b.table] = Frame({C.THETA_DEG: angle(b), names[0]: b.y, names[1]: sig, names[2]: v,
                                      names[2] + "_err": s, C.RESIDUAL: (b.y - v) / sig})
         else:
             pt = scene.tables["profile"]
@@ -760,7 +764,7 @@ def result(scene, p: InclinePlan, o, operation):
                      + (f"; {len(bad)} above it" if bad else ""))
     return SceneResult(scene="incline", scene_file=None if scene.path is None else str(scene.path),
                        title=scene.title, operation=operation, model="incline: " + " + ".join(parts),
-                       parameters=B.estimates(o), derived=derived, observables={},
+                       parameters=B.estimates(o, B.physical_length(scene.units)), derived=derived, observables={},
                        correlation=B.correlation(o) if operation == "fit" else None, statistics=stats,
                        options=options, tables=tables, notes=notes + B.gof_notes(stats), profiles=profiles,
                        curves=curves, cutoff=cutoff, extra=extra, outcome=o if operation == "fit" else None)

@@ -7,7 +7,8 @@ where there is none; for a band it is the half-width): exactly what is plotted, 
 journals ask for, and what the tests read back.
 
 Figures (Couette): ``couette_velocity`` (log profile with error bars, fitted model with its band,
-residuals), ``couette_regime`` (ln v against n and n^2, the fitted fidelity's model),
+residuals), ``couette_regime`` (ln v against n and n^2, or the distance y and y^2 in the scene's
+length unit, the fitted fidelity's model),
 ``couette_density``; a batch draws them for the first profiles and ``profiles_summary`` (every
 parameter against the profile, with error bars). Incline: ``incline_collapse`` (every table on
 the master curve Fr against h/h_stop, with the flow rule and its band), ``incline_h_stop``
@@ -54,7 +55,13 @@ class Panel:
     xscale: str = "linear"
     tan_axis: bool = False
     #: x in a physical length, ``(bead diameter, unit)``: layers n = x / bead diameter on a top axis
+    #: (labelled ``layer_label``; ``(bead diameter², unit)`` for an axis of squared distances)
     layer_axis: tuple | None = None
+    layer_label: str = "layer n"
+    #: y in a physical length: the bead diameter, layers y / bead diameter on a right axis
+    layer_y: float | None = None
+    #: the panel's own title (a batch's profile id)
+    title: str = ""
     ylim_data: bool = True  # limits follow the data points, not a model that plunges below them
     ymin_zero: bool = False
     fit_lines: bool = True  # the y range takes in the curves too (not for a diverging h_stop)
@@ -103,6 +110,8 @@ def _new_figure(fd: FigureData):
     rows, cols = fd.grid
     kw = {"height_ratios": fd.heights} if fd.heights else {}
     axes = fig.subplots(rows, cols, squeeze=False, gridspec_kw=kw)
+    for ax in axes.ravel()[len(fd.panels):]:  # a grid larger than the panels: no empty axes
+        fig.delaxes(ax)
     return fig, {p.name: ax for p, ax in zip(fd.panels, axes.ravel())}
 
 
@@ -169,7 +178,13 @@ def render(fd: FigureData):
         if p.layer_axis is not None:
             bd = p.layer_axis[0]
             sec = ax.secondary_xaxis("top", functions=(lambda y, bd=bd: y / bd, lambda n, bd=bd: n * bd))
-            sec.set_xlabel("layer n", fontsize="small")
+            sec.set_xlabel(p.layer_label, fontsize="small")
+        if p.layer_y is not None:
+            bd = p.layer_y
+            sec = ax.secondary_yaxis("right", functions=(lambda y, bd=bd: y / bd, lambda n, bd=bd: n * bd))
+            sec.set_ylabel("layers", fontsize="small")
+        if p.title:
+            ax.set_title(p.title, fontsize="small")
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="x-small", loc="best")
@@ -252,17 +267,25 @@ def _couette_figures(result, frames, suffix="", label=""):
                style="dashed", color="0.4")
         out.append(fd)
         pos = vel[C.V] > 0
+        if layers is None:
+            xlabels, tops = ("n (layers)", "n² (layers²)"), (None, None)
+        else:
+            bd, unit = layers
+            xlabels = (f"distance y from the moving wall ({unit})", f"y² ({unit}²)")
+            tops = ((bd, unit), (bd * bd, unit + "²"))
+        ylabel = f"ln v   (v in {vunit})" if vunit else "ln v"
         fd = FigureData("couette_regime" + suffix, title + ": exponential or Gaussian?",
-                        [Panel("ln v against n", "n (layers)", "ln v"),
-                         Panel("ln v against n^2", "n² (layers²)", "ln v")], grid=(1, 2), size=(9.0, 3.8))
+                        [Panel("ln v against n", xlabels[0], ylabel, layer_axis=tops[0]),
+                         Panel("ln v against n^2", xlabels[1], ylabel, layer_axis=tops[1], layer_label="layer n²")],
+                        grid=(1, 2), size=(9.0, 3.8))
         for panel, power in (("ln v against n", 1), ("ln v against n^2", 2)):
-            fd.add(panel, "data (v > 0)", vel[C.N][pos] ** power, np.log(vel[C.V][pos]))
+            fd.add(panel, "data (v > 0)", at(vel[C.N][pos]) ** power, np.log(vel[C.V][pos]))
             if mod is not None and C.V_MODEL in mod:
                 ok = mod[C.V_MODEL] > 0
                 n = mod[C.N][ok]
-                fd.add(panel, f"model ({fid})", n ** power, np.log(mod[C.V_MODEL][ok]), style="line", color="C1")
+                fd.add(panel, f"model ({fid})", at(n) ** power, np.log(mod[C.V_MODEL][ok]), style="line", color="C1")
             if pos.sum() >= 2:
-                x = vel[C.N][pos] ** power
+                x = at(vel[C.N][pos]) ** power
                 coef = np.polyfit(x, np.log(vel[C.V][pos]), 1)
                 g = np.linspace(0, x.max(), 50)
                 fd.add(panel, "straight line", g, np.polyval(coef, g), style="dashed", color="C3")
@@ -319,7 +342,8 @@ def _couette_examples(result, frames):
              if n_all > len(ids) else f"{result.title or 'Couette'}: {n_all} profiles")
     at, layer, _ = _position(result)
     fd = FigureData("couette_profiles", title,
-                    [Panel(f"profile {pid}", layer, _with_unit("velocity v", vunit), yscale="log") for pid in ids],
+                    [Panel(f"profile {pid}", layer, _with_unit("velocity v", vunit), yscale="log", title=str(pid))
+                     for pid in ids],
                     grid=(rows, cols), size=(3.4 * cols + 0.4, 2.9 * rows + 0.6))
     for pid in ids:
         part = _split(frames, pid)
@@ -347,7 +371,8 @@ def _summary(result):
     column of the data, passed through to profiles.csv), else against the profiles in
     profile_id order (the first ids in the x label)."""
     prof = result.profiles
-    names = [c for c in prof.names if c + "_err" in prof.names and c not in ("v0", "s")]
+    names = [c for c in prof.names if c + "_err" in prof.names and c not in ("v0", "s")
+             and not (c.endswith("_length") and c[:-len("_length")] in prof.names)]
     names = names[:6]
     rows = len(names)
     x_name = result.options.get("plot_x")
@@ -360,11 +385,14 @@ def _summary(result):
         xlabel = "profile, in profile_id order (" + ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "") + ")"
         if x_name is not None:
             xlabel += f"; plot.x = {x_name!r} is not one number per profile"
+    axes = {n: _axis(result, n) for n in names}
     fd = FigureData("profiles_summary", f"{result.title or result.scene}: {len(prof)} profiles",
-                    [Panel(n, xlabel, _unit_of(result, n), ylim_data=False) for n in names],
+                    [Panel(n, xlabel, axes[n][0], ylim_data=False, layer_y=axes[n][1]) for n in names],
                     grid=(rows, 1), size=(6.0, 1.9 * rows + 0.6))
     for n in names:
-        fd.add(n, n, x, prof[n], prof[n + "_err"])
+        # a length in the scene's unit where profiles.csv has it (lam_length), layers on the right
+        col = n + "_length" if axes[n][1] is not None and n + "_length" in prof.names else n
+        fd.add(n, n, x, prof[col], prof[col + "_err"])
     return fd
 
 
@@ -377,10 +405,23 @@ def _numbers(values):
     return out if np.isfinite(out).all() else None
 
 
-def _unit_of(result, name) -> str:
-    """A profiles.csv column's label: its name, with "(layers)" for a Couette length."""
-    couette_length = name in ("lam", "lam_star", "lam_v", "lam_rho") or name.startswith("depth_")
-    return f"{name} (layers)" if result.scene == "couette" and couette_length else name
+def _axis(result, name, unit=None) -> tuple:
+    """``(label, bead diameter or None)`` of the axis of a parameter or a profiles.csv column in
+    ``unit`` (None: "layers" for a Couette length, else none): a length in layers is drawn in the
+    scene's length unit where it has one (its value times the bead diameter, returned for a
+    secondary axis in layers), else in layers; ``log_v0`` as the ln of a velocity in the scene's
+    velocity unit."""
+    from ..scene._build import length_of
+
+    if unit is None:
+        couette_length = name in ("lam", "lam_star", "lam_v", "lam_rho") or name.startswith("depth_")
+        unit = "layers" if result.scene == "couette" and couette_length else ""
+    if unit == "layers":
+        length = length_of(result.options.get("units", {}))
+        return (f"{name} ({length[1]})", length[0]) if length is not None else (f"{name} (layers)", None)
+    if name == "log_v0" and _vunit(result):
+        return f"{name} (ln of v0 in {_vunit(result)})", None
+    return (f"{name} ({unit})" if unit else name), None
 
 
 # --------------------------------------------------------------------------------------------
@@ -513,9 +554,11 @@ def _posterior(result):
         fd.add(n, "draws", d["x"][sel], d["y"][sel], style="line")
     fd.names = names
     fd.best = {n: result.parameters[n].value for n in names if n in result.parameters}
-    # axis labels with the parameters' units (lam in mm, say, where the scene has a length unit)
-    fd.labels = {n: (f"{n} [{result.parameters[n].unit}]" if n in result.parameters and result.parameters[n].unit
-                     else n) for n in names}
+    # axis labels with the parameters' units; a length in layers in the scene's length unit (the
+    # draws times the bead diameter; the diagonal's top axis in layers, posterior.csv's values)
+    axes = {n: _axis(result, n, result.parameters[n].unit if n in result.parameters else "") for n in names}
+    fd.labels = {n: a[0] for n, a in axes.items()}
+    fd.factors = {n: a[1] for n, a in axes.items() if a[1] is not None}
     fd.source = "posterior.csv"  # the draws file written with the result is this figure's data
     return fd
 
@@ -525,7 +568,10 @@ def _render_corner(fd):
 
     names = fd.names
     k = len(names)
-    draws = {n: np.asarray(next(s.y for s in fd.series if s.panel == n), float) for n in names}
+    factors = getattr(fd, "factors", {})
+    draws = {n: np.asarray(next(s.y for s in fd.series if s.panel == n), float) * factors.get(n, 1.0)
+             for n in names}
+    best = {n: v * factors.get(n, 1.0) for n, v in fd.best.items()}
     fig = Figure(figsize=fd.size, layout="constrained")
     axes = fig.subplots(k, k, squeeze=False)
     for i, a in enumerate(names):
@@ -536,14 +582,18 @@ def _render_corner(fd):
                 continue
             if i == j:
                 ax.hist(draws[a], bins=40, color="C0", alpha=0.8)
-                if a in fd.best:
-                    ax.axvline(fd.best[a], color="C3", lw=1.2, label="least-squares fit")
+                if a in best:
+                    ax.axvline(best[a], color="C3", lw=1.2, label="least-squares fit")
                 ax.set_yticks([])
+                if a in factors:
+                    bd = factors[a]
+                    sec = ax.secondary_xaxis("top", functions=(lambda y, bd=bd: y / bd, lambda n, bd=bd: n * bd))
+                    sec.set_xlabel("layers", fontsize="x-small")
             else:
                 step = max(1, len(draws[a]) // 3000)
                 ax.plot(draws[b][::step], draws[a][::step], ".", ms=1.5, alpha=0.3, color="C0")
-                if a in fd.best and b in fd.best:
-                    ax.plot([fd.best[b]], [fd.best[a]], "+", color="C3", ms=10, mew=1.5)
+                if a in best and b in best:
+                    ax.plot([best[b]], [best[a]], "+", color="C3", ms=10, mew=1.5)
             if i == k - 1:
                 ax.set_xlabel(fd.labels.get(b, b))
             if j == 0 and i > 0:

@@ -21,8 +21,10 @@ to the posterior: on fits/dem_chute_flows, quadrature of the posterior at s = 0.
 without diverging.
 
 The draws go to ``posterior.csv`` in the long form of every figure's data (``panel`` = the
-parameter, ``series`` = the chain, ``x`` = the draw, ``y`` = the value), which is also exactly
-what the corner plot ``posterior.png`` draws; the summary (mean, sd, 3 % and 97 % quantiles,
+parameter, ``series`` = the chain, ``x`` = the draw, ``y`` = the value, in the parameter's own
+unit), which is also exactly what the corner plot ``posterior.png`` draws (a parameter in layers
+times the bead diameter, in the scene's length unit, where it has one: the histogram's top axis
+gives the layers); the summary (mean, sd, 3 % and 97 % quantiles,
 r_hat, bulk and tail ESS, divergences) goes into ``result.json`` under ``posterior``.
 """
 

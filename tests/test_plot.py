@@ -338,3 +338,53 @@ def test_collapse_gives_every_angle_its_own_colour():
     fd = {f.stem: f for f in scene_figures(res)}["incline_collapse"]
     runs = [s for s in fd.series if s.name.startswith("flow runs")]
     assert len(runs) == 12 and len({s.color for s in runs}) == 12
+
+
+def test_render_titles_panels_and_draws_no_empty_axes():
+    """Five panels on a 2 x 3 grid: five axes, each with its panel's title (couette_profiles
+    gives each its run's id), no sixth empty one."""
+    from granjax.plot import FigureData, Panel, render
+
+    fd = FigureData("demo", "", [Panel(f"p{i}", "x", "y", title=f"R0{i}") for i in range(1, 6)], grid=(2, 3))
+    for i in range(1, 6):
+        fd.add(f"p{i}", "data", [0.0, 1.0], [1.0, 2.0])
+    fig = render(fd)
+    assert [a.get_title() for a in fig.axes] == ["R01", "R02", "R03", "R04", "R05"]
+
+
+def test_posterior_corner_plot_in_the_scenes_units():
+    """The corner plot of a Couette fit in mm: lam and lam_star drawn in mm (the draws of
+    posterior.csv, in layers, times the bead diameter; the diagonal's top axis in layers),
+    log_v0 labelled as the ln of a velocity in mm/s; in a scene in layers, lam in layers."""
+    from granjax.plot._scene import _render_corner, scene_figures
+    from granjax.scene import fit_scene
+    from granjax.scene._result import Frame
+
+    bead = 2.0
+    n = np.arange(14)
+    v = 40 * np.exp(-n / 1.2 - n * (n + 1) / 12.0)
+    df = pd.DataFrame({"y": bead * n, "v": v * (1 + 0.02 * np.cos(n)), "v_err": 0.02 * v + 1e-6})
+    scene = {"scene": "couette", "fidelity": "one_sided", "data": {"velocity": {}},
+             "units": {"length": "mm", "velocity": "mm/s", "bead_diameter": bead}}
+    for units, lam_label in ((scene["units"], "lam (mm)"), ({"velocity": "mm/s"}, "lam (layers)")):
+        res = fit_scene({**scene, "units": units}, data={"velocity": df if units.get("length") else df.assign(y=n)},
+                        progress=False)
+        names = list(res.parameters)
+        draws = {k: res.parameters[k].value * (1 + 0.01 * np.linspace(-1, 1, 50)) for k in names}
+        res.curves["posterior"] = Frame({"panel": np.repeat(np.asarray(names, dtype=object), 50),
+                                         "series": np.full(50 * len(names), "chain 0", dtype=object),
+                                         "x": np.tile(np.arange(50.0), len(names)),
+                                         "y": np.concatenate([draws[k] for k in names]),
+                                         "y_err": np.full(50 * len(names), np.nan)})
+        fd = {f.stem: f for f in scene_figures(res)}["posterior"]
+        assert fd.labels["lam"] == lam_label and fd.labels["log_v0"] == "log_v0 (ln of v0 in mm/s)"
+        fig = _render_corner(fd)
+        k = len(names)
+        bottom = [fig.axes[(k - 1) * k + j] for j in range(k)]
+        assert [a.get_xlabel() for a in bottom] == [fd.labels[m] for m in names]
+        i = names.index("lam")
+        diag = fig.axes[i * k + i]
+        counts_x = diag.patches[0].get_x(), diag.patches[-1].get_x() + diag.patches[-1].get_width()
+        factor = bead if units.get("length") else 1.0
+        np.testing.assert_allclose(counts_x, [draws["lam"].min() * factor, draws["lam"].max() * factor], rtol=1e-12)
+        assert [c.get_xlabel() for c in diag.child_axes] == (["layers"] if units.get("length") else [])

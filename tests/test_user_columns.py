@@ -12,6 +12,7 @@ import pytest
 import granjax
 from granjax import couette
 from granjax.cli import main as cli_main
+from granjax.plot import render
 
 HERE = Path(__file__).resolve().parent
 BEAD = 1.5
@@ -101,9 +102,27 @@ def test_couette_parameters_in_layers_also_in_the_scenes_length_unit():
         assert res.to_dict()["parameters"][name]["value_length"] == pytest.approx(p.value * BEAD, rel=1e-15)
     assert res.parameters["log_v0"].length_unit is None
     assert f"{res.parameters['lam_star'].value_length:.6g}" in res.report()
+    # model.csv: the distance from the moving wall in mm beside the layer
+    np.testing.assert_allclose(res.curves["model"]["y"], res.curves["model"]["n"] * BEAD, rtol=1e-15)
+    # the regime figure against the distance in mm (and its square), the layers on top axes
+    from granjax.plot import scene_figures
+
+    regime = {fd.stem: fd for fd in scene_figures(res)}["couette_regime"]
+    assert [p.xlabel for p in regime.panels] == ["distance y from the moving wall (mm)", "y² (mm²)"]
+    assert [p.layer_axis[0] for p in regime.panels] == [BEAD, BEAD ** 2]
+    data = [s for s in regime.series if s.name == "data (v > 0)"]
+    np.testing.assert_allclose(data[0].x, BEAD * n, rtol=1e-15)
+    np.testing.assert_allclose(data[1].x, (BEAD * n) ** 2, rtol=1e-15)
+    fig = render(regime)
+    assert [a.get_xlabel() for a in fig.axes] == ["distance y from the moving wall (mm)", "y² (mm²)"]
+    assert [c.get_xlabel() for a in fig.axes for c in a.child_axes] == ["layer n", "layer n²"]
     # a scene in layers has no second unit to give
     layers = granjax.fit_scene({**scene, "units": {}}, data={"velocity": frame.assign(y=n)}, progress=False)
     assert layers.parameters["lam"].length_unit is None and "value_length" not in layers.to_dict()["parameters"]["lam"]
+    assert "y" not in layers.curves["model"]
+    regime = {fd.stem: fd for fd in scene_figures(layers)}["couette_regime"]
+    assert [p.xlabel for p in regime.panels] == ["n (layers)", "n² (layers²)"]
+    assert [p.layer_axis for p in regime.panels] == [None, None]
 
 
 @pytest.mark.slow
@@ -135,7 +154,7 @@ def test_batch_summary_against_a_per_run_column_and_a_wrong_name(tmp_path, capsy
     lam = summary[summary["series"] == "lam"]
     np.testing.assert_array_equal(lam["x"], prof["wall_speed_mm_s"])
     assert sorted(lam["x"]) == sorted(truth.values())
-    np.testing.assert_array_equal(lam["y"], prof["lam"])
+    np.testing.assert_array_equal(lam["y"], prof["lam_length"])  # in the scene's mm, not in layers
     # a name that is not a column: exit 2 before any fit, with the near miss named
     scene.write_text(scene.read_text().replace('x = "wall_speed_mm_s"', 'x = "wall_speed_mms"'))
     capsys.readouterr()
@@ -177,3 +196,116 @@ def test_incline_geometry_checks(tmp_path, capsys):
     # in grain diameters (no bead_diameter needed) the same thin layer is refused too
     assert cli_main(["validate", str(_chute(tmp_path, [(t, h / 2, u) for t, h, u in thin],
                                             units='length = "d"\nvelocity = "sqrt(g d)"\n'))]) == 2
+
+
+def test_couette_batch_lengths_and_per_run_numbers_in_the_users_terms(tmp_path):
+    """A campaign in mm (issue 40 item 2): profiles.csv and result.json's batch give every length
+    (lam, lam_star, depth_*) in mm too (``X_length``, ``X_length_err``: the layers times the bead
+    diameter), a per-run column of numbers stays numbers, model.csv has the distance y in mm, the
+    summary figure draws the lengths in mm (layers on a right axis) and every profile's panel has
+    its run's title."""
+    import json
+
+    from granjax.plot import scene_figures
+
+    truth = _campaign(tmp_path)
+    scene = tmp_path / "scene.toml"
+    scene.write_text(scene.read_text() + '[plot]\nx = "wall_speed_mm_s"\n')
+    out = tmp_path / "out"
+    assert cli_main(["fit", str(scene), "--out", str(out), "--no-plots", "-q"]) == 0
+    prof = pd.read_csv(out / "profiles.csv")
+    batch = json.loads((out / "result.json").read_text())["batch"]
+    cols = list(prof.columns)
+    for name in ("lam", "lam_star", "depth_e", "depth_half", "depth_percent"):
+        # beside the value in layers, in the order value, error, length, its error
+        i = cols.index(name)
+        assert cols[i:i + 4] == [name, name + "_err", name + "_length", name + "_length_err"]
+        np.testing.assert_allclose(prof[name + "_length"], prof[name] * BEAD, rtol=1e-15)
+        np.testing.assert_allclose(prof[name + "_length_err"], prof[name + "_err"] * BEAD, rtol=1e-15)
+        assert [b[name + "_length"] for b in batch] == pytest.approx(list(prof[name + "_length"]), rel=1e-15)
+    assert "log_v0_length" not in cols and "v0_length" not in cols and "s_length" not in cols
+    # the wall speeds as numbers in result.json (the file wrote "40", "120", "75.5"), ids as read
+    assert sorted(b["wall_speed_mm_s"] for b in batch) == sorted(truth.values())
+    assert all(isinstance(b["wall_speed_mm_s"], float) for b in batch)
+    assert [b["run"] for b in batch] == [b["profile_id"] for b in batch]
+    model = pd.read_csv(out / "model.csv")
+    np.testing.assert_allclose(model["y"], model["n"] * BEAD, rtol=1e-15)
+    # the figures, from the same result
+    res = granjax.fit_scene(scene, progress=False)
+    figs = {fd.stem: fd for fd in scene_figures(res)}
+    summary = figs["profiles_summary"]
+    panels = {p.name: p for p in summary.panels}
+    assert panels["lam"].ylabel == "lam (mm)" and panels["lam"].layer_y == BEAD
+    assert panels["depth_e"].ylabel == "depth_e (mm)"
+    assert panels["log_v0"].ylabel == "log_v0 (ln of v0 in mm/s)" and panels["log_v0"].layer_y is None
+    assert not any(n.endswith("_length") for n in panels)
+    lam = next(s for s in summary.series if s.panel == "lam")
+    np.testing.assert_array_equal(lam.y, res.profiles["lam_length"])
+    np.testing.assert_array_equal(lam.y_err, res.profiles["lam_length_err"])
+    fig = render(summary)
+    ax = fig.axes[[p.name for p in summary.panels].index("lam")]
+    assert ax.get_ylabel() == "lam (mm)"
+    assert any(a.get_ylabel() == "layers" for a in ax.child_axes)
+    shown = figs["couette_profiles"]
+    assert [p.title for p in shown.panels] == [str(i) for i in res.profiles["profile_id"]]
+    titles = [a.get_title() for a in render(shown).axes]
+    assert titles == [str(i) for i in res.profiles["profile_id"]]
+
+
+def _pouliquen_chute(folder: Path) -> Path:
+    """Flow runs on Pouliquen's law at 12 angles (24, 29 and 30 degrees among them, whose
+    degrees(radians(x)) is not x) and an h_stop table, in mm, read from CSV files."""
+    import math
+
+    rng = np.random.default_rng(3)
+    mu1, mu2, L, beta = math.tan(math.radians(20)), math.tan(math.radians(34)), 4.0, 0.136
+    angles = np.arange(21.0, 33.0)
+    theta = np.repeat(angles, 3)
+    t, ts = np.tan(np.radians(theta)), np.tan(np.radians(angles))
+    hs = L * (mu2 - t) / (t - mu1)
+    h = hs * rng.uniform(2.0, 6.0, theta.size)
+    u = beta * h / hs * np.sqrt(9.81 * h) * (1 + 0.02 * rng.normal(size=theta.size))
+    pd.DataFrame({"run": [f"r{i}" for i in range(theta.size)], "theta_deg": [f"{x:g}" for x in theta],
+                  "h_mm": h, "u": u}).to_csv(folder / "flow.csv", index=False)
+    pd.DataFrame({"theta_deg": angles, "h_stop_mm": L * (mu2 - ts) / (ts - mu1)}).to_csv(folder / "h_stop.csv",
+                                                                                     index=False)
+    (folder / "scene.toml").write_text(
+        'scene = "incline"\n[units]\nlength = "mm"\nvelocity = "mm/s"\ng = 9.81\n'
+        '[data.flow]\npath = "flow.csv"\ncolumns = { h = "h_mm" }\n'
+        '[data.h_stop]\npath = "h_stop.csv"\ncolumns = { h_stop = "h_stop_mm" }\n')
+    return folder / "scene.toml"
+
+
+def test_incline_lengths_and_angles_in_the_users_terms(tmp_path):
+    """Every length-like parameter has value_length/stderr_length, equal to value/stderr where it
+    is in the scene's length unit already (one field name for every kind); the report does not
+    repeat it; flow.csv and h_stop.csv give the file's own angles as theta_deg, with no
+    theta_deg_data copy of the same values."""
+    scene = _pouliquen_chute(tmp_path)
+    res = granjax.fit_scene(scene, progress=False)
+    res.validate()
+    L = res.to_dict()["parameters"]["L"]
+    assert L["unit"] == "mm" and L["length_unit"] == "mm"
+    assert (L["value_length"], L["stderr_length"]) == (L["value"], L["stderr"])
+    for name in ("mu_1", "mu_2", "beta"):
+        assert "value_length" not in res.to_dict()["parameters"][name]
+    assert "value_length" not in res.to_dict()["derived"]["beta_over_L"]  # 1/mm is not a length
+    line = next(ln for ln in res.report().splitlines() if ln.strip().startswith("L = "))
+    assert line.count("mm") == 1, line
+    for table, path in (("flow", "flow.csv"), ("h_stop", "h_stop.csv")):
+        frame = res.curves[table]
+        raw = pd.read_csv(tmp_path / path)
+        assert "theta_deg_data" not in frame, table
+        np.testing.assert_array_equal(frame["theta_deg"], np.sort(raw["theta_deg"]) if table == "h_stop"
+                                      else raw.set_index("run").loc[frame["run"], "theta_deg"])
+    assert {24.0, 29.0, 30.0} <= set(res.curves["flow"]["theta_deg"].tolist())
+
+
+def test_per_run_numbers_as_numbers_labels_as_read():
+    from granjax.scene._build import _numeric
+
+    obj = lambda *v: np.asarray(v, dtype=object)  # noqa: E731
+    assert _numeric(obj("10", "20")).tolist() == [10, 20] and _numeric(obj("10", "20")).dtype.kind == "i"
+    assert _numeric(obj("10", "75.5")).tolist() == [10.0, 75.5]
+    for kept in (obj("007", "010"), obj("R01", "R02"), obj("2024-05-01", "2024-05-02"), obj("10", "")):
+        assert _numeric(kept).tolist() == kept.tolist()

@@ -1,6 +1,7 @@
 """Scenes from Python: loading, schemas, the typed result, honest status, row order, fidelity by
 evidence and the observables that do not depend on it."""
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -58,7 +59,20 @@ def test_result_is_typed(velocity_result):
     assert all(isinstance(p, Estimate) for p in r.parameters.values())
     assert all(isinstance(q, Quantity) for q in r.observables.values())
     assert isinstance(r.statistics, Statistics)
+    # settings and tables are typed too (frozen, read like their JSON): no dict to mutate
+    from granjax.scene import ErrorRule, Settings, TableSummary
+    from granjax.scene.kinds.couette import CouetteSettings
+
+    assert isinstance(r.options, CouetteSettings) and isinstance(r.options, Settings)
+    assert r.options.fidelity == "one_sided" and r.options["lam_link"] == r.options.lam_link == "shared"
+    assert "plot_x" not in r.options and "fidelity_counts" not in r.options
+    t = r.tables["velocity"]
+    assert isinstance(t, TableSummary) and isinstance(t.errors, ErrorRule) and t.errors.absolute_sigma is False
+    assert t.errors.scale == pytest.approx(math.sqrt(r.statistics.chi2_raw / r.statistics.chi2), rel=1e-9)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.options.fidelity = "coupled"
     d = r.to_dict()
+    assert d["options"] == r.options.to_dict() and d["tables"]["velocity"]["errors"]["rule"] == t.errors.rule
     r.validate()
     assert d["format"] == "granjax-result/2"
     assert d["statistics"]["status"] in ("converged", "at_bound")

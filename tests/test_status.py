@@ -8,7 +8,7 @@ import pandas as pd
 import granjax
 from granjax import Status
 from granjax._status import of_fit
-from granjax.scene import Cutoff, SharedLambdaTest
+from granjax.scene import Cutoff, ErrorRule, Settings, SharedLambdaTest, TableSummary
 from granjax.scene._build import STATUS_RANK
 from granjax.scene._driver import STATUSES
 
@@ -47,3 +47,18 @@ def test_typed_parts_read_like_their_json():
     assert dict(t) == d and len(t) == len(d) and list(t) == list(d) and dict(t.items()) == d
     c = Cutoff(constraints=3, weight=1.0, margin=0.01, active=(), unreconciled=())
     assert "scale_bracket" not in c.to_dict() and c["constraints"] == 3
+
+
+def test_error_rules_tables_and_settings_read_like_their_json():
+    one = ErrorRule("column v_err", absolute_sigma=True)
+    assert one.to_dict() == {"rule": "column v_err", "absolute_sigma": True}
+    per = ErrorRule("no v_err column", absolute_sigma=False, relative=0.05, floor=(0.1, 0.2), scale_range=(0.9, 1.3))
+    d = per.to_dict()  # one scale per profile: "scale" is written as null beside the range
+    assert d["scale"] is None and d["floor"] == [0.1, 0.2] and per["relative"] == 0.05 and "refine" not in per
+    t = TableSummary(kind="couette_velocity", files=("v.csv",), n_rows=3, n_profiles=1, comment_lines=0,
+                     notes=(), errors=per)
+    assert json.loads(json.dumps(granjax.scene._result.jsonable(t)))["errors"]["scale_range"] == [0.9, 1.3]
+    assert "stopped_runs" not in t and t.get("stopped_runs", []) == []
+    s = Settings(units={"length": "mm"})
+    assert s.to_dict() == {"units": {"length": "mm"}, "fidelity_requested": None, "fidelity": None,
+                           "fidelity_reason": None}

@@ -228,7 +228,8 @@ def _vunit(result) -> str:
 
 
 def _stopped(result) -> list:
-    return result.tables.get("flow", {}).get("stopped_runs", [])
+    flow = result.tables.get("flow")
+    return list(flow.stopped_runs or ()) if flow is not None else []
 
 
 def _with_unit(name, unit):

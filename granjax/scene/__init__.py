@@ -28,15 +28,19 @@ from ._kind import Candidate, SceneKind, TableSpec, kinds, register_kind, scene_
 from ._load import Scene, Table, load_scene
 from ._result import (
     Cutoff,
+    ErrorRule,
     Estimate,
+    FidelityCount,
     FidelityFit,
     Frame,
     PosteriorSummary,
     Quantity,
     Record,
     SceneResult,
+    Settings,
     SharedLambdaTest,
     Statistics,
+    TableSummary,
 )
 from ._schemas import SCHEMA_NAMES, schema
 
@@ -44,6 +48,8 @@ __all__ = [
     "SCHEMA_NAMES",
     "Candidate",
     "Cutoff",
+    "ErrorRule",
+    "FidelityCount",
     "FidelityFit",
     "PosteriorSummary",
     "Record",
@@ -59,9 +65,11 @@ __all__ = [
     "Quantity",
     "Scene",
     "SceneResult",
+    "Settings",
     "SharedLambdaTest",
     "Statistics",
     "Table",
+    "TableSummary",
     "compare_scene",
     "fit_scene",
     "load_scene",

@@ -276,7 +276,7 @@ def fit_scene(scene, data=None, *, fidelity=None, progress=None, base_dir=None, 
         kind.check_posterior(sc, p)
     res = kind.fit(sc, p, options=opts, progress=_progress(progress))
     if sc.raw.get("plot", {}).get("x") is not None:  # checked against the tables by load_scene
-        res.options["plot_x"] = sc.raw["plot"]["x"]
+        res = dataclasses.replace(res, options=dataclasses.replace(res.options, plot_x=sc.raw["plot"]["x"]))
     if post is not None:
         from ._posterior import attach_posterior
 

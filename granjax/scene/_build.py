@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import numpy as np
 from ..fit._stats import goodness_of_fit, interval_rule, quantile, sigma_level
 from .._status import Status
 from ._load import per_profile
-from ._result import Estimate, Frame, Quantity, Statistics
+from ._result import Estimate, Frame, Quantity, Settings, Statistics, TableSummary
 
 __all__ = ["estimates", "correlation", "statistics", "result_of_fit", "gof_notes", "batch_statistics", "quantity", "table_info",
            "STATUS_RANK", "profile_rows", "with_user_columns", "per_run_columns", "length_of",
@@ -116,7 +117,7 @@ def correlation_of(covariance, free) -> dict | None:
 
 
 def _scaled_by_option(outcomes) -> bool:
-    return any(b.rule.get("scale_errors") for o in outcomes for b in o.problem.blocks)
+    return any(b.rule.scale_errors for o in outcomes for b in o.problem.blocks)
 
 
 def statistics(outcome) -> Statistics:
@@ -168,30 +169,28 @@ def quantity(outcome, pair, name, *, unit="", doc="", length=None) -> Quantity:
 
 
 def table_info(scene, outcome_or_outcomes) -> dict:
+    """The scene's tables by name (:class:`TableSummary`), each fitted one with its
+    :class:`ErrorRule` and the error scale the fit estimated for it."""
     outs = outcome_or_outcomes if isinstance(outcome_or_outcomes, list) else [outcome_or_outcomes]
     out = {}
     for name, t in scene.tables.items():
-        info = _table_entry(t)
         block = next((b for b in outs[0].problem.blocks if b.table == name), None)
-        if block is not None:
-            rule = dict(block.rule)
-            scales = [o.scales.get(name) for o in outs if o.scales.get(name) is not None]
-            if scales:
-                rule["scale"] = scales[0] if len(scales) == 1 else None
-                if len(scales) > 1:
-                    rule["scale_range"] = [min(scales), max(scales)]
-                rule["rule"] = rule["rule"] + ("; scaled by the maximum-likelihood factor "
-                                               f"{scales[0]:.4g}" if len(scales) == 1 else
-                                               "; scaled per profile by the maximum-likelihood factor")
-            info["errors"] = rule
-        out[name] = info
+        rule = None if block is None else block.rule
+        scales = [o.scales.get(name) for o in outs if o.scales.get(name) is not None] if rule else []
+        if scales:
+            rule = dataclasses.replace(
+                rule, scale=scales[0] if len(scales) == 1 else None,
+                scale_range=(min(scales), max(scales)) if len(scales) > 1 else None,
+                rule=rule.rule + (f"; scaled by the maximum-likelihood factor {scales[0]:.4g}" if len(scales) == 1
+                                  else "; scaled per profile by the maximum-likelihood factor"))
+        out[name] = _table_entry(t, rule)
     return out
 
 
-def _table_entry(t) -> dict:
-    """A table's provenance in result.json's ``tables``."""
-    return {"kind": t.kind, "files": list(t.files), "n_rows": t.n_rows, "n_profiles": t.n_profiles,
-            "comment_lines": t.comment_lines, "notes": list(t.notes)}
+def _table_entry(t, errors=None):
+    """A table's provenance (:class:`TableSummary`), with its error rule where it was fitted."""
+    return TableSummary(kind=t.kind, files=tuple(t.files), n_rows=t.n_rows, n_profiles=t.n_profiles,
+                        comment_lines=t.comment_lines, notes=tuple(t.notes), errors=errors)
 
 
 def profile_rows(ids, outcomes, extra=None, *, length=None, units=None) -> Frame:
@@ -341,6 +340,6 @@ def result_of_fit(scene, fit, *, model: str, curves=None, observables=None, note
                        title=scene.title, operation="fit", model=model, parameters=params, derived={},
                        observables=dict(observables or {}),
                        correlation=correlation_of(fit.covariance, fit.param_names), statistics=stats,
-                       options={"units": dict(scene.units)}, tables=tables,
+                       options=Settings(units=dict(scene.units)), tables=tables,
                        notes=[*notes, *scene.notes, *([note] if note else [])],
                        curves=dict(curves or {}))

@@ -446,7 +446,7 @@ def _m2loglike(problem: Problem, chi2_raw: dict, chi2_used: dict) -> float:
             total += b.n * math.log(max(chi2_raw[b.table], 1e-300) / b.n)
         else:
             total += chi2_used[b.table]
-        if b.rule.get("refine"):
+        if b.rule.refine:
             total += 2.0 * float(np.sum(np.log(b.sigma)))
     return total
 
@@ -458,7 +458,7 @@ _REFINE_ROUNDS, _REFINE_RTOL = 8, 1e-3
 
 def _refined(problem: Problem, best: Start) -> Problem | None:
     """The problem with the weights of every block that refines them (one profile, an error
-    rule with an ``auto`` floor: ``rule["refine"]``) taken from the fit ``best``; None where
+    rule with an ``auto`` floor: ``rule.refine``) taken from the fit ``best``; None where
     none moved by more than :data:`_REFINE_RTOL` (or the fit has no finite chi2).
 
     The rule's first weights, ``sqrt((rel |y|)^2 + floor^2)`` with the floor from the deepest
@@ -475,11 +475,11 @@ def _refined(problem: Problem, best: Start) -> Problem | None:
     blocks, moved = [], False
     for b in problem.blocks:
         rule = b.rule
-        if not rule.get("refine"):
+        if not rule.refine:
             blocks.append(b)
             continue
         model = np.abs(preds[b.table])
-        rel, floor = float(rule["relative"]), float(rule["floor_value"])
+        rel, floor = float(rule.relative), float(rule.floor_value)
         where = np.flatnonzero(rel * model < floor)
         if where.size < 3:
             where = np.argsort(model, kind="stable")[:3]
@@ -489,11 +489,11 @@ def _refined(problem: Problem, best: Start) -> Problem | None:
             blocks.append(b)
             continue
         moved |= not np.allclose(sig, b.sigma, rtol=_REFINE_RTOL, atol=0.0)
-        text = rule["rule"].split(" | refined")[0]
-        blocks.append(dataclasses.replace(b, sigma=sig, rule={
-            **rule, "floor_value": new, "floor": float(f"{new:.4g}"),
-            "rule": f"{text} | refined from the fit: sigma = sqrt(({rel:g} |model|)^2 + floor^2), floor = 1.4826 "
-                    f"median|residual| of the {where.size} points where the floor dominates = {new:.4g}"}))
+        text = rule.rule.split(" | refined")[0]
+        blocks.append(dataclasses.replace(b, sigma=sig, rule=dataclasses.replace(
+            rule, floor_value=new, floor=float(f"{new:.4g}"),
+            rule=f"{text} | refined from the fit: sigma = sqrt(({rel:g} |model|)^2 + floor^2), floor = 1.4826 "
+                 f"median|residual| of the {where.size} points where the floor dominates = {new:.4g}")))
     return dataclasses.replace(problem, blocks=tuple(blocks)) if moved else None
 
 

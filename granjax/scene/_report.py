@@ -26,8 +26,8 @@ def _scaled(r) -> str:
     st = r.statistics
     if st.absolute_sigma or st.chi2_raw is None:
         return ""
-    scales = {k: t["errors"]["scale"] for k, t in (r.tables or {}).items()
-              if isinstance((t.get("errors") or {}).get("scale"), (int, float))}
+    scales = {k: t.errors.scale for k, t in (r.tables or {}).items()
+              if t.errors is not None and isinstance(t.errors.scale, (int, float))}
     s = ", ".join(f"{v:.4g}" + (f" ({k})" if len(scales) > 1 else "") for k, v in scales.items())
     return (f" (with the estimated error scale{'s' if len(scales) > 1 else ''}" + (f" s = {s}" if s else "")
             + f"; raw chi2 = {st.chi2_raw:.6g})")
@@ -54,7 +54,7 @@ def report(r) -> str:
             red = f"{st.redchi:.4g}" if st.redchi is not None else "n/a"
             lines.append(f"  chi2 = {st.chi2:.6g}{_scaled(r)}, dof = {st.dof}, chi2/dof = {red}, "
                          f"AIC = {st.aic:.6g}, BIC = {st.bic:.6g}")
-            refined = any((t.get("errors") or {}).get("refine") for t in (r.tables or {}).values())
+            refined = any(t.errors is not None and t.errors.refine for t in (r.tables or {}).values())
             lines.append(f"  ({aic_convention(st.absolute_sigma)}"
                          + ("; plus 2 sum ln sigma of the tables whose weights are refined from the fit)"
                             if refined else ")"))

@@ -20,7 +20,8 @@ import numpy as np
 from .._status import SOLVER_MESSAGES, STATUS_MAX_STEPS, steps_text
 from ._output import RESULT_FORMAT, write_output_dir
 
-__all__ = ["Estimate", "Quantity", "Statistics", "Frame", "SceneResult", "FORMAT", "versions"]
+__all__ = ["Estimate", "Quantity", "Statistics", "Frame", "SceneResult", "FORMAT", "versions", "ErrorRule",
+           "TableSummary", "Settings", "FidelityCount"]
 
 FORMAT = RESULT_FORMAT + "2"
 
@@ -292,6 +293,84 @@ class PosteriorSummary(Record):
     why: str
     summary: dict
     file: str
+
+
+
+@dataclasses.dataclass(frozen=True)
+class ErrorRule(Record):
+    """How a table's error bars were made (``result.tables[name]["errors"]``, the ``rule`` of a
+    fit block, :func:`granjax.scene._spec.sigmas`): the ``rule`` in words, whether the errors
+    are absolute (``absolute_sigma``) or only weights whose common scale is estimated; for a
+    table without an error column the rule's ``relative`` part and its ``floor`` (one value, or
+    one per profile), with ``refine`` and ``floor_value`` where the fit refines the weights from
+    its own model (:func:`granjax.scene._driver._refined`); ``scale_errors`` where an error
+    column was scaled on request; after the fit the estimated ``scale`` (None with a
+    ``scale_range`` where each profile has its own)."""
+
+    rule: str
+    absolute_sigma: bool
+    relative: float | None = None
+    floor: float | tuple | None = None
+    scale_errors: bool | None = None
+    refine: bool | None = None
+    floor_value: float | None = None
+    scale: float | None = None
+    scale_range: tuple | None = None
+
+    _OPTIONAL = ("relative", "floor", "scale_errors", "refine", "floor_value", "scale", "scale_range")
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        if self.scale_range is not None:  # one scale per profile: written as null beside the range
+            d["scale"] = None
+        return d
+
+
+@dataclasses.dataclass(frozen=True)
+class TableSummary(Record):
+    """A table's provenance in a result (``result.tables[name]``): its table ``kind``, the
+    ``files`` read, ``n_rows``, ``n_profiles``, ``comment_lines`` skipped, the loader's
+    ``notes``; for a fitted table its :class:`ErrorRule` (``errors``); for an incline flow
+    table the ``stopped_runs`` (u <= 0) and how each compares to the fitted cutoff."""
+
+    kind: str
+    files: tuple
+    n_rows: int
+    n_profiles: int
+    comment_lines: int
+    notes: tuple
+    errors: ErrorRule | None = None
+    stopped_runs: tuple | None = None
+
+    _OPTIONAL = ("errors", "stopped_runs")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings(Record):
+    """The settings a result was made with (``result.options``, result.json's ``options``):
+    the scene's ``units``, the fidelity asked for, used and why (None for a kind with one
+    model), and the summary figure's per-run column (``plot_x``, ``[plot] x``). A kind adds
+    its own settings in a subclass (:class:`granjax.scene.kinds.couette.CouetteSettings`,
+    :class:`granjax.scene.kinds.incline.InclineSettings`)."""
+
+    units: dict
+    fidelity_requested: str | None = None
+    fidelity: str | None = None
+    fidelity_reason: str | None = None
+    plot_x: str | None = None
+
+    _OPTIONAL = ("plot_x",)
+
+
+@dataclasses.dataclass(frozen=True)
+class FidelityCount(Record):
+    """A Couette batch's fidelity in ``result.fidelities``: how many profiles chose it by AIC,
+    their summed AIC at its optimum and how many of its fits converged."""
+
+    fidelity: str
+    profiles_chosen: int
+    aic_total: float
+    n_converged: int
 
 
 class Frame:

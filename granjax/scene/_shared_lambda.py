@@ -143,7 +143,7 @@ def _resampled(problem, outcome, rng, tables=None, noise=None):
         if b.estimated and t is not None and table_spec(t.kind).error not in t.columns:
             sig, rule = rule_sigmas(t.kind, y, {k: v for k, v in b.x.items() if k in ("n", "z")},
                                     np.zeros(b.n, dtype=int), t.error_model)
-            blocks.append(dataclasses.replace(b, y=y, sigma=sig, rule={**b.rule, **rule}))
+            blocks.append(dataclasses.replace(b, y=y, sigma=sig, rule=rule))
         else:
             blocks.append(dataclasses.replace(b, y=y))
     return dataclasses.replace(problem, blocks=tuple(blocks))

@@ -17,6 +17,7 @@ import numpy as np
 from .._text import safe
 from ._load import Problems, Table, did_you_mean
 from ._kind import table_spec
+from ._result import ErrorRule
 
 __all__ = ["ParamSpec", "Block", "merge_parameters", "sigmas", "bucket"]
 
@@ -99,7 +100,7 @@ class Block:
     y: np.ndarray
     sigma: np.ndarray
     estimated: bool
-    rule: dict
+    rule: ErrorRule
     index: np.ndarray
     pad_to: int = 0
 
@@ -108,7 +109,7 @@ class Block:
         return int(len(self.y))
 
 
-def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool = False) -> tuple[np.ndarray, dict]:
+def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool = False) -> tuple[np.ndarray, ErrorRule]:
     """One-sigma errors of a table's values (canonical rows ``rows``) and the rule used.
 
     With an error column: those errors (their scale is known). Without one, the documented rule
@@ -121,7 +122,7 @@ def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool =
     point noise, which a smooth profile barely changes); the errors then only weight the points
     and their common scale is estimated from the scatter (reported as ``scale``). With an
     ``auto`` floor and one profile the fit then refines the weights from its own model
-    (``rule["refine"]``, :func:`granjax.scene._driver._refined`). The scatter
+    (``rule.refine``, :func:`granjax.scene._driver._refined`). The scatter
     floor only sets the first fit's weights (the scale estimate replaces its size), but a floor
     of the right size matters there: with a floor of 1 a density table weighs ~1e-3 of its
     proper weight against a velocity table in the joint fit's multistart, whose choice and
@@ -137,16 +138,16 @@ def sigmas(table: Table, rows: np.ndarray | None = None, *, scale_errors: bool =
     col, vcol = spec.error, spec.value
     if col in table.columns:
         if scale_errors:
-            return table.columns[col][rows].astype(float), {
-                "rule": f"column {col}, its common scale estimated from the scatter (scale_errors = true)",
-                "absolute_sigma": False, "scale_errors": True}
-        return table.columns[col][rows].astype(float), {"rule": f"column {col}", "absolute_sigma": True}
+            return table.columns[col][rows].astype(float), ErrorRule(
+                f"column {col}, its common scale estimated from the scatter (scale_errors = true)",
+                absolute_sigma=False, scale_errors=True)
+        return table.columns[col][rows].astype(float), ErrorRule(f"column {col}", absolute_sigma=True)
     positions = {k: table.columns[k][rows] for k in ("n", "z") if k in table.columns}
     return rule_sigmas(table.kind, table.columns[vcol][rows].astype(float), positions, table.profile_id[rows],
                        table.error_model)
 
 
-def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, error_model) -> tuple[np.ndarray, dict]:
+def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, error_model) -> tuple[np.ndarray, ErrorRule]:
     """The error rule of :func:`sigmas` (a table without an error column) on arrays: the values
     ``signed`` of a table of ``kind``, its position columns (``n`` and/or ``z``, canonical rows),
     profile ids and ``error_model``. The parametric bootstrap applies it to each draw again, so
@@ -197,7 +198,7 @@ def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, erro
                 f"median|{vcol}| of the deepest quarter = {floor_desc if len(uniq) < 6 else f'{len(uniq)} values'}")
         if len(set(pid.tolist())) == 1 and rel > 0:
             # one profile: the fit refines these weights from its own model (scene._driver._refined)
-            refine = {"refine": True, "floor_value": float(floors[0])}
+            refine = {"refine": True, "floor_value": float(floors[0])}  # ErrorRule's fields
     else:
         sig = np.sqrt((rel * vals) ** 2 + float(floor) ** 2)
         floor_desc = float(floor)
@@ -205,7 +206,8 @@ def rule_sigmas(kind: str, signed: np.ndarray, positions: dict, profile_id, erro
     bad = ~(sig > 0)
     if bad.any():
         sig = np.where(bad, np.min(sig[~bad]) if (~bad).any() else 1.0, sig)
-    return sig, {"rule": rule, "relative": rel, "floor": floor_desc, "absolute_sigma": False, **refine}
+    return sig, ErrorRule(rule, absolute_sigma=False, relative=rel,
+                          floor=tuple(floor_desc) if isinstance(floor_desc, list) else floor_desc, **refine)
 
 
 def bucket(n: int, smallest: int = 8) -> int:

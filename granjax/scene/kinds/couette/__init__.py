@@ -194,3 +194,12 @@ class Couette(SceneKind):
 
 
 KIND = Couette()
+
+
+def __getattr__(name):
+    # the kind's result settings live with its model (imported when a result is built)
+    if name == "CouetteSettings":
+        from ._model import CouetteSettings
+
+        return CouetteSettings
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

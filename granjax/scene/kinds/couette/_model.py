@@ -36,6 +36,7 @@ import math
 
 import numpy as np
 
+from ..._result import Settings
 from ..._spec import Block, ParamSpec, bucket, sigmas
 
 FIDELITIES = ("one_sided", "symmetric", "coupled")
@@ -264,7 +265,7 @@ def profile_data(tables: dict, *, scale_errors: bool = False) -> CouetteData:
         sig, rule = sigmas(t, rows, scale_errors=scale_errors)
         n = t.columns["n"][rows]
         y = t.columns["v" if name == "velocity" else "rho"][rows]
-        blocks.append(Block(name, {"n": n}, y, sig, not rule["absolute_sigma"], rule, rows,
+        blocks.append(Block(name, {"n": n}, y, sig, not rule.absolute_sigma, rule, rows,
                             pad_to=t.extent.profile_rows if t.extent else 0))
         n_all.append(n)
         if t.extent is not None and t.extent.n_max is not None:
@@ -741,17 +742,43 @@ def _model_text(p, fid):
     return "Couette " + " + ".join(p.tables) + f": {names[fid]}{link}"
 
 
+@dataclasses.dataclass(frozen=True)
+class CouetteSettings(Settings):
+    """A Couette result's settings (``result.options``): beside :class:`Settings`' units and
+    fidelity, the ``lam_link`` of velocity and density, the ``loss``, how ``residuals`` are
+    formed, the AIC margin of the fidelity choice (``aic_threshold``), the layers the
+    recursion computed and the moving wall's position (``wall_at``, in the table's positions);
+    the fidelities' ``observable_spread`` (one profile, several fidelities fitted), or a batch's
+    ``fidelity_counts`` and ``n_profiles``."""
+
+    lam_link: str | None = None
+    loss: str | None = None
+    residuals: str | None = None
+    aic_threshold: float | None = None
+    layers_computed: int | None = None
+    wall_at: float | None = None
+    observable_spread: dict | None = None
+    fidelity_counts: dict | None = None
+    n_profiles: int | None = None
+
+    _OPTIONAL = ("plot_x", "observable_spread", "fidelity_counts", "n_profiles")
+
+
+def _settings(scene, p: CouettePlan, model, loss: str, **fidelity) -> CouetteSettings:
+    return CouetteSettings(units={k: v for k, v in scene.units.items() if k != "g_eff"}, lam_link=p.lam_link,
+                           loss=loss, residuals="linear space: (value - model) / sigma", aic_threshold=AIC_THRESHOLD,
+                           layers_computed=model.n_grid, wall_at=model.wall, **fidelity)
+
+
 def result(scene, p: CouettePlan, fits, choices, opts):
     from ... import _build as B
-    from ..._result import Frame, SceneResult
+    from ..._result import FidelityCount, Frame, SceneResult
 
     notes = list(scene.notes)
-    common = {"fidelity_requested": p.requested, "lam_link": p.lam_link, "loss": opts.loss,
-              "units": {k: v for k, v in scene.units.items() if k != "g_eff"},
-              "residuals": "linear space: (value - model) / sigma", "aic_threshold": AIC_THRESHOLD}
-    first = fits[p.candidates[0]][0]
-    model = first.problem.model
-    common.update({"layers_computed": model.n_grid, "wall_at": model.wall})
+    model = fits[p.candidates[0]][0].problem.model
+
+    def settings(**fidelity):
+        return _settings(scene, p, model, opts.loss, fidelity_requested=p.requested, **fidelity)
     if not p.multi:
         fid, reason = choices[0]
         o = fits[fid][0]
@@ -767,8 +794,8 @@ def result(scene, p: CouettePlan, fits, choices, opts):
             scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
             operation="fit", model=_model_text(p, fid), parameters=B.estimates(o, _length(scene)), derived=_derived(scene, o),
             observables=_observables(scene, o), correlation=B.correlation(o), statistics=stats,
-            options={**common, "fidelity": fid, "fidelity_reason": reason,
-                     **({"observable_spread": observable_spread(rows, fid)} if rows else {})},
+            options=settings(fidelity=fid, fidelity_reason=reason,
+                             observable_spread=observable_spread(rows, fid) if rows else None),
             tables=B.table_info(scene, o), notes=notes + _notes(o) + B.gof_notes(stats), curves=curves,
             fidelities=rows, tests=tests, outcome=o)
     outs = [fits[f][i] for i, (f, _) in enumerate(choices)]
@@ -793,15 +820,13 @@ def result(scene, p: CouettePlan, fits, choices, opts):
         scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
         operation="fit", model=_model_text(p, fid_main) + f", {len(p.ids)} profiles", parameters={},
         derived={}, observables={}, correlation=None, statistics=stats,
-        options={**common, "fidelity": fid_main if len(set(chosen)) == 1 else "per profile",
-                 "fidelity_counts": counts,
-                 "fidelity_reason": choices[0][1] if len(set(chosen)) == 1 and len(fits) == 1 else
-                 "chosen per profile by AIC (see profiles.csv, column fidelity)",
-                 "n_profiles": len(p.ids)},
+        options=settings(fidelity=fid_main if len(set(chosen)) == 1 else "per profile",
+                         fidelity_reason=choices[0][1] if len(set(chosen)) == 1 and len(fits) == 1 else
+                         "chosen per profile by AIC (see profiles.csv, column fidelity)",
+                         fidelity_counts=counts, n_profiles=len(p.ids)),
         tables=B.table_info(scene, outs), notes=notes + B.gof_notes(stats), profiles=prof, curves=curves,
-        fidelities=[{"fidelity": f, "profiles_chosen": counts[f],
-                     "aic_total": float(sum(o.aic for o in fits[f])),
-                     "n_converged": int(sum(o.converged for o in fits[f]))} for f in fits]
+        fidelities=[FidelityCount(fidelity=f, profiles_chosen=counts[f], aic_total=float(sum(o.aic for o in fits[f])),
+                                  n_converged=int(sum(o.converged for o in fits[f]))) for f in fits]
         if len(fits) > 1 else None)
 
 
@@ -819,8 +844,8 @@ def simulate(scene, p: CouettePlan, fidelity=None):
         scene="couette", scene_file=None if scene.path is None else str(scene.path), title=scene.title,
         operation="simulate", model=_model_text(p, fid), parameters=B.estimates(o, _length(scene)), derived=_derived(scene, o),
         observables=_observables(scene, o), correlation=None, statistics=None,
-        options={"fidelity_requested": fid, "fidelity": fid, "fidelity_reason": "simulate",
-                 "units": {k: v for k, v in scene.units.items() if k != "g_eff"}},
+        options=_settings(scene, p, o.problem.model, scene.options.get("loss", "linear"), fidelity_requested=fid,
+                          fidelity=fid, fidelity_reason="simulate"),
         tables=B.table_info(scene, o), notes=notes, curves=_curves(o, length=_length(scene)))
 
 

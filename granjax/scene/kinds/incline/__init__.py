@@ -220,3 +220,12 @@ class Incline(SceneKind):
 
 
 KIND = Incline()
+
+
+def __getattr__(name):
+    # the kind's result settings live with its model (imported when a result is built)
+    if name == "InclineSettings":
+        from ._model import InclineSettings
+
+        return InclineSettings
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

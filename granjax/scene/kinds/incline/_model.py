@@ -37,6 +37,7 @@ import numpy as np
 
 from ...._errors import DataError
 from ...._text import safe
+from ..._result import Settings
 from ..._spec import Block, ParamSpec, sigmas
 
 FAMILIES = ("rational", "exponential", "power")
@@ -349,7 +350,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
                 f"(u / sqrt(g h{' cos theta' if convention == 'gh_cos' else ''}) with g = {g:g} in the data's "
                 "units), where granular flows have Fr ~ 0.01 to 10: check units.length, units.velocity "
                 "and units.g.")
-        blocks.append(Block("flow", {"theta": th, "h": h}, fr, sig_u * conv, not rule["absolute_sigma"],
+        blocks.append(Block("flow", {"theta": th, "h": h}, fr, sig_u * conv, not rule.absolute_sigma,
                             rule, rows, pad_to=_extent_rows(ft)))
         tans.append(np.tan(th))
         c_theta.append(np.radians(ft.columns["theta_deg"]))
@@ -362,7 +363,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
             sig, rule = sigmas(tb, scale_errors=bool(scene.options.get("scale_errors", False)))
             th = np.radians(tb.columns["theta_deg"])
             y = tb.columns[name]
-            blocks.append(Block(name, {"theta": th}, y, sig, not rule["absolute_sigma"], rule,
+            blocks.append(Block(name, {"theta": th}, y, sig, not rule.absolute_sigma, rule,
                                 np.arange(tb.n_rows), pad_to=_extent_rows(tb)))
             (tans if name == "h_stop" else start_tans).append(np.tan(th))
             (lengths if name == "h_stop" else start_lengths).append(y)
@@ -378,7 +379,7 @@ def incline_data(scene, convention, g, family_fitted) -> InclineData:
         x = {"theta": th, "h": pt.columns["h"], "z": pt.columns["z"],
              "angle": np.array([a_index[angle_label(a)] for a in pt.columns["theta_deg"]], dtype=np.int32),
              "profile": np.array([p_index[p] for p in pt.profile_id], dtype=np.int32)}
-        blocks.append(Block("profile", x, pt.columns["v"], sig, not rule["absolute_sigma"], rule,
+        blocks.append(Block("profile", x, pt.columns["v"], sig, not rule.absolute_sigma, rule,
                             np.arange(pt.n_rows), pad_to=_extent_rows(pt)))
         for p in profiles:
             idx = pt.groups[p]
@@ -737,15 +738,15 @@ def result(scene, p: InclinePlan, o, operation):
         parts.append(f"h_start ({m.h_start_law})")
     if "profile" in m.tables:
         parts.append(f"Bagnold profile{'s' if len(m.profiles) > 1 else ''} (xi {m.profile_xi})")
-    options = {"xi_family": m.family, "froude": m.convention, "angle_factor": m.angle_factor,
-               "flow_rule": m.flow_rule, "h_start_law": m.h_start_law, "profile_xi": m.profile_xi,
-               "g_data_units": m.g, "units": {k: v for k, v in scene.units.items() if k != "g_eff"},
-               "base_slip": m.base_slip, "solid_fraction": m.solid_fraction, "loss": scene.options.get("loss", "linear"),
-               **({"flow_velocity": _flow_velocity(scene.tables["flow"])} if "flow" in scene.tables else {}),
-               "fidelity_requested": None, "fidelity": None, "fidelity_reason": None}
     slip = _profile_slip(p, o) if m.base_slip and "profile" in m.tables else None
+    options = InclineSettings(
+        units={k: v for k, v in scene.units.items() if k != "g_eff"}, xi_family=m.family, froude=m.convention,
+        angle_factor=m.angle_factor, flow_rule=m.flow_rule, h_start_law=m.h_start_law, profile_xi=m.profile_xi,
+        g_data_units=m.g, base_slip=m.base_slip, solid_fraction=m.solid_fraction,
+        loss=scene.options.get("loss", "linear"),
+        flow_velocity=_flow_velocity(scene.tables["flow"]) if "flow" in scene.tables else None,
+        profile_slip_fraction=slip)
     if slip is not None:
-        options["profile_slip_fraction"] = slip
         ft = scene.tables.get("flow")
         if ft is not None and ft.velocity == "surface" and abs((ft.slip or 0.0) - slip) > SLIP_NOTE:
             notes.append(f"the profiles' fitted basal slip is {slip:.3g} of their surface velocity (mean over "
@@ -757,7 +758,7 @@ def result(scene, p: InclinePlan, o, operation):
     tables = B.table_info(scene, o)
     stopped = _stopped_runs(scene, p, o)
     if stopped:
-        tables["flow"]["stopped_runs"] = stopped
+        tables["flow"] = dataclasses.replace(tables["flow"], stopped_runs=tuple(stopped))
         bad = [s for s in stopped if not s["consistent"]]
         notes.append(f"{len(stopped)} stopped run(s) (u <= 0): {len(stopped) - len(bad)} at or below the fitted "
                      f"{'h_start' if 'h_start' in m.tables else 'h_stop'}(theta), as the cutoff requires"
@@ -772,6 +773,32 @@ def result(scene, p: InclinePlan, o, operation):
 
 #: a note where the flow table's slip differs from the profiles' fitted one by more than this
 SLIP_NOTE = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class InclineSettings(Settings):
+    """An incline result's settings (``result.options``): the xi family, the Froude number's
+    convention (``froude``) and ``angle_factor``, the ``flow_rule``, the ``h_start_law``, how
+    profiles' xi is tied (``profile_xi``), g in the data's units, whether the profiles have a
+    ``base_slip``, the ``solid_fraction``, the ``loss``; where there is a flow table, which
+    velocity its u column is (``flow_velocity``), and with slipping profiles their fitted slip
+    fraction (``profile_slip_fraction``). An incline scene has one model: the fidelity fields
+    of :class:`Settings` are None."""
+
+    xi_family: str | None = None
+    froude: str | None = None
+    angle_factor: float | None = None
+    flow_rule: str | None = None
+    h_start_law: str | None = None
+    profile_xi: str | None = None
+    g_data_units: float | None = None
+    base_slip: bool | None = None
+    solid_fraction: float | None = None
+    loss: str | None = None
+    flow_velocity: str | None = None
+    profile_slip_fraction: float | None = None
+
+    _OPTIONAL = ("plot_x", "flow_velocity", "profile_slip_fraction")
 
 
 def _profile_slip(p, o) -> float | None:

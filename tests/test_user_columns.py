@@ -309,3 +309,21 @@ def test_per_run_numbers_as_numbers_labels_as_read():
     assert _numeric(obj("10", "75.5")).tolist() == [10.0, 75.5]
     for kept in (obj("007", "010"), obj("R01", "R02"), obj("2024-05-01", "2024-05-02"), obj("10", "")):
         assert _numeric(kept).tolist() == kept.tolist()
+
+
+def test_a_per_run_column_granjax_also_writes_is_not_repeated_with_the_same_values(tmp_path):
+    """profiles.csv: a per-run user column under a name granjax writes too (an incline run's
+    theta_deg and h, read as is) is left out where granjax's column holds the same values, and
+    kept with the suffix _data where it holds others."""
+    from granjax.scene import load_scene
+    from granjax.scene._build import per_run_columns
+
+    truth = _campaign(tmp_path)
+    table = load_scene(tmp_path / "scene.toml").tables["velocity"]
+    ids = list(truth)
+    same = {"wall_speed_mm_s": np.asarray([truth[i] for i in ids])}
+    got = per_run_columns(ids, [table], same)
+    assert "wall_speed_mm_s" not in got and "wall_speed_mm_s_data" not in got and got["run"].tolist() == ids
+    other = {"wall_speed_mm_s": np.asarray([truth[i] for i in ids]) * 2}
+    got = per_run_columns(ids, [table], other)
+    assert got["wall_speed_mm_s_data"].tolist() == [truth[i] for i in ids]

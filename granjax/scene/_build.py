@@ -272,7 +272,9 @@ def with_user_columns(frame: Frame, table, rows=None, *, check=None) -> Frame:
 def per_run_columns(ids, tables, taken) -> dict:
     """The user's columns that hold one value per profile (a wall speed, a run label, a date), in
     every table with a profile_id: ``{name: values in the order of ids}``, for profiles.csv; a
-    name in ``taken`` (granjax's own columns) gets the suffix ``_data``."""
+    name in ``taken`` (granjax's own columns, name -> values) is not repeated where granjax's
+    column has the same values (a run's angle or thickness read as is), and gets the suffix
+    ``_data`` where it has others (as :func:`with_user_columns` does for the data tables)."""
     out: dict = {}
     for t in tables:
         if not t.has_ids or not t.user:
@@ -283,8 +285,12 @@ def per_run_columns(ids, tables, taken) -> dict:
             if col in out:
                 continue
             per, _ = per_profile(t, name, ids)
-            if per is not None:
-                out[col] = _numeric(np.asarray(per, dtype=object if values.dtype == object else values.dtype))
+            if per is None:
+                continue
+            per = _numeric(np.asarray(per, dtype=object if values.dtype == object else values.dtype))
+            if name in taken and _same(taken[name], per):
+                continue
+            out[col] = per
     return out
 
 

@@ -133,9 +133,10 @@ def section_shared_lambda(data: dict) -> list[str]:
              "parametric bootstrap with 99 draws: wild draws, the separate fit's residuals over 1 - their "
              "leverage with random signs, for a table whose scale is estimated), with binomial errors; "
              "mean T is 1 where chi-square(1) "
-             "holds. With 99 draws the bootstrap's p-value (1 + #{T* >= T}) / 100 is at least 0.01, so its 1 % "
-             "column is 0 by construction, and below 0.05 only where at most 3 draws reach T: the level it "
-             "can attain at alpha = 0.05 is 4 % (with the default 200 draws, 10/201 = 4.98 %). The error rule adds its relative part and its floor in quadrature, the "
+             "holds. A test rejects where its p-value is <= alpha (the verdict's rule): with 99 draws the "
+             "bootstrap's p-value (1 + #{T* >= T}) / 100 is <= 0.05 where at most 4 draws reach T, which a "
+             "true null gives with probability exactly 5 % (the Monte-Carlo test's exact level; with the "
+             "default 200 draws 10/201 = 4.98 %); at 1 %: no draw reaches T. The error rule adds its relative part and its floor in quadrature, the "
              "simulated noise adds them: the rule's weights have not quite the noise's shape, as with real "
              "data; the row *noise in the rule's shape* draws the noise as sqrt((0.05 v)^2 + 1e-4^2), where "
              "the F-type test is exact up to the model's curvature. Scenes where the test was not testable "
@@ -153,8 +154,8 @@ def section_shared_lambda(data: dict) -> list[str]:
         methods = sorted({r["method"] for r in rows})
         mean_t = f"{T.mean():.3f} ± {T.std(ddof=1) / math.sqrt(T.size):.3f}"
         cells = [name, f"{d['simulated']} ({len(rows)})", ", ".join(methods), mean_t,
-                 _pct(ch < 0.05), _pct(ch < 0.01), _pct(f < 0.05), _pct(f < 0.01),
-                 _pct(np.array(boot) < 0.05) if boot else "n/a", _pct(np.array(boot) < 0.01) if boot else "n/a"]
+                 _pct(ch <= 0.05), _pct(ch <= 0.01), _pct(f <= 0.05), _pct(f <= 0.01),
+                 _pct(np.array(boot) <= 0.05) if boot else "n/a", _pct(np.array(boot) <= 0.01) if boot else "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     shared = data.get("estimated scales, shared (size)")

@@ -132,3 +132,20 @@ def test_a_draw_is_settled_when_its_likelihood_no_longer_moves():
     assert _settled(0.0, 1e-9) and not _settled(0.0, 2e-9)  # absolute near 0
     assert _settled(-45.0, -45.0 - 4e-8)
     assert not _settled(float("nan"), 1.0) and not _settled(1.0, float("inf"))
+
+
+def test_the_bootstrap_verdict_has_its_exact_size():
+    """The Monte-Carlo test's rule p <= alpha with p = (1 + #{T* >= T}) / (B + 1): under a true
+    null T and its B draws are exchangeable, so with B = 99 it rejects exactly 5 % of the time
+    (at most 4 draws reach T) and with B = 200 10/201 of the time; p < alpha would give 4 %."""
+    from granjax.scene._shared_lambda import rejects
+
+    assert rejects(5 / 100) and not rejects(6 / 100) and rejects(10 / 201) and not rejects(11 / 201)
+    rng = np.random.default_rng(5)
+    n = 40_000
+    for b, size, strict in ((99, 0.05, 0.04), (200, 10 / 201, 10 / 201)):
+        t = rng.standard_normal((n, b + 1))  # column 0: the data's statistic, the rest: its draws
+        p = (1 + np.sum(t[:, 1:] >= t[:, :1], axis=1)) / (b + 1)
+        rate = np.mean([rejects(x) for x in p])
+        assert abs(rate - size) < 4 * np.sqrt(size * (1 - size) / n), (b, rate)
+        assert abs(np.mean(p < 0.05) - strict) < 4 * np.sqrt(strict * (1 - strict) / n), (b, np.mean(p < 0.05))

@@ -47,7 +47,7 @@ import math
 
 import numpy as np
 
-__all__ = ["shared_lambda_test", "bootstrap_draws", "bootstrap_statistics", "N_BOOTSTRAP", "LEVEL", "DETECTION"]
+__all__ = ["shared_lambda_test", "rejects", "bootstrap_draws", "bootstrap_statistics", "N_BOOTSTRAP", "LEVEL", "DETECTION"]
 
 N_BOOTSTRAP = 200
 LEVEL = 0.05  # the verdict's level (the p-value is always reported)
@@ -60,6 +60,16 @@ _SHORT_STEPS, _FULL_STEPS = 100, 2000  # the bootstrap's passes and its budget (
 _SETTLED = 1e-9  # a draw whose -2 ln L moves less than this (relative) over a pass is done (_settled)
 #: the upper quantiles of chi-square with one degree of freedom: (Phi^-1(1 - level/2))^2
 _CHI2_1 = {0.05: 3.841458820694124, 0.01: 6.6348966010212145}
+
+
+def rejects(p: float, level: float = LEVEL) -> bool:
+    """Whether a test with p-value ``p`` rejects at ``level``: ``p <= level``, the Monte-Carlo
+    test's rule (Davison and Hinkley 1997, section 4.2.1). With the bootstrap's
+    p = (1 + #{T* >= T}) / (B + 1) it rejects a true null with probability exactly ``level``
+    where ``level (B + 1)`` is whole (99 draws at 0.05), at most ``level`` otherwise (the default
+    200 draws: 10/201); ``p < level`` would lose one draw's worth of size (4 % with 99 draws).
+    The chi-square and F p-values are continuous: there the two rules agree."""
+    return bool(p <= level)
 
 
 def bootstrap_draws(scene) -> int:
@@ -154,8 +164,8 @@ def _leverage_corrected(fit, block) -> np.ndarray:
     the jackknife's; MacKinnon and White 1985): a fitted point's residual is smaller than its
     noise, most where a few points fix a parameter. HC3, not HC2's sqrt(1 - h_i): with HC2 the
     test rejected a true shared lambda 10.0 +/- 1.5 % of the time at 5 % (400 simulated
-    scenes, 39 draws each), with HC3 1.8 +/- 0.7 % (and 3.2 +/- 0.5 % with 99 draws, whose
-    attainable level is 4 %, docs/validation.md §1): conservative, where too many rejections are the error that matters. h_i = (sd of the model at i /
+    scenes, 39 draws each, rejecting at p < alpha), with HC3 1.8 +/- 0.7 % (and 4.3 +/- 0.6 % with
+    99 draws and the Monte-Carlo test's rule p <= alpha, 1,200 scenes, docs/validation.md §1). h_i = (sd of the model at i /
     sigma_i)^2, the delta-method band of the fit over its errors used: both carry the same
     error scale, so h_i is the diagonal of J (J^T J)^-1 J^T of the weighted Jacobian J. Capped
     at 0.99 (a point that fixes a parameter alone)."""
@@ -334,7 +344,7 @@ def shared_lambda_test(scene, plan, fits, fid, opts, *, n_bootstrap=N_BOOTSTRAP,
         test["testable"] = bool(a >= DETECTION * a_err)
     else:  # a held at its upper bound: the largest density drop the model allows
         test["testable"] = True
-    verdict = "reject" if p < LEVEL else "do not reject"
+    verdict = "reject" if rejects(p) else "do not reject"
     numbers = (f"2 ln(L_sep/L_shared) = {stat:.4g}, p = {p:.3g} ({how}); separately lam_v = "
                f"{lv['value']:.4g}, lam_rho = {lr['value']:.4g}")
     if test["testable"]:

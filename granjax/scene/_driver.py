@@ -718,17 +718,13 @@ def _sharded(prog: Program, mesh, n_args: int):
 
 def _mesh(chunks: int):
     """A one-axis mesh over as many devices of the default backend as there are ``chunks`` (at
-    most all of them), or None for one."""
+    most all of them), or None for one: :func:`granjax.fit.fit_batch`'s own mesh of that many
+    devices."""
     import jax
 
-    devices = jax.devices()[:chunks]
-    if len(devices) == 1:
-        return None
-    from jax.sharding import Mesh
+    from ..fit._batch import _mesh as batch_mesh
 
-    from ..fit._batch import BATCH_AXIS
-
-    return Mesh(np.array(devices), (BATCH_AXIS,))
+    return batch_mesh(max(1, min(chunks, len(jax.devices()))))
 
 
 def _run_members(prog, members, grid, host, progress=None):

@@ -50,6 +50,35 @@ def test_too_few_layers_is_refused(bd, refused, tmp_path, capsys):
         assert "depth_mm from 0 to 38 mm" in err and f"at least {LAYERS_TOO_FEW:g} layers" in err
 
 
+def test_three_layers_counted_without_rounding_error(tmp_path, capsys):
+    """0, 0.1, 0.2, 0.3 mm with a 0.1 mm bead span 3 layers (0.3 / 0.1 is 2.9999999999999996)."""
+    (tmp_path / "v.csv").write_text("y_mm,u\n0,1.0\n0.1,0.5\n0.2,0.25\n0.3,0.12\n")
+    (tmp_path / "s.toml").write_text('scene = "couette"\nfidelity = "one_sided"\n[units]\nlength = "mm"\n'
+                                     'bead_diameter = 0.1\n[data.velocity]\npath = "v.csv"\n'
+                                     'columns = { y = "y_mm", v = "u" }\n')
+    rc, err, _ = _run(["validate", tmp_path / "s.toml"], capsys)
+    assert rc == 0, err
+
+
+def test_a_short_density_table_beside_a_long_velocity_one_loads(tmp_path, capsys):
+    """One bead diameter converts every table: the scene's widest table decides (with a shared
+    lam the velocity fixes it), so a density table over 2.5 layers beside a velocity table over
+    11 loads, in mm as in layers; both short: refused, naming the widest."""
+    vel = "y_mm,u\n" + "".join(f"{2 * i:g},{40 * np.exp(-i / 2):.6g}\n" for i in range(12))
+    den = "y_mm,rho\n" + "".join(f"{2 * i:g},{0.55 + 0.02 * i:.4g}\n" for i in (0, 0.5, 1, 1.5, 2, 2.5))
+    (tmp_path / "v.csv").write_text(vel)
+    (tmp_path / "d.csv").write_text(den)
+    scene = ('scene = "couette"\nfidelity = "one_sided"\n[units]\nlength = "mm"\nbead_diameter = 2.0\n'
+             '[data.velocity]\npath = "v.csv"\ncolumns = { y = "y_mm", v = "u" }\n'
+             '[data.density]\npath = "d.csv"\ncolumns = { y = "y_mm" }\n')
+    (tmp_path / "s.toml").write_text(scene)
+    rc, err, _ = _run(["validate", tmp_path / "s.toml"], capsys)
+    assert rc == 0, err
+    (tmp_path / "s.toml").write_text(scene.replace("bead_diameter = 2.0", "bead_diameter = 10.0"))
+    rc, err, _ = _run(["validate", tmp_path / "s.toml"], capsys)
+    assert rc == 2 and "span 2.2 layer(s)" in err and "(the scene's widest table)" in err, err
+
+
 def test_no_bundled_scene_spans_too_few_layers():
     """The threshold trips no bundled fit: every fits/ scene loads (the scan of a checkout found
     the smallest Couette extent there far above LAYERS_TOO_FEW)."""
@@ -82,14 +111,21 @@ def test_flowing_thickness_against_h_stop(tmp_path, capsys):
     assert rc == 0 and "note" not in out, out
     rc, err, _ = _run(["validate", _incline(tmp_path, RUNS, scale=1e-3)], capsys)
     assert rc == 2 and "flow.csv, column 'h_mm' (read as 'h')" in err
-    assert f"more than {THICKNESS_VS_STOP[0]:g} times thinner than the h_stop" in err
+    assert f"more than {THICKNESS_VS_STOP[0]:g} times thinner than that h_stop" in " ".join(err.split())
+    assert "(4 run(s) with an h_stop measured" in " ".join(err.split()), err
     assert "h_mm 0.0025-0.005 mm; h_stop_mm 0.7-8.9 mm" in err
     # just above the factor: loads, with a note (validate prints it, exit 0)
     rc, err, out = _run(["validate", _incline(tmp_path, RUNS, scale=1.01 / THICKNESS_VS_STOP[0])], capsys)
-    assert rc == 0 and "note: flow: 4 row(s) thinner than the h_stop" in " ".join(out.split()), out
+    assert rc == 0 and "note: flow: 4 of 4 run(s) thinner than the h_stop" in " ".join(out.split()), out
     # one run at 23 degrees thinner than h_stop at 24 degrees (2.6 mm): a note on that run only
     rc, err, out = _run(["validate", _incline(tmp_path, [(23.0, 2.0, 0.1)] + RUNS[1:])], capsys)
-    assert rc == 0 and "1 row(s) thinner" in out and "down to 0.769 h_stop" in out
+    assert rc == 0 and "1 of 4 run(s) thinner" in " ".join(out.split()) and "down to 0.769 h_stop" in out
+    # stopped runs (u <= 0) lie at or below their h_stop: not compared, neither refused nor noted
+    stopped = [(22.0, 0.0004, 0.0), (23.0, 0.0003, -0.001)]
+    rc, err, out = _run(["validate", _incline(tmp_path, stopped + [(31.0, 2.0, 0.2), (32.0, 1.5, 0.25)])], capsys)
+    assert rc == 0 and "note" not in out, (err, out)
+    rc, err, out = _run(["validate", _incline(tmp_path, stopped + RUNS)], capsys)
+    assert rc == 0 and "note" not in out, (err, out)
     # runs steeper than every h_stop angle have no bound: nothing to say
     rc, err, out = _run(["validate", _incline(tmp_path, [(31.0, 0.001, 0.2), (32.0, 0.002, 0.2)])], capsys)
     assert rc == 0 and "note" not in out

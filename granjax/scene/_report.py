@@ -28,9 +28,11 @@ def _scaled(r) -> str:
         return ""
     scales = {k: t.errors.scale for k, t in (r.tables or {}).items()
               if t.errors is not None and isinstance(t.errors.scale, (int, float))}
+    if not scales:  # no table's scale was estimated (a plugin kind's least_squares fit: chi2 is raw)
+        return ""
     s = ", ".join(f"{v:.4g}" + (f" ({k})" if len(scales) > 1 else "") for k, v in scales.items())
-    return (f" (with the estimated error scale{'s' if len(scales) > 1 else ''}" + (f" s = {s}" if s else "")
-            + f"; raw chi2 = {st.chi2_raw:.6g})")
+    return (f" (with the estimated error scale{'s' if len(scales) > 1 else ''} s = {s}"
+            f"; raw chi2 = {st.chi2_raw:.6g})")
 
 
 def _in_length(q) -> str:

@@ -24,6 +24,12 @@ LAYERS_TOO_FEW = 3.0
 RISE_FACTOR = 2.0
 
 
+def _layer_span(table) -> float:
+    """How many layers a table's rows span (deepest less shallowest n)."""
+    n = table.columns["n"]
+    return float(np.max(n) - np.min(n)) if len(n) else 0.0
+
+
 def _rises_away_from_the_wall(n, v) -> tuple[float, float, float] | None:
     """``(median v near, median v far, split n)`` where a Couette profile's velocity rises away
     from the moving wall at n = 0: the median velocity of the layers beyond the median layer is
@@ -106,16 +112,6 @@ class Couette(SceneKind):
         y = table.columns["y"]
         n = y / bd
         table.sources["n"] = table.sources.get("y", "y")  # the layers' column in the file
-        span = float(np.max(n) - np.min(n)) if len(n) else 0.0
-        if units["length"] != "d" and span < LAYERS_TOO_FEW:
-            unit = units["length"]
-            probs.add(f"units.bead_diameter = {bd:g} {unit} makes the table span {span:.3g} layer(s) "
-                      f"({safe(table.sources['n'])} from {np.min(y):g} to {np.max(y):g} {unit})"
-                      + (", the bead diameter larger than the whole profile" if np.max(y) < bd else "")
-                      + f": the model is a recursion over layers and a profile needs at least "
-                      f"{LAYERS_TOO_FEW:g} layers to fix lam; check units.bead_diameter and units.length "
-                      f"(is bead_diameter in {unit}?)", file=label)
-            return None
         deep = float(np.max(n)) if len(n) else 0.0
         if units["length"] != "d" and deep > LAYERS_IMPLAUSIBLE:
             probs.add(f"with units.bead_diameter = {bd:g} {units['length']} the profile is "
@@ -135,6 +131,26 @@ class Couette(SceneKind):
                                "fractional layer positions n = y / bead_diameter")
         table.columns["n"] = n
         return table
+
+    def check_tables(self, tables, units, probs):
+        """A bead diameter that makes the scene's tables span fewer than :data:`LAYERS_TOO_FEW`
+        layers (the widest of them: one bead diameter converts them all, and with a shared lam
+        the widest table fixes it)."""
+        if units["length"] == "d":
+            return
+        spans = {name: _layer_span(t) for name, t in tables.items() if "y" in t.columns and t.n_rows}
+        if not spans or max(spans.values()) >= LAYERS_TOO_FEW * (1 - 1e-9):  # 0.3 / 0.1 is 2.9999999999999996
+            return
+        name = max(spans, key=spans.get)
+        t, bd, unit = tables[name], float(units["bead_diameter"]), units["length"]
+        y = t.columns["y"]
+        probs.add(f"units.bead_diameter = {bd:g} {unit} makes the table span {spans[name]:.3g} layer(s) "
+                  f"({safe(t.sources.get('y', 'y'))} from {np.min(y):g} to {np.max(y):g} {unit})"
+                  + (", the bead diameter larger than the whole profile" if np.max(y) < bd else "")
+                  + (" (the scene's widest table)" if len(spans) > 1 else "")
+                  + f": the model is a recursion over layers and a profile needs at least "
+                  f"{LAYERS_TOO_FEW:g} layers to fix lam; check units.bead_diameter and units.length "
+                  f"(is bead_diameter in {unit}?)", file=", ".join(safe(f, 160) for f in t.files))
 
     def check_table(self, table, units, probs):
         """A velocity profile must decay away from the moving wall at n = 0."""

@@ -116,25 +116,32 @@ def _thickness_vs_stop(tables, units, probs) -> None:
             continue
         bound = _stop_below(stop, t.columns["theta_deg"])
         has = np.isfinite(bound)
+        if "u" in t.columns:  # a stopped run (u <= 0) lies at or below its h_stop: not compared
+            has &= t.columns["u"] > 0
         if not has.any():
             continue
         h, ratio = t.columns["h"][has], t.columns["h"][has] / bound[has]
+        runs = t.profile_id[has] if t.has_ids else np.arange(int(np.sum(has)))
+        n_runs = len(set(runs.tolist()))
+        thinner = len(set(runs[ratio < 1.0].tolist()))
         col = safe(t.sources.get("h", "h"))
         label = ", ".join(safe(f, 160) for f in t.files)
         hs = stop.columns["h_stop"]
         span = (f"{col} {np.min(h):.4g}-{np.max(h):.4g} {unit}; {stop_col} {np.min(hs):.4g}-"
                 f"{np.max(hs):.4g} {unit}")
         if np.all(ratio < 1.0 / thin):
-            probs.add(f"every flowing thickness of table {name!r} is more than {thin:g} times thinner than "
-                      f"the h_stop measured at an angle as steep or steeper ({span}): a layer thinner than "
+            probs.add(f"every flowing run of table {name!r} compared with the h_stop table ({n_runs} run(s) "
+                      f"with an h_stop measured at an angle as steep or steeper) is more than {thin:g} times "
+                      f"thinner than that h_stop ({span}): a layer thinner than "
                       "h_stop does not flow, so the two tables' thicknesses are surely in different units: "
                       "check both columns' units (units.length is for both)", file=label, **t.named("h"))
         elif np.any(ratio < 1.0):
-            t.notes.append(f"{name}: {int(np.sum(ratio < 1.0))} row(s) thinner than the h_stop measured at an "
+            t.notes.append(f"{name}: {thinner} of {n_runs} run(s) thinner than the h_stop measured at an "
                            f"angle as steep or steeper (down to {np.min(ratio):.3g} h_stop; {span}), where a "
                            "layer would stop: check the two tables' units")
         elif np.all(ratio > thick):
-            t.notes.append(f"{name}: every row is more than {thick:g} times thicker than the h_stop measured at "
+            t.notes.append(f"{name}: every run compared ({n_runs}) is more than {thick:g} times thicker than the "
+                           "h_stop measured at "
                            f"an angle as steep or steeper ({span}); dense flows run 1-30 h_stop: check the "
                            "two tables' units")
 

@@ -247,20 +247,28 @@ def test_the_cached_sampler_is_a_program_a_later_process_loads(tmp_path, monkeyp
     np.testing.assert_array_equal(again.divergent, plain.divergent)
 
 
+#: the two wells' parameter (benchmarks._fit_problems.two_wells) and an explicit ladder of three
+#: inverse temperatures, shared by the tests below so that each sampler is compiled once
+WELL_PARAMS = {"x": Param(0.9, min=-3, max=3)}
+LADDER = (1.0, 0.3, 0.05)
+
+
 @pytest.mark.slow
 def test_chains_in_threads_are_the_chains_one_at_a_time(monkeypatch):
     """Each chain is one call of the compiled sampler, the calls in threads (one per core):
     the draws (and the tuned step sizes, the swap rates) are bit for bit those of the calls
-    one after another."""
+    one after another. Three chains of replica exchange on the two wells, the sampler's static
+    configuration that of test_replica_exchange_ladders_and_proper_priors (the number of chains
+    is not part of it), so the file compiles that sampler once."""
     from granjax.fit import _sample
 
-    kw = dict(args=ARGS, num_warmup=60, num_samples=40, num_chains=3, key=6, temperatures=3)
+    kw = dict(num_warmup=40, num_samples=20, num_chains=3, key=6, temperatures=LADDER)
     monkeypatch.setattr(_sample, "workers", lambda n: min(n, 3))
-    threaded = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, **kw)
+    threaded = sample(P.two_wells, WELL_PARAMS, **kw)
     monkeypatch.setattr(_sample, "workers", lambda n: 1)
-    serial = sample(_poly, {"a": 0.0, "b": 0.0, "c": 0.0}, **kw)
-    for name in "abc":
-        np.testing.assert_array_equal(threaded.draws[name], serial.draws[name])
+    serial = sample(P.two_wells, WELL_PARAMS, **kw)
+    assert threaded.draws["x"].shape == (3, 20)
+    np.testing.assert_array_equal(threaded.draws["x"], serial.draws["x"])
     np.testing.assert_array_equal(threaded.swap_acceptance, serial.swap_acceptance)
     np.testing.assert_array_equal(threaded.step_size, serial.step_size)
 
@@ -279,7 +287,7 @@ def test_import_loads_no_sampler():
 @pytest.mark.slow
 def test_replica_exchange_weighs_two_modes_where_nuts_sees_one():
     right, mean = P.two_wells_exact()  # 0.727, 0.451
-    params = {"x": Param(0.9, min=-3, max=3)}
+    params = WELL_PARAMS
     nuts = sample(P.two_wells, params, key=1)
     # the NUTS chains, all started in the right well, never leave it, and R-hat cannot tell
     assert (nuts.draws["x"] > 0).mean() > 0.99
@@ -310,11 +318,13 @@ def test_replica_exchange_weighs_two_modes_where_nuts_sees_one():
 
 @pytest.mark.slow
 def test_replica_exchange_ladders_and_proper_priors():
-    params = {"x": Param(0.9, min=-3, max=3)}
-    post = sample(P.two_wells, params, key=0, temperatures=(1.0, 0.3, 0.05), num_warmup=40,
+    params = WELL_PARAMS
+    post = sample(P.two_wells, params, key=0, temperatures=LADDER, num_warmup=40,
                   num_samples=20)
     assert post.betas == (1.0, 0.3, 0.05) and post.swap_acceptance.shape == (4, 2)
-    plain = sample(P.two_wells, params, key=0, num_warmup=40, num_samples=20)
+    # the default numbers of steps: the NUTS sampler test_replica_exchange_weighs_two_modes_...
+    # compiled (num_warmup and num_samples are static), not one more program
+    plain = sample(P.two_wells, params, key=0)
     assert plain.betas == (1.0,) and plain.swap_acceptance.shape == (4, 0)
     for bad in ((0.5, 0.1), (1.0, 0.2, 0.4), (1.0, 0.0), (1.0, 1.0), (), 0, "hot", True):
         with pytest.raises(ParameterError, match="temperatures|inverse temperatures"):

@@ -131,7 +131,9 @@ def test_nist_values_and_stderr_match_refits(name):
         return _outputs(least_squares(prob.gj_residuals, params, args=(x, y_, model, k),
                                       absolute_sigma=False, max_steps=3000), prob.names)
 
-    res = least_squares(prob.gj_residuals, params, args=prob.gj_args, absolute_sigma=False)
+    # the options of the refits (max_steps=3000): the program _polished_nist runs, not one more
+    res = least_squares(prob.gj_residuals, params, args=prob.gj_args, absolute_sigma=False,
+                        max_steps=3000)
     direction = jnp.asarray(float(jnp.sqrt(res.redchi))
                             * np.random.default_rng(5).normal(size=y.size))
     exact = jax.jacrev(fit_of)(y) @ direction

@@ -100,7 +100,8 @@ def test_result_contents(fit):
     assert fit.absolute_sigma
     assert float(fit.aic) == pytest.approx(chi2 + 4)
     assert float(fit.bic) == pytest.approx(chi2 + np.log(n) * 2)
-    scaled = least_squares(residuals, {"a": 1.0, "k": 1.0}, args=(X, Y), absolute_sigma=False)
+    # PARAMS (k >= 0, inactive at the optimum): the program test_matches_curve_fit[False] compiled
+    scaled = least_squares(residuals, PARAMS, args=(X, Y), absolute_sigma=False)
     assert float(scaled.aic) == pytest.approx(n * np.log(chi2 / n) + 4)
     assert float(scaled.bic) == pytest.approx(n * np.log(chi2 / n) + np.log(n) * 2)
     # goodness of fit against scipy's chi-square law; none where the scale is estimated

@@ -231,7 +231,10 @@ def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
     refined from the fit), under flat priors, has two modes (lam at its bound 200 with lam_star
     ~0.7; lam ~1.6 with lam_star from 2 up to its bound): the NUTS chains disagree, ``auto``
     samples again with replica exchange, and then every chain visits both modes and they agree.
-    (With the floor refined from the fit, 9.2e-5, the NUTS chains agree: ``why`` is None.)"""
+    (With the floor refined from the fit, 9.2e-5, the NUTS chains agree: ``why`` is None.)
+    The fit at ``--fidelity one_sided``, the fidelity the scene's ``auto`` chooses here: the same
+    fit and, from it, the same posterior bit for bit (compared: result.json's parameters and
+    posterior, posterior.csv), without the symmetric and coupled fits that ``auto`` adds."""
     import csv
     import shutil
 
@@ -244,7 +247,7 @@ def test_posterior_of_the_bimodal_bundled_scene(tmp_path, capsys):
     assert 'floor = "auto"' in text
     scene.write_text(text.replace('floor = "auto"', "floor = 1.354e-5"))
     out = tmp_path / "post"
-    assert main(["fit", str(scene), "--out", str(out), "--posterior", "-q"]) == 0
+    assert main(["fit", str(scene), "--out", str(out), "--fidelity", "one_sided", "--posterior", "-q"]) == 0
     res = json.loads((out / "result.json").read_text())
     post = res["posterior"]
     assert post["why"].startswith("NUTS alone: r_hat") and len(post["temperatures"]) == 8

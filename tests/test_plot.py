@@ -388,3 +388,28 @@ def test_posterior_corner_plot_in_the_scenes_units():
         factor = bead if units.get("length") else 1.0
         np.testing.assert_allclose(counts_x, [draws["lam"].min() * factor, draws["lam"].max() * factor], rtol=1e-12)
         assert [c.get_xlabel() for c in diag.child_axes] == (["layers"] if units.get("length") else [])
+
+
+def test_batch_summary_against_a_per_run_column_of_dates():
+    """[plot] x naming a per-run column of labels (a date): the profiles in the labels' text
+    order (ISO dates in time order), each label at its tick, the numbers unchanged."""
+    import matplotlib.pyplot as plt
+
+    from granjax.plot._scene import _summary, render
+    from granjax.scene import Frame, SceneResult, Settings
+
+    prof = Frame({"profile_id": np.asarray(["a", "b", "c"], dtype=object),
+                  "date": np.asarray(["2024-05-03", "2024-05-01", "2024-05-02"], dtype=object),
+                  "lam_star": np.asarray([3.0, 1.0, 2.0]), "lam_star_err": np.asarray([0.1, 0.1, 0.1])})
+    res = SceneResult(scene="couette", scene_file=None, title="dates", operation="fit", model="m", parameters={},
+                      derived={}, observables={}, correlation=None, statistics=None,
+                      options=Settings(units={"length": "d"}, plot_x="date"), tables={}, notes=[], profiles=prof)
+    fd = _summary(res)
+    (series,) = [s for s in fd.series if s.panel == "lam_star"]
+    np.testing.assert_array_equal(series.x, [2.0, 0.0, 1.0])  # 05-03 is the last of the three
+    np.testing.assert_array_equal(series.y, [3.0, 1.0, 2.0])
+    fig = render(fd)
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["2024-05-01", "2024-05-02", "2024-05-03"]
+    assert ax.get_xlabel() == "date (in its text order)"
+    plt.close(fig)

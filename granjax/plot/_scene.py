@@ -60,6 +60,8 @@ class Panel:
     layer_label: str = "layer n"
     #: y in a physical length: the bead diameter, layers y / bead diameter on a right axis
     layer_y: float | None = None
+    #: x tick labels at x = 0, 1, ... (a per-run column of labels or dates, in their text order)
+    xticklabels: tuple | None = None
     #: the panel's own title (a batch's profile id)
     title: str = ""
     ylim_data: bool = True  # limits follow the data points, not a model that plunges below them
@@ -167,6 +169,9 @@ def render(fd: FigureData):
                         zorder=2)
         ax.set_xlabel(p.xlabel)
         ax.set_ylabel(p.ylabel)
+        if p.xticklabels is not None:
+            ax.set_xticks(np.arange(len(p.xticklabels)), list(p.xticklabels), rotation=30, ha="right",
+                          fontsize="x-small")
         if p.ylim_data and data_y:
             _limits(ax, p, data_y, line_y)
         elif p.ymin_zero:
@@ -378,8 +383,16 @@ def _summary(result):
     rows = len(names)
     x_name = result.options.get("plot_x")
     x = _numbers(prof[x_name]) if x_name is not None and x_name in prof.names else None
+    ticks = None
     if x is not None:
         xlabel = x_name
+    elif x_name is not None and x_name in prof.names:
+        # one label per profile that is not a number (a date, a run label): the profiles in the
+        # labels' text order (ISO dates in time order), each label at its tick
+        labels = sorted({str(v) for v in prof[x_name]})
+        ticks = tuple(labels)
+        x = np.asarray([labels.index(str(v)) for v in prof[x_name]], float)
+        xlabel = f"{x_name} (in its text order)"
     else:
         x = np.arange(len(prof), dtype=float)
         ids = [str(i) for i in prof["profile_id"]]
@@ -388,7 +401,8 @@ def _summary(result):
             xlabel += f"; plot.x = {x_name!r} is not one number per profile"
     axes = {n: _axis(result, n) for n in names}
     fd = FigureData("profiles_summary", f"{result.title or result.scene}: {len(prof)} profiles",
-                    [Panel(n, xlabel, axes[n][0], ylim_data=False, layer_y=axes[n][1]) for n in names],
+                    [Panel(n, xlabel, axes[n][0], ylim_data=False, layer_y=axes[n][1], xticklabels=ticks)
+                     for n in names],
                     grid=(rows, 1), size=(6.0, 1.9 * rows + 0.6))
     for n in names:
         # a length in the scene's unit where profiles.csv has it (lam_length), layers on the right

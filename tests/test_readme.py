@@ -54,8 +54,9 @@ def test_readme_jupyter_commands_come_with_the_extras():
     scripts = {e.name: e.dist.name for e in entry_points(group="console_scripts")}
     for command in commands:
         dist = scripts.get(f"jupyter-{command}")
-        if dist is None:
-            pytest.skip(f"jupyter-{command} is not installed here")
+        # the test environment is installed with the test extras: a README command they do not
+        # bring is missing here too
+        assert dist is not None, f"jupyter-{command} is not installed by the test extras"
         for extra in ("notebooks", "test"):
             names = {re.split(r"[<>=\[ ;]", req, maxsplit=1)[0].lower() for req in extras[extra]}
             assert dist.lower() in names, (command, dist, extra)

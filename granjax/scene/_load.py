@@ -746,9 +746,7 @@ def _load_table(name, kind, spec, frame, base, units, scene_kind, probs) -> Tabl
             cols["y"] = float(ytr.get("scale", 1.0)) * np.abs(float(ytr.get("wall_at", 0.0)) - vals)
         for cname, value in constants.items():
             if cname in cols:
-                probs.add(f"column {safe(sources.get(cname, cname))!r}"
-                          + (f" (read as {cname!r})" if sources.get(cname, cname) != cname else "")
-                          + f" is both in the file and in data.{name}.constants", file=label)
+                probs.add(f"is both in the file and in data.{name}.constants", file=label, **named(sources, cname))
                 continue
             cols[cname] = np.full(n, float(value))
         if _missing_required(kind, cols, name, label, probs):
